@@ -1,0 +1,44 @@
+# exo-hlc: `make run` (the whole controller, simulated) and `make test` do all set-up themselves.
+SHELL := /bin/bash
+PYTHON ?= python3
+VENV := .venv
+PY := $(VENV)/bin/python
+STAMP := $(VENV)/.installed
+# torch first, pinned: a bare `torch` requirement could pull a multi-GB CUDA build.
+TORCH := torch==2.13.0
+
+.PHONY: setup run test test-fast lint bench eval train clean
+
+$(STAMP): pyproject.toml
+	@test -x $(PY) || $(PYTHON) -m venv $(VENV)
+	$(PY) -m pip install --quiet --upgrade pip
+	$(PY) -m pip install --quiet $(TORCH)
+	$(PY) -m pip install --quiet -e '.[dev]'
+	@touch $(STAMP)
+
+setup: $(STAMP)
+
+run: $(STAMP)
+	$(VENV)/bin/exo up --sim
+
+test: $(STAMP)
+	$(VENV)/bin/ruff check .
+	$(PY) -m pytest -q -rs
+
+test-fast: $(STAMP)
+	$(PY) -m pytest -q -rs -m "not slow"
+
+lint: $(STAMP)
+	$(VENV)/bin/ruff check .
+
+bench: $(STAMP)
+	$(VENV)/bin/exo bench --json bench/results.json
+
+eval: $(STAMP)
+	$(VENV)/bin/exo eval --data ../shared/data/*.parquet --json out/eval.json --plots out/eval
+
+train: $(STAMP)
+	$(VENV)/bin/exo train all --data ../shared/data/schreiber2019_strides.parquet ../shared/data/moissenet2019_knee_cycles.parquet --out models/ --report out/train
+
+clean:
+	rm -rf $(VENV) out .pytest_cache .ruff_cache

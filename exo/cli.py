@@ -1,0 +1,79 @@
+"""`exo`: every sub-command of the controller. Run `exo --help`."""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import pkgutil
+import sys
+from typing import Any
+
+import exo.commands
+from shared.config import Config, ConfigError, load_config
+from shared.log import configure
+
+
+def parse_set(items: list[str]) -> dict[str, Any]:
+    """`--set a.b=1` pairs to a dict of dotted keys; values are TOML literals or bare strings."""
+    from shared.config import _parse_value
+
+    out: dict[str, Any] = {}
+    for item in items:
+        key, sep, value = item.partition("=")
+        if not sep or not key:
+            raise ConfigError(f"--set expects KEY=VALUE, got {item!r}")
+        out[key.strip()] = _parse_value(value.strip())
+    return out
+
+
+def config_from_args(args: argparse.Namespace, extra: dict[str, Any] | None = None) -> Config:
+    overrides = parse_set(args.set or [])
+    overrides.update(extra or {})
+    cfg = load_config(args.config, overrides)
+    configure(args.log_level or cfg.log.level)
+    return cfg
+
+
+def global_argv(args: argparse.Namespace) -> list[str]:
+    """The global options of this invocation, to hand on to child processes."""
+    argv: list[str] = []
+    if args.config:
+        argv += ["--config", str(args.config)]
+    for item in args.set or []:
+        argv += ["--set", item]
+    if args.log_level:
+        argv += ["--log-level", args.log_level]
+    return argv
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="exo", description="exo-hlc: ML high-level exoskeleton controller")
+    parser.add_argument("--config", help="site config TOML (default: $EXO_CONFIG or ./exo.toml if present)")
+    parser.add_argument(
+        "--set", action="append", metavar="KEY=VALUE", help="override a config key, e.g. rates.control_hz=100"
+    )
+    parser.add_argument("--log-level", choices=["DEBUG", "INFO", "WARNING", "ERROR"])
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+    for info in sorted(pkgutil.iter_modules(exo.commands.__path__), key=lambda m: m.name):
+        module = importlib.import_module(f"exo.commands.{info.name}")
+        module.register(sub)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if not getattr(args, "func", None):
+        parser.print_help()
+        return 2
+    try:
+        return int(args.func(args) or 0)
+    except ConfigError as exc:
+        print(f"exo: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        return 130
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

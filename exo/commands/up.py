@@ -1,0 +1,36 @@
+"""`exo up`: the whole controller, every part its own process."""
+
+from __future__ import annotations
+
+import argparse
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("up", help="start the router and every process; Ctrl-C stops all")
+    p.add_argument("--sim", action="store_true", help="simulated joint PCBs on a virtual CAN bus")
+    p.add_argument("--duration", type=float, metavar="SECONDS", help="run this long, then stop cleanly")
+    p.add_argument("--record", metavar="PATH.mcap", help="record every message to this MCAP file")
+    p.add_argument("--no-record", action="store_true", help="do not start the recorder")
+    p.add_argument("--subject", help="(--sim) replay this subject of the standard stride table")
+    p.add_argument("--speed", type=float, help="(--sim) replay cycles at about this speed, m/s")
+    p.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    from exo.cli import config_from_args, global_argv
+    from exo.supervisor import Supervisor, default_recording_path, process_specs
+
+    cfg = config_from_args(args)
+    record = None if args.no_record else (args.record or default_recording_path(cfg))
+    sim_args = []
+    if args.subject:
+        sim_args += ["--subject", args.subject]
+    if args.speed is not None:
+        sim_args += ["--speed", str(args.speed)]
+    child_argv = global_argv(args)
+    if args.sim:
+        # Separate processes cannot share python-can's in-process `virtual` bus: the simulated PCBs
+        # and the bridge meet on an interface-local IPv6 multicast group that never leaves the host.
+        child_argv += ["--set", "can.interface=udp_multicast", "--set", f"can.channel={cfg.can.udp_channel}"]
+    specs = process_specs(cfg, args.sim, record, sim_args)
+    return Supervisor(cfg, specs, child_argv).run(args.duration)

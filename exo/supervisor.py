@@ -1,0 +1,235 @@
+"""`exo up`: starts the router and every process as separate OS processes, restarts crashed ones
+with backoff, and shuts everything down in order on SIGINT/SIGTERM or after `--duration`.
+
+Start order: router → simulator (with `--sim`) → recorder → bridge → period → phase → trajectory.
+Stop order is the reverse, so that the trajectory service stops streaming first (the bridge then
+holds the joints), the bridge stops before the simulated PCBs, and the recorder sees everything.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import ctypes
+import importlib.util
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from shared import keys
+from shared.config import Config
+from shared.log import get_logger
+from shared.messages import Fault, decode
+from shared.node import Node
+
+BACKOFF_S = (0.5, 1.0, 2.0, 4.0, 8.0)
+HEALTHY_AFTER_S = 20.0  # a process that ran this long has its backoff reset
+START_TIMEOUT_S = 60.0  # model loading included
+STOP_TIMEOUT_S = 5.0
+
+_PR_SET_PDEATHSIG = 1
+
+
+def _die_with_parent() -> None:
+    """Children get SIGTERM if the supervisor dies, even by SIGKILL: no orphans left behind."""
+    with contextlib.suppress(OSError):
+        ctypes.CDLL("libc.so.6", use_errno=True).prctl(_PR_SET_PDEATHSIG, signal.SIGTERM)
+
+
+@dataclass
+class ProcessSpec:
+    name: str  # also the liveliness name the process announces
+    argv: list[str]  # after `exo [global options]`
+    module: str  # the module that implements it; a spec whose module is absent is skipped
+
+
+@dataclass
+class Managed:
+    spec: ProcessSpec
+    proc: subprocess.Popen[bytes] | None = None
+    started_at: float = 0.0
+    restarts: int = 0
+    failures_in_row: int = 0
+    next_start_at: float = 0.0
+    log_lines: list[str] = field(default_factory=list)
+
+
+def process_specs(cfg: Config, sim: bool, record: str | None, sim_args: list[str] | None = None) -> list[ProcessSpec]:
+    specs = []
+    if cfg.zenoh.embedded_router:
+        specs.append(ProcessSpec("router", ["router"], "exo.commands.router"))
+    if sim:
+        specs.append(ProcessSpec("sim", ["sim", "pcb", *(sim_args or [])], "bridge_can.sim"))
+    if record is not None:
+        specs.append(ProcessSpec("recorder", ["record", "--out", record], "recorder.recorder"))
+    specs += [
+        ProcessSpec("bridge", ["bridge"], "bridge_can.bridge"),
+        ProcessSpec("period", ["service", "period"], "services.period.service"),
+        ProcessSpec("phase", ["service", "phase"], "services.phase.service"),
+        ProcessSpec("trajectory", ["service", "trajectory"], "services.trajectory.service"),
+    ]
+    return [s for s in specs if importlib.util.find_spec(s.module) is not None]
+
+
+class Supervisor:
+    def __init__(self, cfg: Config, specs: list[ProcessSpec], global_argv: list[str]) -> None:
+        self.cfg, self.global_argv = cfg, global_argv
+        self.managed = [Managed(s) for s in specs]
+        self.log = get_logger("supervisor")
+        self._stop = threading.Event()
+        self.node: Node | None = None
+        self.alive: set[str] = set()
+        self._alive_lock = threading.Lock()
+        self.last_fault: bytes | None = None
+        self.exit_code = 0
+
+    # -- processes -----------------------------------------------------------------------------
+    def _spawn(self, m: Managed) -> None:
+        cmd = [sys.executable, "-m", "exo", *self.global_argv, *m.spec.argv]
+        env = dict(os.environ, PYTHONUNBUFFERED="1")
+        m.proc = subprocess.Popen(cmd, env=env, start_new_session=True, preexec_fn=_die_with_parent)
+        m.started_at = time.monotonic()
+        self.log.info("process started", process=m.spec.name, pid=m.proc.pid, argv=" ".join(m.spec.argv))
+
+    def _wait_alive(self, m: Managed, timeout: float) -> bool:
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline and not self._stop.is_set():
+            if m.spec.name in self._alive_now():
+                return True
+            if m.proc is not None and m.proc.poll() is not None:
+                return False
+            time.sleep(0.05)
+        return False
+
+    def _alive_now(self) -> set[str]:
+        with self._alive_lock:
+            return set(self.alive)
+
+    def _on_liveliness(self, sample) -> None:  # zenoh.Sample
+        import zenoh
+
+        name = str(sample.key_expr).rsplit("/", 1)[-1]
+        with self._alive_lock:
+            if sample.kind == zenoh.SampleKind.PUT:
+                self.alive.add(name)
+            else:
+                self.alive.discard(name)
+
+    def _on_fault(self, fault: Fault, _key: str) -> None:
+        from shared.messages import encode
+
+        self.last_fault = encode(fault)
+
+    def _open_observer(self) -> None:
+        """After the router is up: watch liveliness and faults, answer `exo status` queries."""
+        self.node = Node("supervisor", self.cfg)
+        self.node.session.liveliness().declare_subscriber(keys.ALL_ALIVE, self._on_liveliness, history=True)
+        self.node.subscribe(keys.FAULT, self._on_fault)
+
+        def answer(query) -> None:  # zenoh.Query
+            if self.last_fault is not None:
+                query.reply(keys.FAULT, self.last_fault)
+
+        self._queryable = self.node.session.declare_queryable(keys.FAULT, answer)
+        self.node.start_health()
+
+    def start_all(self) -> bool:
+        for m in self.managed:
+            self._spawn(m)
+            if m.spec.name == "router":
+                # The observer connects through the router, so the router comes first.
+                self._open_observer()
+            if not self._wait_alive(m, START_TIMEOUT_S):
+                code = m.proc.poll() if m.proc else None
+                self.log.error("process failed to start", process=m.spec.name, exit_code=code)
+                return False
+            self.log.info("process alive", process=m.spec.name)
+        if self.node is None:
+            self._open_observer()
+        return True
+
+    def _check_one(self, m: Managed, now: float) -> None:
+        if m.proc is None:
+            if now >= m.next_start_at:
+                self._spawn(m)
+                m.restarts += 1
+                if self.node:
+                    self.node.count(f"restarts:{m.spec.name}")
+            return
+        code = m.proc.poll()
+        if code is None:
+            if now - m.started_at > HEALTHY_AFTER_S:
+                m.failures_in_row = 0
+            return
+        delay = BACKOFF_S[min(m.failures_in_row, len(BACKOFF_S) - 1)]
+        m.failures_in_row += 1
+        m.proc = None
+        m.next_start_at = now + delay
+        self.log.warning("process exited, restarting", process=m.spec.name, exit_code=code, backoff_s=delay)
+        if self.node:
+            self.node.fault(
+                "process_restart", f"{m.spec.name} exited with {code}; restart in {delay:.1f} s", severity="warning"
+            )
+
+    def monitor(self, duration_s: float | None) -> None:
+        deadline = None if duration_s is None else time.monotonic() + duration_s
+        while not self._stop.wait(0.1):
+            now = time.monotonic()
+            if deadline is not None and now >= deadline:
+                break
+            for m in self.managed:
+                self._check_one(m, now)
+
+    def stop_all(self) -> None:
+        for m in reversed(self.managed):
+            if m.spec.name == "router" and self.node is not None:
+                self.node.close()  # last words before the router goes
+                self.node = None
+            self._terminate(m)
+        if self.node is not None:
+            self.node.close()
+            self.node = None
+
+    def _terminate(self, m: Managed) -> None:
+        if m.proc is None or m.proc.poll() is not None:
+            return
+        m.proc.send_signal(signal.SIGTERM)
+        try:
+            m.proc.wait(STOP_TIMEOUT_S)
+        except subprocess.TimeoutExpired:
+            self.log.warning("process did not stop, killing", process=m.spec.name)
+            m.proc.kill()
+            m.proc.wait()
+        self.log.info("process stopped", process=m.spec.name, exit_code=m.proc.returncode)
+
+    def request_stop(self, *_: object) -> None:
+        self._stop.set()
+
+    def run(self, duration_s: float | None) -> int:
+        signal.signal(signal.SIGINT, self.request_stop)
+        signal.signal(signal.SIGTERM, self.request_stop)
+        names = ", ".join(m.spec.name for m in self.managed)
+        self.log.info("starting", processes=names)
+        try:
+            if not self.start_all():
+                self.exit_code = 1
+            elif not self._stop.is_set():
+                self.log.info("all processes alive", processes=names)
+                self.monitor(duration_s)
+        finally:
+            self.stop_all()
+        self.log.info("stopped", exit_code=self.exit_code)
+        return self.exit_code
+
+
+def default_recording_path(cfg: Config) -> str:
+    stamp = time.strftime("%Y%m%d-%H%M%S")
+    return str(Path(cfg.resolve(cfg.record.dir)) / f"exo-{stamp}.mcap")
+
+
+def last_fault(payload: bytes | None) -> Fault | None:
+    return None if payload is None else decode(Fault, payload)

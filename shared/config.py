@@ -1,0 +1,309 @@
+"""One configuration for every process: embedded defaults, a site TOML file, env overrides.
+
+Precedence (last wins): `shared/default_config.toml` → the site file (`--config`, `$EXO_CONFIG` or
+`./exo.toml`) → environment variables `EXO__SECTION__KEY=value` → explicit overrides from CLI flags.
+Invalid configuration raises `ConfigError` naming the offending key.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import tomllib
+from collections.abc import Mapping
+from importlib import resources
+from pathlib import Path
+from typing import Any, Literal
+
+import msgspec
+
+from shared.keys import JOINTS, JointName, Leg
+
+PROJECT_ROOT = Path(__file__).resolve().parent.parent
+ENV_CONFIG = "EXO_CONFIG"
+ENV_PREFIX = "EXO__"
+
+
+class ConfigError(ValueError):
+    pass
+
+
+class _Section(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):
+    pass
+
+
+class ZenohConfig(_Section):
+    router_listen: list[str]
+    connect: list[str]
+    multicast_scouting: bool = False
+    embedded_router: bool = True
+
+
+class PilotConfig(_Section):
+    age_years: float
+    sex: Literal["F", "M"]
+    height_m: float
+    mass_kg: float
+    speed_m_s: float
+    mode: Literal["stand", "walk", "stop", "estop"] = "stand"
+    state_file: str = "~/.local/state/exo-hlc/pilot.toml"
+
+
+class RatesConfig(_Section):
+    control_hz: float
+    health_hz: float
+    period_publish_hz: float
+    sim_joint_hz: float
+
+
+class TrajectoryConfig(_Section):
+    lookahead_s: float
+    blend_s: float
+    samples: int
+
+
+class PhaseConfig(_Section):
+    stale_after_ms: float
+    min_motion_deg_s: float
+
+
+class PeriodConfig(_Section):
+    min_s: float
+    max_s: float
+
+
+class BridgeConfig(_Section):
+    setpoint_timeout_ms: float
+    setpoint_max_age_ms: float
+    heartbeat_timeout_ms: float
+    max_step_deg: float
+    reconnect_backoff_s: list[float]
+
+
+class CanConfig(_Section):
+    interface: str
+    channel: str
+    bitrate: int
+    udp_channel: str
+
+
+class JointLimits(_Section):
+    position_min_deg: float
+    position_max_deg: float
+    velocity_max_deg_s: float
+    acceleration_max_deg_s2: float
+    node_id_left: int
+    node_id_right: int
+
+    @property
+    def position_min_rad(self) -> float:
+        return math.radians(self.position_min_deg)
+
+    @property
+    def position_max_rad(self) -> float:
+        return math.radians(self.position_max_deg)
+
+    @property
+    def velocity_max_rad_s(self) -> float:
+        return math.radians(self.velocity_max_deg_s)
+
+    @property
+    def acceleration_max_rad_s2(self) -> float:
+        return math.radians(self.acceleration_max_deg_s2)
+
+    def node_id(self, leg: Leg) -> int:
+        return self.node_id_left if leg == "left" else self.node_id_right
+
+
+class ModelsConfig(_Section):
+    dir: str
+    phase: str
+    period: str
+    trajectory: str
+
+
+class DataConfig(_Section):
+    dir: str
+
+
+class SimConfig(_Section):
+    mode: Literal["replay", "track"]
+    subject: str
+    speed_m_s: float
+    seed: int
+
+
+class RecordConfig(_Section):
+    dir: str
+    compression: Literal["zstd", "lz4", "none"]
+    chunk_size_kb: int
+    rotate_size_mb: float
+    rotate_minutes: float
+    queue_size: int
+
+
+class LogConfig(_Section):
+    level: Literal["DEBUG", "INFO", "WARNING", "ERROR"]
+
+
+class Config(_Section):
+    zenoh: ZenohConfig
+    pilot: PilotConfig
+    rates: RatesConfig
+    trajectory: TrajectoryConfig
+    phase: PhaseConfig
+    period: PeriodConfig
+    bridge: BridgeConfig
+    can: CanConfig
+    joints: dict[JointName, JointLimits]
+    models: ModelsConfig
+    data: DataConfig
+    sim: SimConfig
+    record: RecordConfig
+    log: LogConfig
+    source_files: list[str] = []
+
+    def limits(self, joint: JointName) -> JointLimits:
+        return self.joints[joint]
+
+    def resolve(self, path: str) -> Path:
+        """A configured path: `~` expanded, relative paths against the project root."""
+        p = Path(path).expanduser()
+        return p if p.is_absolute() else PROJECT_ROOT / p
+
+    def model_path(self, name: Literal["phase", "period", "trajectory"]) -> Path:
+        return self.resolve(self.models.dir) / getattr(self.models, name)
+
+    @property
+    def data_dir(self) -> Path:
+        env = os.environ.get("EXO_DATA_DIR")
+        return Path(env) if env else self.resolve(self.data.dir)
+
+
+def default_config_text() -> str:
+    return resources.files("shared").joinpath("default_config.toml").read_text()
+
+
+def _merge(base: dict[str, Any], override: Mapping[str, Any], path: str = "") -> dict[str, Any]:
+    out = dict(base)
+    for key, value in override.items():
+        where = f"{path}{key}"
+        if key not in base and path.split(".")[0] != "joints":
+            raise ConfigError(f"unknown config key {where!r}")
+        if isinstance(value, Mapping) and isinstance(base.get(key), dict):
+            out[key] = _merge(base[key], value, f"{where}.")
+        else:
+            out[key] = value
+    return out
+
+
+def _parse_value(text: str) -> Any:
+    try:
+        return tomllib.loads(f"v = {text}")["v"]
+    except tomllib.TOMLDecodeError:
+        return text  # a bare word: take it as a string
+
+
+def _nested(dotted: str, value: Any) -> dict[str, Any]:
+    parts = dotted.split(".")
+    out: dict[str, Any] = {parts[-1]: value}
+    for part in reversed(parts[:-1]):
+        out = {part: out}
+    return out
+
+
+def env_overrides(environ: Mapping[str, str]) -> list[tuple[str, Any]]:
+    found = []
+    for name, text in sorted(environ.items()):
+        if name.startswith(ENV_PREFIX):
+            dotted = name[len(ENV_PREFIX):].lower().replace("__", ".")
+            found.append((dotted, _parse_value(text)))
+    return found
+
+
+def _site_file(explicit: str | os.PathLike[str] | None) -> Path | None:
+    if explicit:
+        return Path(explicit)
+    if os.environ.get(ENV_CONFIG):
+        return Path(os.environ[ENV_CONFIG])
+    local = Path.cwd() / "exo.toml"
+    return local if local.exists() else None
+
+
+def load_config(
+    path: str | os.PathLike[str] | None = None,
+    overrides: Mapping[str, Any] | None = None,
+    environ: Mapping[str, str] | None = None,
+) -> Config:
+    """Load and validate the configuration. `overrides` maps dotted keys to values (CLI flags)."""
+    raw = tomllib.loads(default_config_text())
+    sources = ["<embedded defaults>"]
+    site = _site_file(path)
+    if site is not None:
+        try:
+            raw = _merge(raw, tomllib.loads(site.read_text()))
+        except FileNotFoundError as exc:
+            raise ConfigError(f"config file not found: {site}") from exc
+        except tomllib.TOMLDecodeError as exc:
+            raise ConfigError(f"{site}: invalid TOML: {exc}") from exc
+        sources.append(str(site))
+    pairs = env_overrides(os.environ if environ is None else environ) + list((overrides or {}).items())
+    for dotted, value in pairs:
+        raw = _merge(raw, _nested(dotted, value))
+    raw["source_files"] = sources
+    try:
+        cfg = msgspec.convert(raw, Config, strict=False)
+    except msgspec.ValidationError as exc:
+        raise ConfigError(f"invalid config: {exc}") from exc
+    _check(cfg)
+    return cfg
+
+
+def _check(cfg: Config) -> None:
+    missing = [j for j in JOINTS if j not in cfg.joints]
+    if missing:
+        raise ConfigError(f"config key 'joints' lacks {missing}")
+    node_ids: dict[int, str] = {}
+    for joint, lim in cfg.joints.items():
+        if not lim.position_min_deg < lim.position_max_deg:
+            raise ConfigError(f"config key 'joints.{joint}': position_min_deg must be < position_max_deg")
+        for field in ("velocity_max_deg_s", "acceleration_max_deg_s2"):
+            if getattr(lim, field) <= 0:
+                raise ConfigError(f"config key 'joints.{joint}.{field}' must be > 0")
+        for leg in ("left", "right"):
+            nid = lim.node_id(leg)
+            if not 0 < nid < 0x20:
+                raise ConfigError(f"config key 'joints.{joint}.node_id_{leg}' must be in 1..31")
+            if nid in node_ids:
+                raise ConfigError(f"config key 'joints.{joint}.node_id_{leg}' duplicates {node_ids[nid]}")
+            node_ids[nid] = f"joints.{joint}.node_id_{leg}"
+    positive = {
+        "rates.control_hz": cfg.rates.control_hz,
+        "rates.health_hz": cfg.rates.health_hz,
+        "rates.period_publish_hz": cfg.rates.period_publish_hz,
+        "rates.sim_joint_hz": cfg.rates.sim_joint_hz,
+        "bridge.setpoint_timeout_ms": cfg.bridge.setpoint_timeout_ms,
+        "bridge.heartbeat_timeout_ms": cfg.bridge.heartbeat_timeout_ms,
+        "bridge.max_step_deg": cfg.bridge.max_step_deg,
+        "record.queue_size": cfg.record.queue_size,
+    }
+    for key, value in positive.items():
+        if not value > 0:
+            raise ConfigError(f"config key {key!r} must be > 0 (got {value})")
+    if not 0 < cfg.period.min_s < cfg.period.max_s:
+        raise ConfigError("config keys 'period.min_s' < 'period.max_s' required, both > 0")
+    if not cfg.zenoh.connect:
+        raise ConfigError("config key 'zenoh.connect' must name at least one endpoint")
+
+
+def dump_toml_value(value: Any) -> str:
+    """TOML literal for a scalar or list (enough for the files this project writes)."""
+    if isinstance(value, bool):
+        return "true" if value else "false"
+    if isinstance(value, int | float):
+        return repr(value)
+    if isinstance(value, str):
+        return '"' + value.replace("\\", "\\\\").replace('"', '\\"') + '"'
+    if isinstance(value, list):
+        return "[" + ", ".join(dump_toml_value(v) for v in value) + "]"
+    raise TypeError(f"cannot write {type(value).__name__} as TOML")

@@ -1,0 +1,80 @@
+"""The Zenoh key space: every key expression of the system is written here and nowhere else."""
+
+from __future__ import annotations
+
+from typing import Literal, get_args
+
+Leg = Literal["left", "right"]
+JointName = Literal["hip_flexion", "hip_abduction", "knee_flexion"]
+LEGS: tuple[Leg, ...] = get_args(Leg)
+JOINTS: tuple[JointName, ...] = get_args(JointName)
+ALL_JOINTS: tuple[tuple[Leg, JointName], ...] = tuple((leg, joint) for leg in LEGS for joint in JOINTS)
+
+ROOT = "exo"
+EVERYTHING = "exo/**"
+ALIVE_PREFIX = "exo/alive"
+
+
+def joint_state(leg: Leg, joint: JointName) -> str:
+    return f"exo/joint/{leg}/{joint}/state"
+
+
+def joint_setpoint(leg: Leg, joint: JointName) -> str:
+    return f"exo/joint/{leg}/{joint}/setpoint"
+
+
+def gait_phase(leg: Leg) -> str:
+    return f"exo/gait/{leg}/phase"
+
+
+def trajectory(leg: Leg, joint: JointName) -> str:
+    return f"exo/trajectory/{leg}/{joint}"
+
+
+def health(service: str) -> str:
+    return f"exo/health/{service}"
+
+
+def sim_phase(leg: Leg) -> str:
+    """Ground-truth phase published by the joint-PCB simulator in replay mode."""
+    return f"exo/sim/{leg}/phase"
+
+
+def alive(service: str) -> str:
+    """Liveliness token of a running process."""
+    return f"{ALIVE_PREFIX}/{service}"
+
+
+GAIT_PERIOD = "exo/gait/period"
+PILOT_PROFILE = "exo/pilot/profile"
+PILOT_COMMAND = "exo/pilot/command"
+CAN_RX = "exo/can/rx"
+CAN_TX = "exo/can/tx"
+FAULT = "exo/fault"
+
+# Wildcard forms, for subscribers that want a family of keys.
+ALL_JOINT_STATES = "exo/joint/*/*/state"
+ALL_JOINT_SETPOINTS = "exo/joint/*/*/setpoint"
+ALL_GAIT_PHASES = "exo/gait/*/phase"
+ALL_TRAJECTORIES = "exo/trajectory/*/*"
+ALL_HEALTH = "exo/health/*"
+ALL_SIM_PHASES = "exo/sim/*/phase"
+ALL_ALIVE = "exo/alive/*"
+
+
+def parse_joint_key(key: str) -> tuple[Leg, JointName]:
+    """(leg, joint) of a key under `exo/joint/...` or `exo/trajectory/...`; ValueError otherwise."""
+    parts = key.split("/")
+    if len(parts) >= 4 and parts[0] == ROOT and parts[1] in ("joint", "trajectory"):
+        leg, joint = parts[2], parts[3]
+        if leg in LEGS and joint in JOINTS:
+            return leg, joint  # type: ignore[return-value]
+    raise ValueError(f"not a joint key: {key!r}")
+
+
+def parse_leg_key(key: str) -> Leg:
+    """Leg of `exo/gait/{leg}/phase` or `exo/sim/{leg}/phase`; ValueError otherwise."""
+    parts = key.split("/")
+    if len(parts) == 4 and parts[0] == ROOT and parts[2] in LEGS:
+        return parts[2]  # type: ignore[return-value]
+    raise ValueError(f"not a per-leg key: {key!r}")

@@ -1,0 +1,221 @@
+"""Typed messages: one definition gives the Zenoh payload (JSON), its validation and the MCAP JSON Schema.
+
+Every message carries `stamp_ns` (CLOCK_MONOTONIC of the sender, comparable between processes of one
+host), `source` (the sending process) and `seq` (per publisher, from 0). Units are SI and in the names.
+Non-finite floats encode as JSON `null` and therefore fail validation on receipt: NaN never crosses
+the wire as a number.
+"""
+
+from __future__ import annotations
+
+import time
+from typing import Annotated, Any, Literal
+
+import msgspec
+
+from shared import keys
+from shared.keys import JointName, Leg
+
+Finite = Annotated[float, msgspec.Meta(description="finite float")]
+NonNegative = Annotated[float, msgspec.Meta(ge=0.0)]
+Phase = Annotated[float, msgspec.Meta(ge=0.0, lt=1.0, description="gait phase, fraction of the cycle")]
+
+# Status flags of a joint PCB (bit positions are those of the DBC signal `status`).
+STATUS_OK = 0
+STATUS_OVERCURRENT = 1 << 0
+STATUS_OVERTEMPERATURE = 1 << 1
+STATUS_ENCODER_FAULT = 1 << 2
+STATUS_LIMIT_SWITCH = 1 << 3
+STATUS_DRIVER_FAULT = 1 << 4
+STATUS_HOLDING = 1 << 5  # informational: the PCB holds its position
+STATUS_FAULT_MASK = STATUS_OVERCURRENT | STATUS_OVERTEMPERATURE | STATUS_ENCODER_FAULT | STATUS_DRIVER_FAULT
+
+
+class Message(msgspec.Struct, kw_only=True, forbid_unknown_fields=True, omit_defaults=False):
+    """Fields every message carries."""
+
+    stamp_ns: Annotated[int, msgspec.Meta(ge=0, description="sender's CLOCK_MONOTONIC, ns")]
+    source: Annotated[str, msgspec.Meta(min_length=1, max_length=64)]
+    seq: Annotated[int, msgspec.Meta(ge=0)]
+
+
+class JointState(Message):
+    leg: Leg
+    joint: JointName
+    position_rad: Finite
+    velocity_rad_s: Finite
+    status: Annotated[int, msgspec.Meta(ge=0, le=255)] = STATUS_OK
+    counter: Annotated[int, msgspec.Meta(ge=0, le=15)] = 0
+
+
+SetpointMode = Literal["track", "hold", "off"]
+
+
+class JointSetpoint(Message):
+    leg: Leg
+    joint: JointName
+    position_rad: Finite
+    velocity_rad_s: Finite
+    mode: SetpointMode = "track"
+
+
+Sex = Literal["F", "M"]
+
+
+class PilotProfile(Message):
+    age_years: Annotated[float, msgspec.Meta(ge=5.0, le=100.0)]
+    sex: Sex
+    height_m: Annotated[float, msgspec.Meta(ge=1.0, le=2.3)]
+    mass_kg: Annotated[float, msgspec.Meta(ge=20.0, le=200.0)]
+
+
+WalkMode = Literal["stand", "walk", "stop", "estop"]
+
+
+class WalkCommand(Message):
+    mode: WalkMode
+    speed_m_s: Annotated[float, msgspec.Meta(ge=0.0, le=3.0)] = 0.0
+
+
+class GaitPhase(Message):
+    leg: Leg
+    phase: Phase
+    uncertainty: NonNegative
+    valid: bool
+    cycle: Annotated[int, msgspec.Meta(ge=0, description="completed cycles since start")] = 0
+    last_cycle_s: Annotated[float, msgspec.Meta(ge=0.0)] | None = None
+
+
+class GaitPeriod(Message):
+    period_s: Annotated[float, msgspec.Meta(gt=0.0)]
+    std_s: NonNegative
+    prior_s: Annotated[float, msgspec.Meta(gt=0.0)]
+    prior_std_s: NonNegative
+    speed_m_s: Annotated[float, msgspec.Meta(ge=0.0)]
+    adapted_cycles: Annotated[int, msgspec.Meta(ge=0)] = 0
+    extrapolated: bool = False
+
+
+class Trajectory(Message):
+    """One joint's reference over one gait cycle, sampled on a uniform phase grid [0, 1]."""
+
+    leg: Leg
+    joint: JointName
+    knot_phase: list[Finite]
+    knot_angle_rad: list[Finite]
+    phase: list[Finite]
+    position_rad: list[Finite]
+    velocity_rad_s: list[Finite]
+    period_s: Annotated[float, msgspec.Meta(gt=0.0)]
+    speed_m_s: Annotated[float, msgspec.Meta(ge=0.0)]
+    cycle: Annotated[int, msgspec.Meta(ge=0)] = 0
+    fallback: bool = False
+    repaired: bool = False
+
+
+ServiceState = Literal["starting", "ok", "degraded", "fault", "stopping"]
+
+
+class Health(Message):
+    service: str
+    state: ServiceState
+    uptime_s: NonNegative
+    rate_hz: dict[str, NonNegative] = {}
+    latency_us: dict[str, NonNegative] = {}
+    counters: dict[str, int] = {}
+
+
+Severity = Literal["info", "warning", "hold", "stop"]
+
+
+class Fault(Message):
+    """A safety-relevant event. Severity decides the reaction: log, hold the leg/joint, stop all."""
+
+    service: str
+    code: str
+    severity: Severity
+    message: str
+    active: bool = True
+    leg: Leg | None = None
+    joint: JointName | None = None
+
+
+class CanFrame(Message):
+    arbitration_id: Annotated[int, msgspec.Meta(ge=0, le=0x1FFFFFFF)]
+    data_hex: Annotated[str, msgspec.Meta(max_length=128, pattern="^[0-9a-f]*$")]
+    dlc: Annotated[int, msgspec.Meta(ge=0, le=64)]
+    is_extended: bool = False
+    is_error: bool = False
+    bus_time_s: float | None = None
+    name: str | None = None
+
+
+# (key pattern, type). Order matters only for documentation; patterns do not overlap.
+_KEY_TYPES: tuple[tuple[str, type[Message]], ...] = (
+    (keys.ALL_JOINT_STATES, JointState),
+    (keys.ALL_JOINT_SETPOINTS, JointSetpoint),
+    (keys.ALL_GAIT_PHASES, GaitPhase),
+    (keys.ALL_SIM_PHASES, GaitPhase),
+    (keys.GAIT_PERIOD, GaitPeriod),
+    (keys.ALL_TRAJECTORIES, Trajectory),
+    (keys.PILOT_PROFILE, PilotProfile),
+    (keys.PILOT_COMMAND, WalkCommand),
+    (keys.CAN_RX, CanFrame),
+    (keys.CAN_TX, CanFrame),
+    (keys.ALL_HEALTH, Health),
+    (keys.FAULT, Fault),
+)
+
+
+def _matches(pattern: str, key: str) -> bool:
+    p, k = pattern.split("/"), key.split("/")
+    return len(p) == len(k) and all(a == "*" or a == b for a, b in zip(p, k, strict=True))
+
+
+def message_type(key: str) -> type[Message] | None:
+    """The message type carried on `key`, or None for keys outside the contract."""
+    for pattern, cls in _KEY_TYPES:
+        if _matches(pattern, key):
+            return cls
+    return None
+
+
+def key_patterns() -> tuple[tuple[str, type[Message]], ...]:
+    return _KEY_TYPES
+
+
+def now_ns() -> int:
+    return time.monotonic_ns()
+
+
+_encoder = msgspec.json.Encoder()
+_decoders: dict[type, msgspec.json.Decoder] = {}
+
+
+def encode(msg: Message) -> bytes:
+    return _encoder.encode(msg)
+
+
+class PayloadError(ValueError):
+    """A payload that is not valid JSON or violates its message schema."""
+
+
+def decode(cls: type[Message], payload: bytes) -> Any:
+    decoder = _decoders.get(cls)
+    if decoder is None:
+        decoder = _decoders[cls] = msgspec.json.Decoder(cls)
+    try:
+        return decoder.decode(payload)
+    except (msgspec.ValidationError, msgspec.DecodeError) as exc:
+        raise PayloadError(f"{cls.__name__}: {exc}") from exc
+
+
+def json_schema(cls: type[Message]) -> dict[str, Any]:
+    """A self-contained JSON Schema (draft 2020-12) for `cls`, with the object at the top level."""
+    ref_schema = msgspec.json.schema(cls)
+    defs = ref_schema.get("$defs", {})
+    top = dict(defs[cls.__name__])
+    top["$schema"] = "https://json-schema.org/draft/2020-12/schema"
+    if len(defs) > 1:
+        top["$defs"] = {name: d for name, d in defs.items() if name != cls.__name__}
+    return top

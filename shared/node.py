@@ -1,0 +1,292 @@
+"""The process runtime every exo process uses: one Zenoh session, typed publishers and subscribers,
+liveliness, health reporting, fault publishing, and a worker that keeps model work off Zenoh's thread.
+
+    with Node("phase", cfg) as node:
+        pub = node.publisher(keys.gait_phase("left"))
+        node.subscribe(keys.ALL_JOINT_STATES, on_state)   # on_state(msg: JointState, key: str)
+        node.run_until_stopped()
+"""
+
+from __future__ import annotations
+
+import collections
+import contextlib
+import queue
+import signal
+import threading
+import time
+from collections.abc import Callable
+from typing import Any
+
+import zenoh
+
+from shared import keys
+from shared.config import Config
+from shared.log import get_logger
+from shared.messages import Health, Message, PayloadError, decode, encode, message_type, now_ns
+from shared.zenoh_session import open_session
+
+# Log the first few malformed payloads of a key, then one in this many.
+_MALFORMED_LOG_EVERY = 100
+
+
+class RateMeter:
+    """Messages per second over a sliding window."""
+
+    def __init__(self, window_s: float = 2.0) -> None:
+        self.window_ns = int(window_s * 1e9)
+        self._stamps: collections.deque[int] = collections.deque()
+
+    def tick(self, t_ns: int) -> None:
+        self._stamps.append(t_ns)
+
+    def rate(self, t_ns: int) -> float:
+        while self._stamps and self._stamps[0] < t_ns - self.window_ns:
+            self._stamps.popleft()
+        return len(self._stamps) / (self.window_ns / 1e9)
+
+
+class TypedPublisher:
+    """Publishes one message type on one key; fills the header and counts what it sent."""
+
+    def __init__(self, node: Node, key: str, express: bool = True) -> None:
+        cls = message_type(key)
+        if cls is None or any(c in key for c in "*$"):
+            raise ValueError(f"{key!r} is not a concrete key of the contract")
+        self.key, self.cls, self.node = key, cls, node
+        self._pub = node.session.declare_publisher(
+            key, express=express, congestion_control=zenoh.CongestionControl.DROP
+        )
+        self._seq = 0
+        self._lock = threading.Lock()
+        self.rate = RateMeter()
+
+    def put(self, **fields: Any) -> Message:
+        """Build, stamp, encode and publish a message; returns it."""
+        with self._lock:
+            seq, self._seq = self._seq, self._seq + 1
+            msg = self.cls(stamp_ns=now_ns(), source=self.node.name, seq=seq, **fields)
+            self._pub.put(encode(msg))
+        self.node.count(f"pub:{self.key}")
+        self.rate.tick(msg.stamp_ns)
+        return msg
+
+    @property
+    def sent(self) -> int:
+        return self._seq
+
+
+class Worker:
+    """A thread that runs submitted jobs in order, so that callbacks return at once.
+
+    The queue is bounded; when it is full the oldest job is dropped and counted, because a newer
+    sample supersedes an older one in a control loop.
+    """
+
+    def __init__(self, node: Node, name: str, maxsize: int = 256) -> None:
+        self.node, self.name = node, name
+        self._queue: queue.Queue[tuple[Callable[..., None], tuple[Any, ...]] | None] = queue.Queue(maxsize)
+        self._thread = threading.Thread(target=self._run, name=f"{node.name}-{name}", daemon=True)
+        self._thread.start()
+
+    def submit(self, fn: Callable[..., None], *args: Any) -> None:
+        while True:
+            try:
+                self._queue.put_nowait((fn, args))
+                return
+            except queue.Full:
+                try:
+                    self._queue.get_nowait()
+                    self.node.count(f"dropped:{self.name}")
+                except queue.Empty:
+                    pass
+
+    def _run(self) -> None:
+        while (job := self._queue.get()) is not None:
+            fn, args = job
+            try:
+                fn(*args)
+            except Exception:
+                self.node.count(f"errors:{self.name}")
+                self.node.log.error("worker job failed", worker=self.name, exc_info=True)
+
+    def stop(self, timeout: float = 2.0) -> None:
+        with contextlib.suppress(queue.Full):
+            self._queue.put(None, timeout=timeout)
+        self._thread.join(timeout)
+
+
+class Node:
+    """One exo process on the Zenoh network."""
+
+    def __init__(self, name: str, cfg: Config, mode: str = "client") -> None:
+        self.name, self.cfg = name, cfg
+        self.log = get_logger(name)
+        self.started_ns = now_ns()
+        self.state = "starting"
+        self.counters: collections.Counter[str] = collections.Counter()
+        self._counter_lock = threading.Lock()
+        self.latency_us: dict[str, float] = {}
+        self.health_extra: list[Callable[[], dict[str, Any]]] = []
+        self._stop = threading.Event()
+        self._malformed: collections.Counter[str] = collections.Counter()
+        self._rx_rates: dict[str, RateMeter] = {}
+        self.session = open_session(cfg.zenoh, mode)
+        self._token = self.session.liveliness().declare_token(keys.alive(name))
+        self._subscribers: list[zenoh.Subscriber] = []
+        self._publishers: dict[str, TypedPublisher] = {}
+        self._health_pub = self.publisher(keys.health(name))
+        self._fault_pub = self.publisher(keys.FAULT)
+        self._health_thread: threading.Thread | None = None
+        self.log.info("node started", mode=mode, endpoints=",".join(cfg.zenoh.connect))
+
+    # -- counters ------------------------------------------------------------------------------
+    def count(self, name: str, n: int = 1) -> None:
+        with self._counter_lock:
+            self.counters[name] += n
+
+    # -- publishing ----------------------------------------------------------------------------
+    def publisher(self, key: str) -> TypedPublisher:
+        if key not in self._publishers:
+            self._publishers[key] = TypedPublisher(self, key)
+        return self._publishers[key]
+
+    def fault(
+        self,
+        code: str,
+        message: str,
+        severity: str = "warning",
+        active: bool = True,
+        leg: str | None = None,
+        joint: str | None = None,
+    ) -> None:
+        self.count(f"fault:{code}")
+        self._fault_pub.put(
+            service=self.name, code=code, severity=severity, message=message, active=active, leg=leg, joint=joint
+        )
+        log = self.log.warning if active else self.log.info
+        log("fault" if active else "fault cleared", code=code, severity=severity, detail=message)
+
+    # -- subscribing ---------------------------------------------------------------------------
+    def subscribe(self, key: str, callback: Callable[[Any, str], None], cls: type[Message] | None = None) -> None:
+        """Call `callback(msg, key)` for every valid message on `key` (Zenoh's thread: keep it short).
+
+        Malformed or schema-violating payloads are logged, counted (`malformed:<key>`) and dropped.
+        """
+        cls = cls or message_type(key)
+        if cls is None:
+            raise ValueError(f"no message type for {key!r}; pass cls")
+
+        def handler(sample: zenoh.Sample) -> None:
+            sample_key = str(sample.key_expr)
+            try:
+                msg = decode(cls, sample.payload.to_bytes())
+            except PayloadError as exc:
+                self._reject(sample_key, exc)
+                return
+            self.count(f"rx:{sample_key}")
+            try:
+                callback(msg, sample_key)
+            except Exception:
+                self.count(f"errors:callback:{sample_key}")
+                self.log.error("callback failed", key=sample_key, exc_info=True)
+
+        self._subscribers.append(self.session.declare_subscriber(key, handler))
+
+    def subscribe_raw(self, key: str, callback: Callable[[zenoh.Sample], None]) -> None:
+        """Undecoded samples (the recorder and `exo status` want the bytes)."""
+        self._subscribers.append(self.session.declare_subscriber(key, callback))
+
+    def _reject(self, key: str, exc: Exception) -> None:
+        self._malformed[key] += 1
+        self.count(f"malformed:{key}")
+        n = self._malformed[key]
+        if n <= 3 or n % _MALFORMED_LOG_EVERY == 0:
+            self.log.warning("malformed payload dropped", key=key, count=n, error=str(exc)[:200])
+
+    # -- health --------------------------------------------------------------------------------
+    def health_message(self) -> dict[str, Any]:
+        t = now_ns()
+        with self._counter_lock:
+            counters = dict(self.counters)
+        extra: dict[str, Any] = {}
+        for fn in self.health_extra:
+            extra.update(fn())
+        counters.update({k: int(v) for k, v in extra.pop("counters", {}).items()})
+        rates = {k: p.rate.rate(t) for k, p in self._publishers.items() if k not in (keys.health(self.name),)}
+        return {
+            "service": self.name,
+            "state": extra.pop("state", self.state),
+            "uptime_s": (t - self.started_ns) / 1e9,
+            "rate_hz": rates,
+            "latency_us": dict(self.latency_us),
+            "counters": counters,
+        }
+
+    def publish_health(self) -> Health:
+        return self._health_pub.put(**self.health_message())  # type: ignore[return-value]
+
+    def start_health(self) -> None:
+        period = 1.0 / self.cfg.rates.health_hz
+
+        def loop() -> None:
+            while not self._stop.wait(period):
+                try:
+                    self.publish_health()
+                except Exception:
+                    self.log.error("health publish failed", exc_info=True)
+
+        self._health_thread = threading.Thread(target=loop, name=f"{self.name}-health", daemon=True)
+        self._health_thread.start()
+
+    # -- lifecycle -----------------------------------------------------------------------------
+    @property
+    def stopping(self) -> bool:
+        return self._stop.is_set()
+
+    def stop(self) -> None:
+        self._stop.set()
+
+    def install_signal_handlers(self) -> None:
+        """SIGINT/SIGTERM end `run_until_stopped` cleanly (main thread only)."""
+
+        def handle(signum: int, _frame: Any) -> None:
+            self.log.info("signal received", signal=signal.Signals(signum).name)
+            self.stop()
+
+        signal.signal(signal.SIGINT, handle)
+        signal.signal(signal.SIGTERM, handle)
+
+    def run_until_stopped(self, duration_s: float | None = None, tick: Callable[[], None] | None = None,
+                          tick_s: float = 0.5) -> None:
+        """Block the main thread until stopped (signal or `stop()`), optionally for a fixed time."""
+        self.state = "ok"
+        self.start_health()
+        deadline = None if duration_s is None else time.monotonic() + duration_s
+        while not self._stop.is_set():
+            timeout = tick_s if deadline is None else max(0.0, min(tick_s, deadline - time.monotonic()))
+            if self._stop.wait(timeout):
+                break
+            if tick is not None:
+                tick()
+            if deadline is not None and time.monotonic() >= deadline:
+                break
+
+    def close(self) -> None:
+        self._stop.set()
+        self.state = "stopping"
+        with contextlib.suppress(Exception):
+            self.publish_health()  # final counters, so recordings can be checked against them
+        for sub in self._subscribers:
+            with contextlib.suppress(Exception):
+                sub.undeclare()
+        with contextlib.suppress(Exception):
+            self._token.undeclare()
+        self.session.close()
+        self.log.info("node stopped")
+
+    def __enter__(self) -> Node:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()

@@ -1,0 +1,79 @@
+"""Shared fixtures: a config on a private loopback port, a real embedded router, data paths."""
+
+from __future__ import annotations
+
+import os
+import socket
+import subprocess
+import sys
+from collections.abc import Iterator
+from pathlib import Path
+
+import pytest
+
+from shared.config import PROJECT_ROOT, Config, load_config
+
+DATA_DIR = Path(os.environ.get("EXO_DATA_DIR", PROJECT_ROOT.parent / "shared" / "data"))
+SCHREIBER = DATA_DIR / "schreiber2019_strides.parquet"
+MOISSENET = DATA_DIR / "moissenet2019_knee_cycles.parquet"
+BOVI = DATA_DIR / "bovi2011_group_means.parquet"
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def overrides_for_port(port: int) -> dict[str, object]:
+    endpoint = f"tcp/127.0.0.1:{port}"
+    return {"zenoh.router_listen": [endpoint], "zenoh.connect": [endpoint]}
+
+
+def set_args(overrides: dict[str, object]) -> list[str]:
+    """`--set` flags for a child `exo` process carrying the same overrides."""
+    from shared.config import dump_toml_value
+
+    out: list[str] = []
+    for key, value in overrides.items():
+        out += ["--set", f"{key}={dump_toml_value(value)}"]
+    return out
+
+
+@pytest.fixture
+def port() -> int:
+    return free_port()
+
+
+@pytest.fixture
+def overrides(port: int, tmp_path: Path) -> dict[str, object]:
+    return {**overrides_for_port(port), "record.dir": str(tmp_path / "rec"),
+            "pilot.state_file": str(tmp_path / "pilot.toml")}
+
+
+@pytest.fixture
+def cfg(overrides: dict[str, object]) -> Config:
+    return load_config(overrides=overrides, environ={})
+
+
+@pytest.fixture
+def router(cfg: Config) -> Iterator[object]:
+    """A real Zenoh router session in this process, on the test's private port."""
+    from shared.node import Node
+
+    node = Node("router", cfg, mode="router")
+    yield node
+    node.close()
+
+
+def exo_cmd(*args: str) -> list[str]:
+    return [sys.executable, "-m", "exo", *args]
+
+
+def run_exo(*args: str, timeout: float = 120, **kw) -> subprocess.CompletedProcess[str]:
+    return subprocess.run(exo_cmd(*args), capture_output=True, text=True, timeout=timeout, **kw)
+
+
+def needs_data(*paths: Path):
+    missing = [p for p in paths if not p.exists()]
+    return pytest.mark.skipif(bool(missing), reason=f"gait data absent: {', '.join(map(str, missing))}")

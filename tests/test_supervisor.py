@@ -1,0 +1,75 @@
+"""`exo up` as users run it: real processes, real router, clean stop, restarts after a crash."""
+
+import os
+import re
+import signal
+import subprocess
+import time
+
+from conftest import exo_cmd, set_args
+
+STARTED = re.compile(r'event="process started" process=(\w+) pid=(\d+)')
+
+
+def pid_alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    # A zombie is gone for every purpose but the process table.
+    try:
+        with open(f"/proc/{pid}/stat") as f:
+            return f.read().split(")")[-1].split()[0] != "Z"
+    except FileNotFoundError:
+        return False
+
+
+def started_pids(log: str) -> list[tuple[str, int]]:
+    return [(name, int(pid)) for name, pid in STARTED.findall(log)]
+
+
+def test_up_sim_duration_exits_zero_and_leaves_no_process(overrides, tmp_path):
+    rec = tmp_path / "run.mcap"
+    proc = subprocess.run(
+        exo_cmd(*set_args(overrides), "up", "--sim", "--duration", "3", "--record", str(rec)),
+        capture_output=True, text=True, timeout=180,
+    )
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    pids = started_pids(proc.stderr)
+    assert pids and pids[0][0] == "router"
+    time.sleep(0.2)
+    assert [p for p in pids if pid_alive(p[1])] == []
+
+
+def test_killed_process_is_restarted(overrides):
+    proc = subprocess.Popen(
+        exo_cmd(*set_args(overrides), "up", "--sim", "--no-record"),
+        stderr=subprocess.PIPE, text=True,
+    )
+    log = ""
+    try:
+        deadline = time.monotonic() + 120
+        while "all processes alive" not in log and time.monotonic() < deadline:
+            line = proc.stderr.readline()
+            assert line, f"exo up ended early:\n{log[-3000:]}"
+            log += line
+        pids = dict(started_pids(log))
+        victim = "phase" if "phase" in pids else "router"
+        os.kill(pids[victim], signal.SIGKILL)
+        while time.monotonic() < deadline:
+            line = proc.stderr.readline()
+            log += line
+            restarted = [p for n, p in started_pids(log) if n == victim]
+            if len(restarted) == 2 and f"process={victim}" in log.split("restarting")[-1]:
+                break
+        assert re.search(rf'event="process exited, restarting" process={victim} exit_code=-9', log), log[-3000:]
+        new_pid = [p for n, p in started_pids(log) if n == victim][-1]
+        assert new_pid != pids[victim]
+        time.sleep(1.0)
+        assert pid_alive(new_pid)
+    finally:
+        proc.send_signal(signal.SIGINT)
+        _out, _ = proc.communicate(timeout=60)
+    assert proc.returncode == 0
+    time.sleep(0.2)
+    assert [p for _n, p in started_pids(log) if pid_alive(p)] == []
