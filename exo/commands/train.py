@@ -1,0 +1,45 @@
+"""`exo train trajectory|phase|period|all`: train shipped models from standard stride tables.
+
+Each service owns its training in `services/<name>/train.py`, exposing
+`train(paths, out_dir, report_dir, cfg, seed) -> dict` (a summary; the artifact goes to
+`out_dir / cfg.models.<name>`).
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import json
+from pathlib import Path
+
+MODELS = ("period", "phase", "trajectory")
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("train", help="train models: " + ", ".join(MODELS) + ", or all")
+    p.add_argument("model", choices=(*MODELS, "all"))
+    p.add_argument("--data", nargs="+", type=Path, help="standard stride tables (default: data.dir's tables)")
+    p.add_argument("--out", type=Path, default=None, help="artifact folder (default: models.dir)")
+    p.add_argument("--report", type=Path, default=None, help="write a JSON + PNG training report here")
+    p.add_argument("--seed", type=int, default=0)
+    p.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    from exo.cli import config_from_args
+    from shared.gaitdata import standard_table_paths
+
+    cfg = config_from_args(args)
+    paths = args.data or standard_table_paths(cfg.data_dir)
+    if not paths:
+        print(f"exo train: no stride tables in {cfg.data_dir}; pass --data")
+        return 2
+    out_dir = args.out or cfg.resolve(cfg.models.dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    summaries = {}
+    for name in MODELS if args.model == "all" else (args.model,):
+        module = importlib.import_module(f"services.{name}.train")
+        report = args.report / name if args.report else None
+        summaries[name] = module.train(list(paths), out_dir, report, cfg, seed=args.seed)
+    print(json.dumps(summaries, indent=2, default=str))
+    return 0

@@ -1,0 +1,22 @@
+"""The gait data layer: the standard stride table (one row per gait cycle), its validation,
+importers of public datasets, and a synthetic gait generator for tests and the simulator."""
+
+from shared.gaitdata.table import (
+    CURVE_COLUMNS,
+    JOINT_COLUMN,
+    N_SAMPLES,
+    joint_curves,
+    joint_present,
+    load_tables,
+    standard_table_paths,
+)
+
+__all__ = [
+    "CURVE_COLUMNS",
+    "JOINT_COLUMN",
+    "N_SAMPLES",
+    "joint_curves",
+    "joint_present",
+    "load_tables",
+    "standard_table_paths",
+]
