@@ -167,7 +167,8 @@ _KEY_TYPES: tuple[tuple[str, type[Message]], ...] = (
 )
 
 
-def _matches(pattern: str, key: str) -> bool:
+def matches(pattern: str, key: str) -> bool:
+    """Whether `key` matches a pattern of single-chunk wildcards (`*`)."""
     p, k = pattern.split("/"), key.split("/")
     return len(p) == len(k) and all(a == "*" or a == b for a, b in zip(p, k, strict=True))
 
@@ -175,7 +176,7 @@ def _matches(pattern: str, key: str) -> bool:
 def message_type(key: str) -> type[Message] | None:
     """The message type carried on `key`, or None for keys outside the contract."""
     for pattern, cls in _KEY_TYPES:
-        if _matches(pattern, key):
+        if matches(pattern, key):
             return cls
     return None
 

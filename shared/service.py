@@ -1,0 +1,135 @@
+"""The one runtime of the model services: a `ServiceCore` (pure logic, no I/O) driven by Zenoh.
+
+A core declares the keys it consumes and how often it wants a tick; `run_service` subscribes,
+feeds every valid message to `core.handle` on ONE worker thread (never on Zenoh's callback thread),
+calls `core.tick` at `core.tick_hz` on the same thread discipline (a lock), and publishes what
+they return. The same cores run offline (`exo replay --offline`) by feeding recorded messages in
+order: `drive_offline`. So online and offline behaviour cannot drift apart.
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+from collections.abc import Iterable, Iterator
+from typing import Any, Protocol
+
+import numpy as np
+
+from shared.config import Config
+from shared.messages import Message, matches, now_ns
+from shared.node import Node, Worker
+
+Output = tuple[str, dict[str, Any]]  # (key, message fields without the header)
+
+
+class ServiceCore(Protocol):
+    name: str
+    inputs: tuple[str, ...]  # key expressions (wildcards allowed) to subscribe to
+    tick_hz: float | None  # call `tick` at this rate; None: never
+
+    def handle(self, key: str, msg: Message, t_ns: int) -> list[Output]: ...
+
+    def tick(self, t_ns: int) -> list[Output]: ...
+
+    def health(self) -> dict[str, Any]:
+        """Extra health: `{"counters": {...}, "state": "ok"|"degraded"|...}` (both optional)."""
+        ...
+
+
+class LatencyStats:
+    """p50/p99 of recent latencies (µs), for `exo/health/<name>`."""
+
+    def __init__(self, size: int = 2048) -> None:
+        self._buf = np.zeros(size)
+        self._n = 0
+
+    def add(self, us: float) -> None:
+        self._buf[self._n % len(self._buf)] = us
+        self._n += 1
+
+    def summary(self, prefix: str) -> dict[str, float]:
+        if self._n == 0:
+            return {}
+        data = self._buf[: min(self._n, len(self._buf))]
+        return {f"{prefix}_p50": float(np.percentile(data, 50)), f"{prefix}_p99": float(np.percentile(data, 99))}
+
+
+def run_service(core: ServiceCore, cfg: Config, duration_s: float | None = None) -> int:
+    """Run `core` as the process `core.name` until SIGINT/SIGTERM or `duration_s`."""
+    with Node(core.name, cfg) as node:
+        lock = threading.Lock()
+        worker = Worker(node, "inputs", maxsize=4096)
+        latency = LatencyStats()
+        publishers: dict[str, Any] = {}
+
+        def publish(outputs: list[Output]) -> None:
+            for key, fields in outputs:
+                pub = publishers.get(key) or publishers.setdefault(key, node.publisher(key))
+                pub.put(**fields)
+
+        def process(key: str, msg: Message) -> None:
+            with lock:
+                outputs = core.handle(key, msg, now_ns())
+            publish(outputs)
+            if outputs:
+                latency.add((now_ns() - msg.stamp_ns) / 1e3)
+
+        for pattern in core.inputs:
+            node.subscribe(pattern, lambda msg, key: worker.submit(process, key, msg))
+
+        def health() -> dict[str, Any]:
+            node.latency_us.update(latency.summary("input_to_output"))
+            return core.health()
+
+        node.health_extra.append(health)
+        ticker = None
+        if core.tick_hz:
+            ticker = threading.Thread(target=_tick_loop, args=(core, node, lock, publish), daemon=True)
+            ticker.start()
+        node.install_signal_handlers()
+        node.log.info("service running", inputs=",".join(core.inputs), tick_hz=core.tick_hz or 0)
+        node.run_until_stopped(duration_s)
+        node.stop()
+        if ticker is not None:
+            ticker.join(1.0)
+        worker.stop()
+    return 0
+
+
+def _tick_loop(core: ServiceCore, node: Node, lock: threading.Lock, publish) -> None:
+    """Absolute deadlines: the rate does not drift with the work done per tick."""
+    period_ns = int(1e9 / core.tick_hz)  # type: ignore[operator]
+    deadline = time.monotonic_ns()
+    while not node.stopping:
+        deadline += period_ns
+        delay = deadline - time.monotonic_ns()
+        if delay > 0:
+            time.sleep(delay / 1e9)
+        else:
+            node.count("tick_overruns")
+            deadline = time.monotonic_ns()  # fell behind: skip, don't burst
+        try:
+            with lock:
+                outputs = core.tick(now_ns())
+            publish(outputs)
+        except Exception:
+            node.count("errors:tick")
+            node.log.error("tick failed", exc_info=True)
+
+
+def drive_offline(core: ServiceCore, messages: Iterable[tuple[int, str, Message]]) -> Iterator[tuple[int, str, dict]]:
+    """Run a core on recorded `(t_ns, key, msg)` in time order, ticking at `core.tick_hz` in
+    recorded time. Yields `(t_ns, key, fields)` outputs. Deterministic: no wall clock involved."""
+    period_ns = int(1e9 / core.tick_hz) if core.tick_hz else None
+    next_tick: int | None = None
+    for t_ns, key, msg in messages:
+        if period_ns is not None:
+            next_tick = t_ns if next_tick is None else next_tick
+            while next_tick <= t_ns:
+                for out_key, fields in core.tick(next_tick):
+                    yield next_tick, out_key, fields
+                next_tick += period_ns
+        if any(matches(p, key) for p in core.inputs):
+            for out_key, fields in core.handle(key, msg, t_ns):
+                yield t_ns, out_key, fields
