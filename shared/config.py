@@ -85,6 +85,7 @@ class CanConfig(_Section):
     channel: str
     bitrate: int
     udp_channel: str
+    udp_port: int = 43113
 
 
 class JointLimits(_Section):
