@@ -20,7 +20,7 @@ from typing import Any
 
 import zenoh
 
-from shared import keys
+from shared import keys, sdnotify
 from shared.config import Config
 from shared.log import get_logger
 from shared.messages import Health, Message, PayloadError, decode, encode, message_type, now_ns
@@ -110,6 +110,9 @@ class Worker:
                 self.node.count(f"errors:{self.name}")
                 self.node.log.error("worker job failed", worker=self.name, exc_info=True)
 
+    def alive(self) -> bool:
+        return self._thread.is_alive()
+
     def stop(self, timeout: float = 2.0) -> None:
         with contextlib.suppress(queue.Full):
             self._queue.put(None, timeout=timeout)
@@ -128,6 +131,8 @@ class Node:
         self._counter_lock = threading.Lock()
         self.latency_us: dict[str, float] = {}
         self.health_extra: list[Callable[[], dict[str, Any]]] = []
+        # Checks that must all pass for the systemd watchdog to be pinged (e.g. worker threads alive).
+        self.watchdog_checks: list[Callable[[], bool]] = []
         self._stop = threading.Event()
         self._malformed: collections.Counter[str] = collections.Counter()
         self._rx_rates: dict[str, RateMeter] = {}
@@ -259,11 +264,21 @@ class Node:
 
     def run_until_stopped(self, duration_s: float | None = None, tick: Callable[[], None] | None = None,
                           tick_s: float = 0.5) -> None:
-        """Block the main thread until stopped (signal or `stop()`), optionally for a fixed time."""
+        """Block the main thread until stopped (signal or `stop()`), optionally for a fixed time.
+
+        Tells systemd READY=1 on entry (artifacts are loaded by then) and pings its watchdog from
+        this loop while every `watchdog_checks` passes, so a hung process gets restarted.
+        """
         self.state = "ok"
         self.start_health()
+        sdnotify.notify("READY=1")
+        ping_s = sdnotify.watchdog_interval_s()
+        if ping_s is not None:
+            tick_s = min(tick_s, ping_s)
         deadline = None if duration_s is None else time.monotonic() + duration_s
         while not self._stop.is_set():
+            if ping_s is not None and all(check() for check in self.watchdog_checks):
+                sdnotify.notify("WATCHDOG=1")
             timeout = tick_s if deadline is None else max(0.0, min(tick_s, deadline - time.monotonic()))
             if self._stop.wait(timeout):
                 break
@@ -271,6 +286,7 @@ class Node:
                 tick()
             if deadline is not None and time.monotonic() >= deadline:
                 break
+        sdnotify.notify("STOPPING=1")
 
     def close(self) -> None:
         self._stop.set()

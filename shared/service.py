@@ -83,10 +83,12 @@ def run_service(core: ServiceCore, cfg: Config, duration_s: float | None = None)
             return core.health()
 
         node.health_extra.append(health)
+        node.watchdog_checks.append(worker.alive)
         ticker = None
         if core.tick_hz:
             ticker = threading.Thread(target=_tick_loop, args=(core, node, lock, publish), daemon=True)
             ticker.start()
+            node.watchdog_checks.append(ticker.is_alive)
         node.install_signal_handlers()
         node.log.info("service running", inputs=",".join(core.inputs), tick_hz=core.tick_hz or 0)
         node.run_until_stopped(duration_s)

@@ -1,0 +1,50 @@
+"""The shared service runtime, with a real child process and the offline driver on the same core."""
+
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+from helpers.toy_service import ToyCore
+from test_node import wait_for
+
+from shared import keys
+from shared.messages import WalkCommand
+from shared.node import Node
+from shared.service import drive_offline
+
+TOY = Path(__file__).parent / "helpers" / "toy_service.py"
+
+
+def test_runner_handles_inputs_ticks_and_reports_health(router, cfg):
+    child = subprocess.Popen([sys.executable, str(TOY), cfg.zenoh.connect[0], "20"])
+    try:
+        with Node("tester", cfg) as node:
+            periods, healths = [], []
+            node.subscribe(keys.GAIT_PERIOD, lambda m, k: periods.append(m))
+            node.subscribe(keys.health("toy"), lambda m, k: healths.append(m))
+            assert wait_for(lambda: len(healths) > 0, 20)
+            cmd = node.publisher(keys.PILOT_COMMAND)
+            cmd.put(mode="walk", speed_m_s=0.5)
+            assert wait_for(lambda: len(periods) > 0)
+            time.sleep(1.0)
+            n = len(periods)
+            assert 30 <= n <= 70, n  # ~50 Hz ticks for ~1 s after the first command
+            assert all(p.period_s == 1.5 for p in periods)
+            assert wait_for(lambda: healths[-1].counters.get("ticks", 0) > 40)
+            assert "input_to_output_p99" in healths[-1].latency_us
+    finally:
+        child.terminate()
+        assert child.wait(10) == 0
+
+
+def test_offline_driver_ticks_in_recorded_time():
+    def cmd(t_s, speed):
+        return int(t_s * 1e9), keys.PILOT_COMMAND, WalkCommand(stamp_ns=int(t_s * 1e9), source="t", seq=0,
+                                                               mode="walk", speed_m_s=speed)
+
+    outputs = list(drive_offline(ToyCore(), [cmd(0.0, 0.5), cmd(1.0, 1.0)]))
+    times = [t for t, _k, _f in outputs]
+    assert times == sorted(times)
+    assert len(outputs) == 1 + 50 + 1  # the first command, 50 ticks over 1 s, the second command
+    assert outputs[-1][2]["period_s"] == 2.0
