@@ -10,6 +10,7 @@ TORCH := torch==2.13.0
 .PHONY: setup run test test-fast lint bench eval train clean
 
 $(STAMP): pyproject.toml
+	@bash deploy/system-packages.sh
 	@test -x $(PY) || $(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install --quiet --upgrade pip
 	$(PY) -m pip install --quiet $(TORCH)
