@@ -57,6 +57,8 @@ class JointSetpoint(Message):
     position_rad: Finite
     velocity_rad_s: Finite
     mode: SetpointMode = "track"
+    # `input_stamp_ns` of the phase estimate this setpoint used (see GaitPhase).
+    input_stamp_ns: int | None = None
 
 
 Sex = Literal["F", "M"]
@@ -84,6 +86,9 @@ class GaitPhase(Message):
     valid: bool
     cycle: Annotated[int, msgspec.Meta(ge=0, description="completed cycles since start")] = 0
     last_cycle_s: Annotated[float, msgspec.Meta(ge=0.0)] | None = None
+    # `stamp_ns` of the joint sample this estimate came from (its arrival at the bridge): end-to-end
+    # latency is measured along this causal chain, CAN frame → phase → setpoint.
+    input_stamp_ns: int | None = None
 
 
 class GaitPeriod(Message):
