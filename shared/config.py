@@ -65,6 +65,8 @@ class TrajectoryConfig(_Section):
 class PhaseConfig(_Section):
     stale_after_ms: float
     min_motion_deg_s: float
+    default_period_s: float = 1.1
+    range_margin_deg: float = 15.0
 
 
 class PeriodConfig(_Section):
