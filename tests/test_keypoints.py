@@ -190,3 +190,13 @@ def test_real_data_meets_the_baseline_targets() -> None:
         assert kept.mean() >= 0.95, joint
         assert err.mean() <= target, joint
         assert (err > 0.10).mean() <= 0.005, joint
+
+
+def test_periodic_spline_matches_scipy() -> None:
+    from scipy.interpolate import CubicSpline
+
+    kp = extract_keypoints(gait_like("knee_flexion"), "knee_flexion")
+    ours, ref = KeypointSpline(kp, "periodic"), CubicSpline(kp[:, 0], kp[:, 1], bc_type="periodic")
+    grid = np.linspace(0, 1, 1001)
+    np.testing.assert_allclose(ours(grid), ref(grid), atol=1e-9)
+    np.testing.assert_allclose(ours.derivative(grid), ref(grid, 1), atol=1e-7)

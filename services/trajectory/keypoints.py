@@ -21,7 +21,7 @@ from dataclasses import dataclass
 from typing import Literal
 
 import numpy as np
-from scipy.interpolate import CubicHermiteSpline, CubicSpline, PchipInterpolator, make_interp_spline
+from scipy.interpolate import CubicSpline, PchipInterpolator, make_interp_spline
 from scipy.optimize import brentq
 
 from shared.keys import JointName
@@ -230,9 +230,50 @@ def _check_keypoints(kp: np.ndarray) -> None:
     phase = kp[:, 0]
     if abs(phase[0]) > 1e-9 or abs(phase[-1] - 1.0) > 1e-9 or np.any(np.diff(phase) <= 0):
         raise KeypointError(f"key point phases must rise strictly from 0 to 1, got {phase.round(4)}")
-    span = max(float(np.ptp(kp[:, 1])), 1e-12)
+    span = max(float(kp[:, 1].max() - kp[:, 1].min()), 1e-12)
     if abs(kp[0, 1] - kp[-1, 1]) > 1e-6 * span:
         raise KeypointError(f"cycle does not close: first angle {kp[0, 1]:.6g} != last {kp[-1, 1]:.6g}")
+
+
+def periodic_spline_slopes(x: np.ndarray, y: np.ndarray) -> np.ndarray:
+    """Knot slopes of the periodic C2 cubic spline through (x, y), y[0] == y[-1] (what
+    `CubicSpline(bc_type="periodic")` computes, as one small dense solve: several times faster to build)."""
+    h = x[1:] - x[:-1]
+    delta = (y[1:] - y[:-1]) / h
+    n = len(h)  # unknowns m_0 .. m_{n-1}; m_n = m_0
+    inv_next = 1.0 / h
+    inv_prev = np.empty(n)
+    inv_prev[0], inv_prev[1:] = inv_next[-1], inv_next[:-1]
+    delta_prev = np.empty(n)
+    delta_prev[0], delta_prev[1:] = delta[-1], delta[:-1]
+    system = np.diag(2.0 * (inv_prev + inv_next))
+    rows = np.arange(n)
+    system[rows, rows - 1] += inv_prev  # index -1 wraps to the last column: the periodic coupling
+    system[rows[:-1], rows[:-1] + 1] += inv_next[:-1]
+    system[n - 1, 0] += inv_next[-1]
+    slopes = np.empty(n + 1)
+    slopes[:n] = np.linalg.solve(system, 3.0 * (delta_prev * inv_prev + delta * inv_next))
+    slopes[n] = slopes[0]
+    return slopes
+
+
+class _Hermite:
+    """Piecewise cubic Hermite curve on [x[0], x[-1]] from values and knot slopes (Horner evaluation)."""
+
+    def __init__(self, x: np.ndarray, y: np.ndarray, slopes: np.ndarray) -> None:
+        h = np.diff(x)
+        delta = np.diff(y) / h
+        m0, m1 = slopes[:-1], slopes[1:]
+        self.x = x
+        self.coef = np.stack([(m0 + m1 - 2 * delta) / h**2, (3 * delta - 2 * m0 - m1) / h, m0, y[:-1]])
+
+    def __call__(self, p: np.ndarray, nu: int = 0) -> np.ndarray:
+        i = np.clip(np.searchsorted(self.x, p, side="right") - 1, 0, len(self.x) - 2)
+        s = p - self.x[i]
+        c3, c2, c1, c0 = self.coef[:, i]
+        if nu == 0:
+            return ((c3 * s + c2) * s + c1) * s + c0
+        return (3 * c3 * s + 2 * c2) * s + c1
 
 
 class KeypointSpline:
@@ -241,7 +282,8 @@ class KeypointSpline:
     Methods: `interp` = baseline `make_interp_spline(k=3)` (not-a-knot ends, slope jumps at 0/100 %);
     `periodic` = periodic cubic spline (value, slope and curvature continuous across 100 % -> 0 %);
     `pchip` = shape-preserving monotone Hermite (no overshoot, not periodic);
-    `periodic_hermite` = periodic spline slopes, but zero slope at key points that are local extrema.
+    `periodic_hermite` = periodic spline slopes, but zero slope at key points that are local extrema
+    (value and slope continuous across the wrap; the default, lowest measured error).
     """
 
     def __init__(self, keypoints: np.ndarray, method: str = DEFAULT_METHOD) -> None:
@@ -255,16 +297,17 @@ class KeypointSpline:
         y[-1] = y[0]
         if method == "interp":
             self._spline = make_interp_spline(x, y, k=3)
-        elif method == "periodic":
-            self._spline = CubicSpline(x, y, bc_type="periodic")
         elif method == "pchip":
             self._spline = PchipInterpolator(x, y)
         else:
-            slopes = CubicSpline(x, y, bc_type="periodic")(x, 1)
-            prev = np.r_[y[-2], y[:-1]]  # neighbours across the wrap (y[0] == y[-1])
-            nxt = np.r_[y[1:], y[1]]
-            slopes[(y - prev) * (nxt - y) < 0] = 0.0
-            self._spline = CubicHermiteSpline(x, y, slopes)
+            slopes = periodic_spline_slopes(x, y)
+            if method == "periodic_hermite":
+                step = y[1:] - y[:-1]  # a knot is a local extremum where the steps around it change sign
+                turns = step[:-1] * step[1:] < 0
+                slopes[1:-1][turns] = 0.0
+                if step[-1] * step[0] < 0:  # the wrap knot (0 == 100 %)
+                    slopes[0] = slopes[-1] = 0.0
+            self._spline = _Hermite(x, y, slopes)
 
     @staticmethod
     def _wrap(phase: np.ndarray | float) -> np.ndarray:
