@@ -53,7 +53,7 @@ class FrameError(ValueError):
         self.reason = reason
 
 
-class UnsafeSetpoint(ValueError):
+class UnsafeSetpointError(ValueError):
     """Raised by the last line of defence: a setpoint outside the joint's limits is never encoded."""
 
 
@@ -145,14 +145,15 @@ def quantize(value: float, resolution: float, low: float, high: float) -> float:
 def encode_setpoint(
     node: int, position_rad: float, velocity_rad_s: float, mode: str, counter: int, limits: JointLimits
 ) -> can.Message:
-    """The setpoint frame; raises UnsafeSetpoint unless the value on the wire is inside `limits`."""
+    """The setpoint frame; raises UnsafeSetpointError unless the value on the wire is inside `limits`."""
     lo, hi, vmax = limits.position_min_rad, limits.position_max_rad, limits.velocity_max_rad_s
     if not (math.isfinite(position_rad) and math.isfinite(velocity_rad_s)):
-        raise UnsafeSetpoint(f"node {node}: non-finite setpoint {position_rad!r}, {velocity_rad_s!r}")
+        raise UnsafeSetpointError(f"node {node}: non-finite setpoint {position_rad!r}, {velocity_rad_s!r}")
     if not (lo <= position_rad <= hi and abs(velocity_rad_s) <= vmax):
-        raise UnsafeSetpoint(f"node {node}: setpoint {position_rad:.4f} rad, {velocity_rad_s:.3f} rad/s outside limits")
+        detail = f"{position_rad:.4f} rad, {velocity_rad_s:.3f} rad/s"
+        raise UnsafeSetpointError(f"node {node}: setpoint {detail} outside limits")
     if mode not in SETPOINT_MODES:
-        raise UnsafeSetpoint(f"node {node}: unknown mode {mode!r}")
+        raise UnsafeSetpointError(f"node {node}: unknown mode {mode!r}")
     position = quantize(position_rad, POSITION_RESOLUTION_RAD, lo, hi)
     velocity = quantize(velocity_rad_s, VELOCITY_RESOLUTION_RAD_S, -vmax, vmax)
     signals = {"position": position, "velocity": velocity, "mode": SETPOINT_MODES[mode], "counter": _counter(counter)}
@@ -183,7 +184,8 @@ def decode(msg: can.Message) -> Frame:
     message = _message(kind)
     data = bytes(msg.data)
     if len(data) != message.length:
-        raise FrameError("length", f"{kind.value} id 0x{msg.arbitration_id:x}: {len(data)} bytes, {message.length} expected")
+        detail = f"{kind.value} id 0x{msg.arbitration_id:x}: {len(data)} bytes, {message.length} expected"
+        raise FrameError("length", detail)
     signals = message.decode(data, decode_choices=False)
     if signals["crc"] != _crc_of(msg.arbitration_id, data):
         raise FrameError("crc", f"{kind.value} id 0x{msg.arbitration_id:x}: {data.hex()}")

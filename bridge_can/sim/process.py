@@ -1,0 +1,56 @@
+"""The simulator process (`exo sim pcb`): PCBs on the configured bus, the replayed pilot announced."""
+
+from __future__ import annotations
+
+import math
+
+from bridge_can.bus import open_bus
+from bridge_can.sim.faults import FaultSpec
+from bridge_can.sim.motion import ReplayMotion, load_replay_table, select_cycle
+from bridge_can.sim.pcb import PcbSimulator
+from shared import keys
+from shared.config import Config
+from shared.node import Node
+
+ANNOUNCE_EVERY_S = 2.0
+
+
+def run(cfg: Config, duration_s: float | None = None, mode: str | None = None, subject: str | None = None,
+        speed_m_s: float | None = None, faults: list[str] | None = None, announce: bool = True,
+        profile: dict[str, object] | None = None) -> int:
+    mode = mode or cfg.sim.mode
+    specs = [FaultSpec.parse(f) for f in faults or []]
+    with Node("sim", cfg) as node:
+        node.install_signal_handlers()
+        replay = None
+        if mode == "replay":
+            df, synthetic = load_replay_table(cfg)
+            cycle = select_cycle(df, subject if subject is not None else cfg.sim.subject,
+                                 speed_m_s if speed_m_s is not None else cfg.sim.speed_m_s, synthetic)
+            replay = ReplayMotion(cycle)
+            node.log.info("replaying", subject=cycle.subject_key, speed_m_s=round(cycle.speed_m_s, 3),
+                          stride_time_s=cycle.stride_time_s, synthetic=synthetic)
+            profile = profile or cycle.profile
+        bus = open_bus(cfg.can)
+        sim = PcbSimulator(cfg, bus, mode, replay, specs, node)
+        node.health_extra.append(lambda: {"counters": dict(sim.counts, ticks=sim._timer.ticks,
+                                                           overruns=sim._timer.overruns)})
+        profile_pub = node.publisher(keys.PILOT_PROFILE)
+        command_pub = node.publisher(keys.PILOT_COMMAND)
+
+        def announce_pilot() -> None:
+            # Periodically, so that services started later learn who walks and how fast.
+            if profile is not None:
+                profile_pub.put(**profile)
+            if replay is not None and math.isfinite(replay.cycle.speed_m_s):
+                command_pub.put(mode="walk", speed_m_s=min(max(replay.cycle.speed_m_s, 0.0), 3.0))
+
+        sim.start()
+        try:
+            if announce:
+                announce_pilot()
+            node.run_until_stopped(duration_s, tick=announce_pilot if announce else None, tick_s=ANNOUNCE_EVERY_S)
+        finally:
+            sim.stop()
+            bus.shutdown()
+    return 0
