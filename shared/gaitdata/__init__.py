@@ -9,14 +9,22 @@ from shared.gaitdata.table import (
     joint_present,
     load_tables,
     standard_table_paths,
+    summarize_table,
+    write_table,
 )
+from shared.gaitdata.validate import TableValidationError, ValidationReport, validate_table
 
 __all__ = [
     "CURVE_COLUMNS",
     "JOINT_COLUMN",
     "N_SAMPLES",
+    "TableValidationError",
+    "ValidationReport",
     "joint_curves",
     "joint_present",
     "load_tables",
     "standard_table_paths",
+    "summarize_table",
+    "validate_table",
+    "write_table",
 ]

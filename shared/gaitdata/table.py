@@ -65,3 +65,52 @@ def joint_present(df: pd.DataFrame, joint: JointName) -> np.ndarray:
 def standard_table_paths(data_dir: str | os.PathLike[str]) -> list[Path]:
     """The subject-level training tables in a data folder (group means excluded)."""
     return sorted(p for p in Path(data_dir).glob("*.parquet") if "group_means" not in p.name)
+
+
+def _curve_or_absent(value: object) -> np.ndarray:
+    if value is None or (isinstance(value, float) and np.isnan(value)):
+        return np.full(N_SAMPLES, np.nan)
+    return np.asarray(value, dtype=float)
+
+
+def write_table(df: pd.DataFrame, path: str | os.PathLike[str], validate: bool = True) -> Path:
+    """Write a standard stride table to parquet (curves as list<float64>, absent joints all-NaN).
+
+    With `validate` (default) the table is checked strictly first: a bad table raises
+    `TableValidationError` naming the rows and columns, and nothing is written.
+    """
+    from shared.gaitdata.validate import validate_table
+
+    if validate:
+        validate_table(df, strict=True)
+    out = df.drop(columns=[c for c in ("subject_key",) if c in df.columns])
+    if "is_group_mean" in out.columns and not out["is_group_mean"].fillna(False).astype(bool).any():
+        out = out.drop(columns=["is_group_mean"])  # load_tables adds it back as False
+    out = out.reset_index(drop=True)
+    for column in CURVE_COLUMNS:
+        out[column] = [_curve_or_absent(v) for v in out[column].to_numpy()]
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(path.name + ".tmp")
+    out.to_parquet(tmp, index=False)
+    tmp.replace(path)  # never leave a half-written table behind
+    return path
+
+
+def summarize_table(df: pd.DataFrame) -> dict:
+    """What a table holds: cycles, subjects per dataset, speeds, joints present, synthetic or not."""
+    speeds = pd.to_numeric(df["speed_m_s"], errors="coerce")
+    present = {joint: int(joint_present(df, joint).sum()) for joint in JOINT_COLUMN}
+    subject_key = df["dataset"].astype(str) + "/" + df["subject_id"].astype(str)
+    return {
+        "cycles": len(df),
+        "subjects": int(subject_key.nunique()),
+        "datasets": {str(k): {"cycles": len(g), "subjects": int(g["subject_id"].nunique())}
+                     for k, g in df.groupby("dataset", sort=True)},
+        "speed_m_s": {"min": float(speeds.min()), "median": float(speeds.median()), "max": float(speeds.max())},
+        "speed_classes_m_s": {f"{lo:.1f}-{lo + 0.4:.1f}": int(n) for lo, n in
+                              speeds.groupby((speeds // 0.4) * 0.4).size().items()},
+        "joints_present": present,
+        "stride_time_known": int(pd.to_numeric(df["stride_time_s"], errors="coerce").notna().sum()),
+        "synthetic": bool((df["dataset"] == "synthetic").any()),
+    }
