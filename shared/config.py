@@ -60,6 +60,7 @@ class TrajectoryConfig(_Section):
     lookahead_s: float
     blend_s: float
     samples: int
+    stale_after_ms: float = 50.0
 
 
 class PhaseConfig(_Section):
