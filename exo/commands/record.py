@@ -1,0 +1,32 @@
+"""`exo record`: the recorder process, and `exo record --recover FILE` to salvage a crashed recording."""
+
+from __future__ import annotations
+
+import argparse
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("record", help="record every message to MCAP (or --recover a truncated file)")
+    p.add_argument("--out", metavar="PATH.mcap",
+                   help="first file of the recording (default: <record.dir>/exo-<start time>.mcap); "
+                        "rotated files get -001, -002, ... suffixes")
+    p.add_argument("--duration", type=float, metavar="SECONDS", help="stop after this many seconds")
+    p.add_argument("--recover", metavar="FILE.mcap", help="salvage a truncated recording into a valid file")
+    p.add_argument("-o", "--output", metavar="OUT.mcap", help="(--recover) output file (default: FILE-recovered.mcap)")
+    p.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    from exo.cli import config_from_args
+
+    cfg = config_from_args(args)
+    if args.recover:
+        from recorder.recover import recover
+
+        summary = recover(args.recover, args.output)
+        print(summary.describe())
+        return 0 if summary.messages or summary.complete else 1
+    from exo.supervisor import default_recording_path
+    from recorder.recorder import run as run_recorder
+
+    return run_recorder(cfg, args.out or default_recording_path(cfg), duration_s=args.duration)

@@ -1,0 +1,212 @@
+"""The recorder as it runs: a real `exo record` process, real publisher processes, a real router,
+MCAP files read back with the mcap reader."""
+
+from __future__ import annotations
+
+import json
+import os
+import resource
+import signal
+import time
+
+import jsonschema
+import pytest
+from conftest import run_exo, set_args
+from helpers.recording import (
+    Alive,
+    counts_by_key,
+    expected_counts,
+    last_health,
+    series,
+    start_publisher,
+    start_recorder,
+    wait_for,
+)
+from mcap.exceptions import McapError
+from mcap.reader import make_reader
+
+from recorder.reader import channel_schema, read_all, scan, wall_minus_monotonic_ns
+from shared import keys
+from shared.messages import Fault, Health
+
+
+def test_recorded_run_matches_publisher_counters_and_every_message_its_schema(router, overrides, tmp_path):
+    out = tmp_path / "run.mcap"
+    healths: list[Health] = []
+    router.subscribe(keys.health("recorder"), lambda m, _k: healths.append(m))
+    alive = Alive(router)
+    # Small chunks and files, so that this short run exercises chunking and rotation.
+    rec = start_recorder(overrides, out, "record.chunk_size_kb=16", "record.rotate_size_mb=0.12")
+    try:
+        assert alive.wait("recorder"), "recorder never announced liveliness"
+        pubs = [start_publisher(overrides["zenoh.connect"][0], name, 2.0) for name in ("pubA", "pubB")]
+        assert [p.wait(30) for p in pubs] == [0, 0]
+        time.sleep(0.5)  # the last samples are in flight
+    finally:
+        rec.send_signal(signal.SIGTERM)
+        _, err = rec.communicate(timeout=30)
+    assert rec.returncode == 0, err[-3000:]
+
+    paths = series(out)
+    assert len(paths) >= 2, f"expected rotation into several files, got {paths}"
+    assert paths[1].name == "run-001.mcap"
+    counts = counts_by_key(paths)
+    for name in ("pubA", "pubB"):
+        expected = expected_counts(last_health(paths, name))
+        assert expected[keys.CAN_RX] > 0 and f"exo/debug/{name}" in expected
+        for key, n in expected.items():
+            if key in (keys.CAN_RX, keys.trajectory("left", "knee_flexion")) or key.startswith("exo/joint/") \
+                    or key.startswith("exo/gait/"):
+                continue  # shared by both publishers: checked in total below
+            assert counts[key] == n, (key, counts[key], n)
+    shared_keys = {k for k in counts if k.startswith(("exo/joint/", "exo/gait/", "exo/can/", "exo/trajectory/"))}
+    totals = {k: sum(expected_counts(last_health(paths, n)).get(k, 0) for n in ("pubA", "pubB")) for k in shared_keys}
+    assert totals == {k: counts[k] for k in shared_keys}
+    assert len([k for k in shared_keys if k.startswith("exo/joint/")]) == 6
+
+    # Every file is finished (summary + footer), compressed, carries metadata and the config file.
+    total_messages = 0
+    for path in paths:
+        with open(path, "rb") as f:
+            reader = make_reader(f)
+            summary = reader.get_summary()
+            assert summary is not None and summary.statistics.message_count > 0
+            assert {c.compression for c in summary.chunk_indexes} == {"zstd"}
+            total_messages += summary.statistics.message_count
+            meta = {m.name: m.metadata for m in reader.iter_metadata()}
+            assert meta["software"]["version"] and len(meta["software"]["git_commit"]) >= 7
+            assert json.loads(meta["config"]["json"])["record"]["chunk_size_kb"] == 16
+            assert set(meta["models"]) == {"phase", "period", "trajectory"}
+            assert int(meta["recording"]["wall_minus_monotonic_ns"]) > 0
+            assert "default_config.toml" in {a.name for a in reader.iter_attachments()}
+
+    # Every message: verbatim JSON that validates against its channel's JSON Schema, times and seq
+    # in the MCAP record match the message's own header, log time is the wall clock of reception.
+    for path in paths:
+        messages, found = read_all(path)
+        offset = wall_minus_monotonic_ns(found)
+        validators = {}
+        by_topic = {c.topic: c for c in found.channels.values() if not c.metadata}
+        for m in messages:
+            channel = by_topic[m.key]
+            schema = channel_schema(found, channel)
+            assert schema.get("type") == "object" or m.key.startswith("exo/debug/")
+            validator = validators.get(m.key) or validators.setdefault(m.key, jsonschema.Draft202012Validator(schema))
+            body = json.loads(m.data)
+            validator.validate(body)
+            if not m.key.startswith("exo/debug/"):
+                assert (m.publish_time_ns, m.sequence) == (body["stamp_ns"], body["seq"])
+                assert 0 <= m.log_time_ns - (body["stamp_ns"] + offset) < 2e9
+
+    assert wait_for(lambda: healths and healths[-1].state == "stopping")
+    final = healths[-1].counters
+    assert final["written"] == total_messages and final["files"] == len(paths)
+    assert final["drops"] == 0 and final["lost"] == 0 and final["gaps"] == 0
+    assert final["outside_contract"] == counts["exo/debug/pubA"] + counts["exo/debug/pubB"]
+
+
+def test_sigkill_leaves_a_readable_file_and_recover_salvages_it(router, overrides, tmp_path):
+    out = tmp_path / "crash.mcap"
+    alive = Alive(router)
+    rec = start_recorder(overrides, out)
+    pub = None
+    try:
+        assert alive.wait("recorder")
+        pub = start_publisher(overrides["zenoh.connect"][0], "pubK", 4.0)
+        time.sleep(2.5)
+        rec.send_signal(signal.SIGKILL)
+        rec.wait(10)
+    finally:
+        rec.kill()
+        rec.communicate()
+        if pub is not None:
+            assert pub.wait(30) == 0, "the publisher must keep running when the recorder dies"
+
+    with open(out, "rb") as f, pytest.raises(McapError):
+        make_reader(f).get_summary()  # no footer: the crash really cut the file short
+    messages, found = read_all(out)
+    assert not found.complete
+    per_key = {m.key for m in messages}
+    assert keys.joint_state("left", "knee_flexion") in per_key and keys.CAN_RX in per_key
+    assert len(messages) > 1000, "the chunks flushed every second must survive a SIGKILL"
+
+    fixed = tmp_path / "fixed.mcap"
+    done = run_exo(*set_args(overrides), "record", "--recover", str(out), "-o", str(fixed))
+    assert done.returncode == 0, done.stderr[-2000:]
+    assert f"recovered {len(messages)} messages" in done.stdout
+    with open(fixed, "rb") as f:
+        reader = make_reader(f)
+        summary = reader.get_summary()
+        assert summary.statistics.message_count == len(messages)
+        assert {c.topic for c in summary.channels.values()} == {c.topic for c in found.channels.values()}
+        meta = {m.name: m.metadata for m in reader.iter_metadata()}
+        assert meta["recovered"]["complete"] == "false" and "software" in meta
+        assert [a.name for a in reader.iter_attachments()] == ["default_config.toml"]
+        recovered = [(m.log_time, m.data) for _s, _c, m in reader.iter_messages(log_time_order=False)]
+    assert sorted(recovered) == sorted((m.log_time_ns, m.data) for m in messages)
+
+
+def _faults(router) -> list[Fault]:
+    found: list[Fault] = []
+    router.subscribe(keys.FAULT, lambda m, _k: found.append(m))
+    return found
+
+
+def _healths(router) -> list[Health]:
+    found: list[Health] = []
+    router.subscribe(keys.health("recorder"), lambda m, _k: found.append(m))
+    return found
+
+
+def test_unwritable_directory_is_a_fault_and_the_recorder_keeps_running(router, overrides, tmp_path):
+    blocker = tmp_path / "not-a-directory"
+    blocker.write_text("a file where the recording directory should be")  # fails even for root
+    faults, healths, alive = _faults(router), _healths(router), Alive(router)
+    rec = start_recorder(overrides, blocker / "run.mcap")
+    try:
+        assert alive.wait("recorder"), "the recorder must run without a writable directory"
+        pub = start_publisher(overrides["zenoh.connect"][0], "pubU", 1.5)
+        assert wait_for(lambda: any(f.code == "record_write_failed" for f in faults))
+        fault = next(f for f in faults if f.code == "record_write_failed")
+        assert fault.severity == "warning" and fault.service == "recorder" and "not-a-directory" in fault.message
+        assert pub.wait(30) == 0
+        assert wait_for(lambda: healths and healths[-1].counters.get("lost", 0) > 500)
+        assert healths[-1].state == "degraded" and rec.poll() is None
+        assert wait_for(lambda: any(f.code == "record_lost" for f in faults))
+    finally:
+        rec.send_signal(signal.SIGTERM)
+        _, err = rec.communicate(timeout=30)
+    assert rec.returncode == 1, "messages were lost: the exit code says so"
+    assert 'event=fault code=record_write_failed' in err and "Not a directory" in err
+
+
+def test_full_disk_is_a_fault_and_the_file_stays_readable(router, overrides, tmp_path):
+    """A real write failure: the child's file-size limit (RLIMIT_FSIZE) makes write() fail with EFBIG."""
+    limit = 96 * 1024
+
+    def limit_file_size() -> None:
+        resource.setrlimit(resource.RLIMIT_FSIZE, (limit, limit))
+
+    out = tmp_path / "full.mcap"
+    faults, healths, alive = _faults(router), _healths(router), Alive(router)
+    rec = start_recorder(overrides, out, "record.chunk_size_kb=16", preexec_fn=limit_file_size)
+    try:
+        assert alive.wait("recorder")
+        pub = start_publisher(overrides["zenoh.connect"][0], "pubF", 2.5)
+        assert wait_for(lambda: any(f.code == "record_write_failed" for f in faults), 20)
+        fault = next(f for f in faults if f.code == "record_write_failed")
+        assert fault.severity == "warning" and "File too large" in fault.message
+        n_before = len(healths)
+        assert wait_for(lambda: len(healths) > n_before + 2), "health stopped after the write failure"
+        assert rec.poll() is None and pub.wait(30) == 0
+    finally:
+        rec.send_signal(signal.SIGTERM)
+        _, err = rec.communicate(timeout=30)
+    assert os.path.getsize(out) <= limit
+    messages, found = read_all(out)
+    assert not found.complete and len(messages) > 100
+    assert healths[-1].counters["lost"] > 0 and healths[-1].counters["io_errors"] >= 1
+    assert "record_write_failed" in err
+    # What reached the disk is intact: every message decodes and belongs to a known channel.
+    assert all(json.loads(m.data)["source"] == "pubF" for m in messages if m.key.startswith("exo/joint/"))
+    assert sum(1 for _ in scan(out)) == len(messages)
