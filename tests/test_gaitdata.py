@@ -166,3 +166,20 @@ def test_real_tables_pass_validation() -> None:
     df = load_tables([SCHREIBER, MOISSENET, BOVI])
     report = validate_table(df)
     assert report.ok, str(report)
+
+
+def test_cli_synth_then_info(tmp_path: Path) -> None:
+    from tests.conftest import run_exo
+
+    out = tmp_path / "synthetic.parquet"
+    done = run_exo("data", "synth", "-o", str(out), "--seed", "5", "--subjects", "3", "--speeds", "0.5", "1.0")
+    assert done.returncode == 0, done.stdout + done.stderr
+    df = load_tables([out])
+    assert len(df) == 3 * 2 * 5 and (df["dataset"] == "synthetic").all()
+    np.testing.assert_array_equal(joint_curves(df, "knee_flexion"),
+                                  joint_curves(synthesize(3, (0.5, 1.0), 5, seed=5), "knee_flexion"))
+    info = run_exo("data", "info", str(out))
+    assert info.returncode == 0 and "[SYNTHETIC]" in info.stdout and "subjects 3" in info.stdout
+    assert "knee_flexion 30" in info.stdout and "no problems" in info.stdout
+    bad = run_exo("data", "synth", "-o", str(tmp_path / "x.parquet"), "--speeds", "9")
+    assert bad.returncode == 2 and not (tmp_path / "x.parquet").exists()

@@ -198,3 +198,18 @@ def test_c3d_subject_parameters_and_events_match_the_table(tmp_path: Path) -> No
     back = load_tables([write_table(df, tmp_path / "c3d.parquet")])
     assert not joint_present(back, "knee_flexion").any()
     assert np.isnan(joint_curves(back, "hip_flexion")).all()
+
+
+def test_cli_import_fukuchi_with_progress(tmp_path: Path) -> None:
+    from tests.conftest import run_exo
+
+    write_wbds(tmp_path / "wbds", {"01": {"age": 25, "height_cm": 172.0, "mass": 70.0, "sex": "M"}})
+    out = tmp_path / "wbds.parquet"
+    done = run_exo("data", "import", "fukuchi", str(tmp_path / "wbds"), "-o", str(out))
+    assert done.returncode == 0, done.stdout + done.stderr
+    assert "hip abduction from HipAngleX" in done.stdout
+    assert "fukuchi: 100%" in done.stderr  # the tqdm bar
+    df = load_tables([out])
+    assert len(df) == 6 and joint_present(df, "hip_abduction").all()
+    missing = run_exo("data", "import", "embry", str(tmp_path / "nope.mat"), "-o", str(tmp_path / "n.parquet"))
+    assert missing.returncode == 2 and "does not exist" in missing.stdout

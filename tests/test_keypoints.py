@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 import pytest
 
@@ -200,3 +202,24 @@ def test_periodic_spline_matches_scipy() -> None:
     grid = np.linspace(0, 1, 1001)
     np.testing.assert_allclose(ours(grid), ref(grid), atol=1e-9)
     np.testing.assert_allclose(ours.derivative(grid), ref(grid, 1), atol=1e-7)
+
+
+def test_cli_report_on_a_synthetic_table(tmp_path: Path) -> None:
+    import json
+
+    from shared.gaitdata import write_table
+    from shared.gaitdata.synth import synthesize
+    from tests.conftest import run_exo
+
+    table = write_table(synthesize(n_subjects=3, cycles_per_speed=2), tmp_path / "synthetic.parquet")
+    out = tmp_path / "kp.json"
+    done = run_exo("keypoints", "report", "--data", str(table), "--json", str(out), "--plots", str(tmp_path / "p"))
+    assert done.returncode == 0, done.stdout + done.stderr
+    result = json.loads(out.read_text())
+    assert result["synthetic"] is True
+    for joint in JOINTS:
+        m = result[joint]
+        assert m["n"] + m["rejected"] == 18
+        assert {"rel_rmse_mean", "rel_rmse_std", "rel_rmse_max", "share_over_10pct"} <= set(m)
+        assert 0 < m["rel_rmse_mean"] < 0.1
+        assert all(Path(p).stat().st_size > 1000 for p in m["plots"])

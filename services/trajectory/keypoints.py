@@ -349,3 +349,75 @@ def relative_rmse_rows(reconstructed: np.ndarray, real: np.ndarray) -> np.ndarra
     if rec.shape != ref.shape or rec.ndim != 2:
         raise ValueError(f"expected two (m, n) arrays of the same shape, got {rec.shape} and {ref.shape}")
     return np.sqrt(np.mean((rec - ref) ** 2, axis=1)) / np.ptp(ref, axis=1)
+
+
+# --- report (`exo keypoints report`) -----------------------------------------------------------------
+
+def joint_report(curves: np.ndarray, speeds: np.ndarray, joint: JointName, method: str = DEFAULT_METHOD,
+                 shoulders: bool = True) -> tuple[dict, dict]:
+    """Metrics of extraction + reconstruction for one joint over the present cycles of a table.
+
+    Returns (JSON-able metrics, arrays for plots). `rejected` counts present cycles without key points.
+    """
+    import time
+
+    present = np.isfinite(curves).all(axis=1)
+    curves, speeds = curves[present], speeds[present]
+    start = time.perf_counter()
+    kp, kept = extract_batch(curves, joint, shoulders)
+    seconds = time.perf_counter() - start
+    real = curves[kept]
+    rec = reconstruct(kp, method=method)
+    err = relative_rmse_rows(rec, real) if len(real) else np.empty(0)
+    metrics = {
+        "n": int(kept.sum()), "rejected": int((~kept).sum()), "present": int(present.sum()),
+        "rel_rmse_mean": float(err.mean()) if err.size else None,
+        "rel_rmse_std": float(err.std()) if err.size else None,
+        "rel_rmse_max": float(err.max()) if err.size else None,
+        "share_over_10pct": float((err > 0.10).mean()) if err.size else None,
+        "extraction_s_per_1000": 1000 * seconds / max(len(curves), 1),
+    }
+    return metrics, {"real": real, "rec": rec, "err": err, "speed": speeds[kept], "kp": kp}
+
+
+def plot_joint_report(joint: JointName, arrays: dict, out_dir) -> list:
+    """best / typical / worst reconstructions and error vs speed, as PNGs in `out_dir`."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    from pathlib import Path
+
+    import matplotlib.pyplot as plt
+
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    err = arrays["err"]
+    if not err.size:
+        return []
+    order = np.argsort(err)
+    picks = {"best": order[0], "typical": order[len(order) // 2], "worst": order[-1]}
+    fig, axes = plt.subplots(1, 3, figsize=(13, 3.6), sharey=True)
+    pct = np.linspace(0, 100, arrays["real"].shape[1])
+    for ax, (name, i) in zip(axes, picks.items(), strict=True):
+        ax.plot(pct, arrays["real"][i], "k-", lw=1.5, label="real")
+        ax.plot(pct, arrays["rec"][i], "C1--", lw=1.5, label="spline")
+        ax.plot(100 * arrays["kp"][i][:, 0], arrays["kp"][i][:, 1], "C0o", ms=4, label="key points")
+        ax.set_title(f"{name}: rel RMSE {100 * err[i]:.2f} %, {arrays['speed'][i]:.2f} m/s")
+        ax.set_xlabel("gait cycle (%)")
+    axes[0].set_ylabel(f"{joint} (deg)")
+    axes[0].legend(fontsize=8)
+    fig.tight_layout()
+    paths = [out_dir / f"{joint}_reconstructions.png"]
+    fig.savefig(paths[0], dpi=110)
+    plt.close(fig)
+    fig, ax = plt.subplots(figsize=(6, 3.6))
+    ax.scatter(arrays["speed"], 100 * err, s=6, alpha=0.5)
+    ax.axhline(10, color="r", lw=0.8, ls=":")
+    ax.set_xlabel("walking speed (m/s)")
+    ax.set_ylabel("relative RMSE (%)")
+    ax.set_title(f"{joint}: reconstruction error vs speed")
+    fig.tight_layout()
+    paths.append(out_dir / f"{joint}_error_vs_speed.png")
+    fig.savefig(paths[1], dpi=110)
+    plt.close(fig)
+    return paths
