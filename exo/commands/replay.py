@@ -1,0 +1,54 @@
+"""`exo replay FILE.mcap`: publish a recording into Zenoh with its original timing, or with
+`--offline` re-run phase, period and trajectory on its inputs and write their outputs to a new file."""
+
+from __future__ import annotations
+
+import argparse
+import json
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("replay", help="replay a recording into Zenoh, or --offline re-run the models on it")
+    p.add_argument("files", nargs="+", metavar="FILE.mcap", help="recording (several: a rotated series)")
+    p.add_argument("--rate", type=float, default=1.0, help="speed factor (2 = twice as fast; 0 = as fast as possible)")
+    p.add_argument("--keys", metavar="PATTERN", help="only keys matching this key expression, e.g. 'exo/joint/**'")
+    p.add_argument("--loop", action="store_true", help="start again at the end (until Ctrl-C)")
+    p.add_argument("--offline", action="store_true", help="re-run the services on the recorded inputs (no Zenoh)")
+    p.add_argument("--models", metavar="DIR", help="(--offline) model directory (default: the configured one)")
+    p.add_argument("--out", metavar="NEW.mcap", help="(--offline) where to write the re-run outputs")
+    p.add_argument("--json", metavar="PATH", help="(--offline) also write the comparison summary as JSON")
+    p.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    from exo.cli import config_from_args
+
+    cfg = config_from_args(args)
+    if args.offline:
+        from pathlib import Path
+
+        from exo.offline import rerun
+
+        if not args.out:
+            raise SystemExit("exo replay --offline needs --out NEW.mcap")
+        models = Path(args.models) if args.models else cfg.resolve(cfg.models.dir)
+        result = rerun(cfg, args.files, models, Path(args.out))
+        print(result.describe())
+        if args.json:
+            Path(args.json).write_text(json.dumps(result.to_dict(), indent=2))
+        return 0
+    from recorder.replay import load, replay, select
+    from shared.node import Node
+
+    messages = select(load(args.files), args.keys)
+    if not messages:
+        print("nothing to replay" + (f" matching {args.keys!r}" if args.keys else ""))
+        return 1
+    with Node("replay", cfg) as node:
+        node.install_signal_handlers()
+        node.start_health()
+        sent = replay(node.session, messages, args.rate, args.loop, should_stop=lambda: node.stopping)
+        for key, n in sent.items():
+            node.count(f"replayed:{key}", n)
+    print(f"replayed {sum(sent.values())} messages on {len(sent)} keys")
+    return 0
