@@ -176,7 +176,7 @@ class PcbSimulator:
             status |= fault.flags
         counter = j.counter
         if self.faults.active("corrupt_counter", j.node, now) is not None:
-            counter += 5
+            counter = self.rng.randrange(protocol.COUNTER_MODULO)  # a counter out of sequence
             self.counts["injected"] += 1
         j.counter = (j.counter + 1) % protocol.COUNTER_MODULO
         return protocol.encode_state(j.node, position, velocity, status, counter)

@@ -1,0 +1,295 @@
+"""The CAN bridge against simulated PCBs on real python-can buses, the same cases on every interface.
+
+No timed pass/fail beyond generous safety bounds: holds within 150 ms (watchdog 50 ms), stop frames
+within 100 ms. Every case ends by decoding every setpoint frame seen on the bus against the limits.
+"""
+
+import itertools
+import math
+import subprocess
+import threading
+import time
+
+import pytest
+from conftest import exo_cmd, run_exo, set_args
+from helpers.can_rig import INTERFACES, Rig, leg_nodes, node_of, wait_for
+
+from bridge_can import protocol
+from bridge_can.protocol import FrameKind
+from bridge_can.safety import CLAMPED, NONFINITE, STALE, STEP_LIMITED, check_setpoint
+from shared import keys
+from shared.config import load_config
+from shared.messages import JointSetpoint, now_ns
+
+HOLD_BOUND_S = 0.150
+STOP_BOUND_S = 0.100
+
+
+@pytest.fixture(params=INTERFACES)
+def make_rig(request, router, cfg, overrides):
+    rigs: list[Rig] = []
+
+    def make(mode="track", faults=()):
+        rig = Rig(request.param, cfg, overrides, mode, list(faults))
+        rigs.append(rig)
+        return rig.start()
+
+    yield make
+    for rig in rigs:
+        rig.close()
+
+
+class Streamer:
+    """Setpoints for all six joints at 100 Hz from a thread, as the trajectory service would send."""
+
+    def __init__(self, rig: Rig, positions=None) -> None:
+        self.rig, self.positions = rig, positions or {}
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, daemon=True)
+
+    def _run(self) -> None:
+        while not self._stop.wait(0.01):
+            for leg, joint in keys.ALL_JOINTS:
+                self.rig.setpoint(leg, joint, self.positions.get((leg, joint), 0.05))
+
+    def __enter__(self):
+        self._thread.start()
+        return self
+
+    def __exit__(self, *exc):
+        self._stop.set()
+        self._thread.join()
+
+
+def modes(seen):
+    return [protocol.MODE_NAMES[s.frame.signals["mode"]] for s in seen]
+
+
+def test_states_and_raw_frames_reach_zenoh(make_rig):
+    rig = make_rig("replay")
+    rx, tx, phases = [], [], []
+    rig.tester.subscribe(keys.CAN_RX, lambda m, k: rx.append(m))
+    rig.tester.subscribe(keys.CAN_TX, lambda m, k: tx.append(m))
+    rig.tester.subscribe(keys.ALL_SIM_PHASES, lambda m, k: phases.append(m))
+    counts = {lj: 0 for lj in keys.ALL_JOINTS}
+
+    def count(m, _k):
+        counts[(m.leg, m.joint)] += 1
+
+    rig.tester.subscribe(keys.ALL_JOINT_STATES, count)
+    time.sleep(1.0)
+    assert all(n >= 5 for n in counts.values()), counts  # 500 Hz per joint; rates are the benchmark's job
+    assert {"State", "Heartbeat"} <= {f.name for f in rx}
+    assert {f.name for f in tx} == {"Setpoint"}  # no setpoints arrive: the bridge holds every joint
+    assert all(f.data_hex and f.dlc == len(f.data_hex) // 2 for f in rx[:50])
+    positions = {lj: s.position_rad for lj, s in rig.states.items()}
+    assert all(abs(p) < 2.0 for p in positions.values())
+    assert {p.leg for p in phases} == {"left", "right"} and all(p.valid and p.uncertainty == 0 for p in phases)
+    holds = rig.observer.of(FrameKind.SETPOINT)
+    assert holds and set(modes(holds)) == {"hold"}
+    assert rig.assert_every_setpoint_frame_safe() > 0
+
+
+def test_setpoint_checks_and_timeout_hold(make_rig):
+    rig = make_rig("track")
+    cfg = rig.cfg
+    leg, joint = "left", "knee_flexion"
+    node, lim = node_of(cfg, leg, joint), cfg.limits(joint)
+    step = math.radians(cfg.bridge.max_step_deg)
+    # Out of range and far away: clamped to the limit, approached in bounded steps.
+    def tracked():
+        return [s for s in rig.observer.of(FrameKind.SETPOINT, {node}) if modes([s]) == ["track"]]
+
+    deadline = time.monotonic() + 10
+    while time.monotonic() < deadline and not any(
+            s.frame.signals["position"] > lim.position_max_rad - 1e-3 for s in tracked()[-3:]):
+        rig.setpoint(leg, joint, 3.0, velocity=100.0)
+        time.sleep(0.01)
+    assert wait_for(lambda: rig.faults("setpoint_clamped", leg=leg) and rig.faults("setpoint_step_limited", leg=leg))
+    track = tracked()
+    assert len(track) >= 30
+    pos = [s.frame.signals["position"] for s in track]
+    assert max(pos) == pytest.approx(lim.position_max_rad, abs=2e-4)
+    assert all(abs(b - a) <= step + 2e-4 for a, b in itertools.pairwise(pos))
+    assert all(abs(s.frame.signals["velocity"]) <= lim.velocity_max_rad_s for s in track)
+    assert wait_for(lambda: rig.states[(leg, joint)].position_rad > lim.position_max_rad - 0.2, 3)  # the PCB follows
+    # Stale (older than setpoint_max_age_ms) and non-finite: nothing is sent for them.
+    t_bad = time.monotonic()
+    old = now_ns() - int(cfg.bridge.setpoint_max_age_ms * 3e6)
+    for _ in range(3):
+        rig.setpoint(leg, joint, 1.0, stamp_ns=old)
+        rig.raw_setpoint.put(b'{"stamp_ns":%d,"source":"t","seq":0,"leg":"left","joint":"knee_flexion",'
+                             b'"position_rad":null,"velocity_rad_s":0.0,"mode":"track"}' % now_ns())
+    assert wait_for(lambda: rig.faults("setpoint_stale", leg=leg))
+    assert wait_for(lambda: (rig.bridge_health(f"malformed:{keys.joint_setpoint(leg, joint)}") or 0) >= 3)
+    assert set(modes(rig.observer.of(FrameKind.SETPOINT, {node}, since=t_bad))) <= {"hold"}
+    # Setpoint timeout: the joint is held within the watchdog period.
+    rig.setpoint(leg, joint, 1.5)
+    t_last = time.monotonic()
+    assert wait_for(lambda: rig.observer.of(FrameKind.SETPOINT, {node}, since=t_last + 0.02), 2)
+    after = rig.observer.of(FrameKind.SETPOINT, {node}, since=t_last + 0.02)
+    assert set(modes(after)) == {"hold"}
+    assert after[0].t - t_last < HOLD_BOUND_S, f"hold after {after[0].t - t_last:.3f} s"
+    assert wait_for(lambda: rig.faults("setpoint_timeout", leg=leg))
+    assert rig.assert_every_setpoint_frame_safe() > 50
+
+
+def test_estop_broadcasts_stop_and_latches_until_stand(make_rig):
+    rig = make_rig("track")
+    command = rig.tester.publisher(keys.PILOT_COMMAND)
+    left = leg_nodes(rig.cfg, "left")
+    with Streamer(rig):
+        assert wait_for(lambda: "track" in modes(rig.observer.of(FrameKind.SETPOINT, left)))
+        t_estop = time.monotonic()
+        command.put(mode="estop")
+        assert wait_for(lambda: rig.observer.of(FrameKind.STOP, since=t_estop), 2)
+        stop = rig.observer.of(FrameKind.STOP, since=t_estop)[0]
+        assert stop.frame.signals["command"] == protocol.STOP_COMMANDS["stop"]
+        assert stop.t - t_estop < STOP_BOUND_S, f"stop frame after {stop.t - t_estop:.3f} s"
+        time.sleep(0.3)
+        command.put(mode="walk", speed_m_s=0.5)  # does not release the latch
+        time.sleep(0.2)
+        assert modes(rig.observer.of(FrameKind.SETPOINT, since=stop.t + 0.02)) == []
+        assert len(rig.observer.of(FrameKind.STOP, since=t_estop)) >= 3  # repeated while latched
+        assert wait_for(lambda: rig.faults("estop")) and rig.faults("estop")[0].severity == "stop"
+        assert wait_for(lambda: rig.sim is None or rig.sim.stopped, 1)
+        t_stand = time.monotonic()
+        command.put(mode="stand")
+        assert wait_for(lambda: any(s.frame.signals["command"] == 0 for s in rig.observer.of(FrameKind.STOP,
+                                                                                              since=t_stand)), 2)
+        assert wait_for(lambda: rig.faults("estop", active=False))
+        assert wait_for(lambda: "track" in modes(rig.observer.of(FrameKind.SETPOINT, left, since=t_stand)), 2)
+    assert rig.assert_every_setpoint_frame_safe() > 0
+
+
+# Injected PCB faults, one after another, each on one node: (spec, expected fault code).
+FAULT_SCHEDULE = [
+    ("silence:node=4", "pcb_silent"),
+    ("status:node=2", "pcb_status"),
+    ("corrupt_counter:node=6", "counter_error"),
+    ("duplicate:node=1", "counter_error"),
+    ("corrupt_bytes:node=5", "frame_error"),
+    ("corrupt_length:node=3", "frame_error"),
+    ("delay:node=4,ms=400", "pcb_silent"),
+    ("drop:node=2,p=0.5", "counter_error"),
+]
+FIRST_AT_S, WINDOW_S, EVERY_S = 3.0, 0.4, 1.1
+
+
+def scheduled_faults() -> list[str]:
+    return [f"{spec},start={FIRST_AT_S + i * EVERY_S:g},for={WINDOW_S:g}" for i, (spec, _) in enumerate(FAULT_SCHEDULE)]
+
+
+def test_every_injected_fault_holds_its_leg_and_raises_a_fault(make_rig):
+    rig = make_rig("track", scheduled_faults())
+    cfg = rig.cfg
+    joint_of = {node_of(cfg, leg, j): (leg, j) for leg, j in keys.ALL_JOINTS}
+    with Streamer(rig):
+        time.sleep(FIRST_AT_S + len(FAULT_SCHEDULE) * EVERY_S - rig_age(rig) + 0.5)
+    after = rig.ready_at
+    for spec, code in FAULT_SCHEDULE:
+        node = int(spec.split("node=")[1].split(",")[0])
+        leg, joint = joint_of[node]
+        # The episode of this injection: raised and cleared, lasting about the window (a loaded machine
+        # may add short spurious silences of all nodes; those are shorter than half the window).
+        episodes = fault_episodes(rig, code, leg, joint, after)
+        long_enough = [(a, b) for a, b in episodes if b - a >= WINDOW_S / 2]
+        assert long_enough, f"{spec}: no {code} fault raised and cleared for {leg} {joint}: {episodes}"
+        t_raise, t_clear = long_enough[0]
+        during = rig.observer.of(FrameKind.SETPOINT, leg_nodes(cfg, leg), since=t_raise + 0.05, until=t_clear - 0.02)
+        assert set(modes(during)) <= {"hold"}, f"{spec}: tracking setpoints sent to a faulted leg"
+        held = [s for s in rig.observer.of(FrameKind.SETPOINT, leg_nodes(cfg, leg), since=t_raise,
+                                           until=t_clear + 0.1) if modes([s]) == ["hold"]]
+        assert {s.frame.node for s in held} == leg_nodes(cfg, leg), f"{spec}: not the whole leg held"
+        other = "right" if leg == "left" else "left"
+        assert "track" in modes(rig.observer.of(FrameKind.SETPOINT, leg_nodes(cfg, other), since=t_raise,
+                                                until=t_clear)), f"{spec}: the healthy leg stopped tracking"
+        after = t_clear
+    assert rig.bridge_health("legs_held") == 0
+    assert rig.assert_every_setpoint_frame_safe() > 100
+
+
+def fault_episodes(rig: Rig, code: str, leg: str, joint: str, after: float) -> list[tuple[float, float]]:
+    """(raised, cleared) arrival times of one node's fault code, after `after`."""
+    episodes, raised = [], None
+    for t, f in list(rig.faults_seen):
+        if t <= after or f.code != code or f.leg != leg or f.joint != joint:
+            continue
+        assert f.severity == "hold"
+        if f.active and raised is None:
+            raised = t
+        elif not f.active and raised is not None:
+            episodes.append((raised, t))
+            raised = None
+    return episodes
+
+
+def rig_age(rig: Rig) -> float:
+    """Seconds since the simulated PCBs started (their fault schedule's origin), from the sim's health."""
+    h = rig.health.get("sim")
+    return 0.0 if h is None else h.uptime_s
+
+
+def test_check_setpoint_paths():
+    cfg = load_config(environ={})
+    lim, b = cfg.limits("hip_flexion"), cfg.bridge
+    t = now_ns()
+    ok = check_setpoint(0.1, 0.5, t, t, 0.1, lim, b)
+    assert ok.send and ok.reasons == [] and (ok.position_rad, ok.velocity_rad_s) == (0.1, 0.5)
+    assert check_setpoint(math.nan, 0.0, t, t, 0.1, lim, b).reasons == [NONFINITE]
+    assert not check_setpoint(0.1, math.inf, t, t, 0.1, lim, b).send
+    stale = check_setpoint(0.1, 0.0, t - int(b.setpoint_max_age_ms * 1.1e6), t, 0.1, lim, b)
+    assert not stale.send and stale.reasons == [STALE]
+    assert not check_setpoint(0.1, 0.0, t + int(b.setpoint_max_age_ms * 1.1e6), t, 0.1, lim, b).send
+    high = check_setpoint(5.0, 99.0, t, t, lim.position_max_rad, lim, b)
+    assert high.send and high.reasons == [CLAMPED]
+    assert (high.position_rad, high.velocity_rad_s) == (lim.position_max_rad, lim.velocity_max_rad_s)
+    jump = check_setpoint(1.0, 0.0, t, t, 0.0, lim, b)
+    assert jump.reasons == [STEP_LIMITED] and jump.position_rad == pytest.approx(math.radians(b.max_step_deg))
+
+
+def test_virtual_nan_setpoint_and_bus_failure_reconnect(router, cfg, overrides):
+    """In-process only: a NaN handed to the bridge directly, and the bridge's own bus closed under it."""
+    rig = Rig("virtual", cfg, overrides, "track", []).start()
+    try:
+        bridge = rig.bridge
+        node = node_of(rig.cfg, "left", "hip_flexion")
+        t0 = time.monotonic()
+        nan = JointSetpoint(stamp_ns=now_ns(), source="t", seq=0, leg="left", joint="hip_flexion",
+                            position_rad=math.nan, velocity_rad_s=0.0)
+        bridge.on_setpoint(nan, keys.joint_setpoint("left", "hip_flexion"))
+        assert bridge.node.counters["rejected"] == 1
+        assert wait_for(lambda: rig.faults("setpoint_nonfinite"))
+        assert "track" not in modes(rig.observer.of(FrameKind.SETPOINT, {node}, since=t0))
+        bridge.bus.shutdown()  # the interface goes away under the bridge
+        assert wait_for(lambda: rig.faults("bus_error"), 3)
+        assert wait_for(lambda: rig.faults("bus_error", active=False), 5), "bus never reopened"
+        t_back = time.monotonic()
+        assert wait_for(lambda: rig.observer.of(FrameKind.SETPOINT, {node}, since=t_back), 2), "holds not resumed"
+        assert bridge.node.counters["reconnects"] >= 1
+        rig.assert_every_setpoint_frame_safe()
+    finally:
+        rig.close()
+
+
+def test_bridge_process_survives_a_missing_bus(router, cfg, overrides):
+    """An interface that cannot be opened: the process keeps retrying and reports, never crash-loops."""
+    faults = []
+    from shared.node import Node
+
+    with Node("tester", cfg) as node:
+        node.subscribe(keys.FAULT, lambda m, k: faults.append(m))
+        bad = {**overrides, "can.interface": "socketcan", "can.channel": "exo-no-such-can"}
+        child = subprocess.Popen(exo_cmd(*set_args(bad), "bridge", "--duration", "2.5"), stderr=subprocess.PIPE,
+                                 text=True)
+        try:
+            assert child.wait(20) == 0, child.stderr.read()
+        finally:
+            if child.poll() is None:
+                child.kill()
+        assert any(f.code == "bus_error" and f.source == "bridge" for f in faults)
+
+
+def test_exo_sim_rejects_bad_fault_spec():
+    result = run_exo("sim", "pcb", "--fault", "explode:node=1", "--duration", "0.1", timeout=60)
+    assert result.returncode == 2 and "unknown fault" in result.stderr
