@@ -1,0 +1,274 @@
+"""TrajectoryCore: pilot, command, period, phase and joint states in; 200 Hz setpoints and cycles out.
+
+Work split: the network and the safety filter run only when a trajectory must change (a leg starts a
+new cycle, the speed / profile / period changes, walking resumes), inside `handle`; the 200 Hz `tick`
+only evaluates splines. Every change cross-fades from what was being commanded to the new curve over
+`trajectory.blend_s` (smoothstep weight, its derivative enters the velocity), so nothing jumps.
+
+Modes: `walk` tracks; `stand` / `stop` hold the pose latched when the hold began (mode "hold",
+velocity 0); `estop` streams nothing (the bridge holds). Freshness: a joint whose newest state is older
+than `trajectory.stale_after_ms` gets no setpoint at all (we no longer know where it is); a leg whose
+phase is stale or invalid, or no period yet, holds. Each case is counted.
+"""
+
+from __future__ import annotations
+
+import math
+from collections import Counter
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from services.trajectory.generator import TrajectoryModel
+from services.trajectory.keypoints import KeypointSpline
+from services.trajectory.model import make_inputs
+from services.trajectory.safety import JointLimits
+from shared import keys
+from shared.artifact import ModelLoadError
+from shared.config import Config
+from shared.keys import ALL_JOINTS, JOINTS, LEGS, JointName, Leg
+from shared.messages import GaitPeriod, GaitPhase, JointState, Message, PilotProfile, WalkCommand
+
+Output = tuple[str, dict[str, Any]]
+PERIOD_CHANGE = 0.02  # relative period change that regenerates (the safety check depends on it)
+MAX_BLEND_DEPTH = 3
+
+
+class Flat:
+    """A constant reference (the pose held before walking)."""
+
+    def __init__(self, angle: float) -> None:
+        self.angle = angle
+
+    def at(self, phase: float, t_ns: int) -> tuple[float, float]:
+        return self.angle, 0.0
+
+    def settled(self, t_ns: int) -> Flat:
+        return self
+
+
+class Cycle:
+    """One generated cycle: spline over phase, the period turns d/dphase into d/dt."""
+
+    def __init__(self, keypoints: np.ndarray, period_s: float) -> None:
+        self.spline = KeypointSpline(keypoints)
+        self.period_s = period_s
+
+    def at(self, phase: float, t_ns: int) -> tuple[float, float]:
+        return float(self.spline(phase)), float(self.spline.derivative(phase)) / self.period_s
+
+    def settled(self, t_ns: int) -> Cycle:
+        return self
+
+
+class Blend:
+    """Cross-fade from `old` to `new` starting at t0: w = smoothstep((t - t0) / duration)."""
+
+    def __init__(self, old: Any, new: Cycle, t0_ns: int, duration_s: float) -> None:
+        self.old, self.new, self.t0_ns, self.duration_s = old, new, t0_ns, duration_s
+
+    def depth(self) -> int:
+        return 1 + (self.old.depth() if isinstance(self.old, Blend) else 0)
+
+    def at(self, phase: float, t_ns: int) -> tuple[float, float]:
+        u = (t_ns - self.t0_ns) / 1e9 / self.duration_s if self.duration_s > 0 else 1.0
+        if u >= 1.0:
+            return self.new.at(phase, t_ns)
+        u = max(u, 0.0)
+        w, dw = u * u * (3 - 2 * u), 6 * u * (1 - u) / self.duration_s
+        p0, v0 = self.old.at(phase, t_ns)
+        p1, v1 = self.new.at(phase, t_ns)
+        return (1 - w) * p0 + w * p1, (1 - w) * v0 + w * v1 + dw * (p1 - p0)
+
+    def settled(self, t_ns: int) -> Any:
+        """The blend itself while it runs, its target once done (keeps the chain short)."""
+        return self.new if t_ns - self.t0_ns >= self.duration_s * 1e9 else self
+
+
+@dataclass
+class JointTrack:
+    reference: Any = None  # Flat | Cycle | Blend, or None: not walking
+    hold_rad: float | None = None  # latched hold position
+    state: JointState | None = None
+    state_t_ns: int = 0
+    fallback: bool = False
+
+
+@dataclass
+class LegPhase:
+    msg: GaitPhase | None = None
+    t_ns: int = 0
+    dirty: bool = True  # regenerate at the next phase sample
+
+
+class TrajectoryCore:
+    name = "trajectory"
+    inputs = (keys.PILOT_PROFILE, keys.PILOT_COMMAND, keys.GAIT_PERIOD, keys.ALL_GAIT_PHASES, keys.ALL_JOINT_STATES)
+
+    def __init__(self, cfg: Config, model_dir: Path | None = None) -> None:
+        path = Path(model_dir) / cfg.models.trajectory if model_dir is not None else cfg.model_path("trajectory")
+        self.model = TrajectoryModel.load(path, cfg)
+        missing = [j for j in JOINTS if j not in self.model.joints]
+        if missing:
+            raise ModelLoadError(f"{path}: the trajectory model lacks {missing} — retrain with `exo train trajectory`"
+                                 " on tables that hold every joint")
+        self.cfg = cfg
+        self.tick_hz = cfg.rates.control_hz
+        self.stale_ns = int(cfg.trajectory.stale_after_ms * 1e6)
+        self.limits = {j: JointLimits.from_config(cfg, j) for j in JOINTS}
+        p = cfg.pilot
+        self.profile = (p.age_years, p.sex, p.height_m, p.mass_kg)
+        self.mode = p.mode
+        self.speed = p.speed_m_s
+        self.period: GaitPeriod | None = None
+        self.legs: dict[Leg, LegPhase] = {leg: LegPhase() for leg in LEGS}
+        self.tracks: dict[tuple[Leg, JointName], JointTrack] = {lj: JointTrack() for lj in ALL_JOINTS}
+        self.counters: Counter[str] = Counter()
+        grid = self.model.joints[JOINTS[0]].population.speed_grid_
+        self.speed_range = (float(grid[0]), float(grid[-1]))
+
+    # --- inputs ---------------------------------------------------------------------------------
+    def handle(self, key: str, msg: Message, t_ns: int) -> list[Output]:
+        if isinstance(msg, JointState):
+            track = self.tracks[(msg.leg, msg.joint)]
+            track.state, track.state_t_ns = msg, msg.stamp_ns
+            return []
+        if isinstance(msg, GaitPhase):
+            return self._on_phase(msg, t_ns)
+        if isinstance(msg, GaitPeriod):
+            old = self.period
+            self.period = msg
+            if old is None or abs(msg.period_s - old.period_s) > PERIOD_CHANGE * old.period_s:
+                self._mark_dirty()
+        elif isinstance(msg, PilotProfile):
+            profile = (msg.age_years, msg.sex, msg.height_m, msg.mass_kg)
+            if profile != self.profile:
+                self.profile = profile
+                self._mark_dirty()
+        elif isinstance(msg, WalkCommand) and (msg.mode != self.mode or msg.speed_m_s != self.speed):
+            self.counters[f"mode:{msg.mode}"] += msg.mode != self.mode
+            self.mode, self.speed = msg.mode, msg.speed_m_s
+            self._mark_dirty()
+        return []
+
+    def _mark_dirty(self) -> None:
+        for leg in self.legs.values():
+            leg.dirty = True
+
+    def _on_phase(self, msg: GaitPhase, t_ns: int) -> list[Output]:
+        leg = self.legs[msg.leg]
+        prev = leg.msg
+        leg.msg, leg.t_ns = msg, msg.stamp_ns
+        new_cycle = prev is not None and (msg.cycle > prev.cycle or prev.phase - msg.phase > 0.5)
+        if self.mode != "walk" or not msg.valid or self.period is None:
+            return []
+        if not (leg.dirty or new_cycle or any(self.tracks[(msg.leg, j)].reference is None for j in JOINTS)):
+            return []
+        out = []
+        for joint in JOINTS:
+            out += self._generate(msg.leg, joint, t_ns)
+        leg.dirty = not all(self.tracks[(msg.leg, j)].reference is not None for j in JOINTS)
+        return out
+
+    # --- generation (cycle boundaries and changes only) -----------------------------------------
+    def _phase_now(self, leg: Leg, t_ns: int) -> float | None:
+        lp = self.legs[leg]
+        if lp.msg is None or not lp.msg.valid or self.period is None or t_ns - lp.t_ns > self.stale_ns:
+            return None
+        return (lp.msg.phase + (t_ns - lp.t_ns) / 1e9 / self.period.period_s) % 1.0
+
+    def _generate(self, leg: Leg, joint: JointName, t_ns: int) -> list[Output]:
+        track = self.tracks[(leg, joint)]
+        phase = self._phase_now(leg, t_ns)
+        if phase is None or track.state is None or t_ns - track.state_t_ns > self.stale_ns:
+            return []
+        assert self.period is not None
+        period = self.period.period_s
+        speed = float(np.clip(self.speed, *self.speed_range))
+        current = track.state.position_rad
+        x = make_inputs(*self.profile, speed, phase, current)
+        result = self.model.generate(joint, x, period)
+        self.counters["generated"] += 1
+        self.counters["repaired"] += result.repaired
+        self.counters["fallbacks"] += result.fallback
+        track.fallback = result.fallback
+        cycle = Cycle(result.keypoints, period)
+        old = track.reference
+        if old is None:
+            old = Flat(track.hold_rad if track.hold_rad is not None else current)
+        old = old.settled(t_ns)
+        if isinstance(old, Blend) and old.depth() >= MAX_BLEND_DEPTH:
+            old = old.new
+        track.reference = Blend(old, cycle, t_ns, self.cfg.trajectory.blend_s)
+        track.hold_rad = None
+        return [(keys.trajectory(leg, joint), self._trajectory_fields(leg, joint, cycle, result, speed))]
+
+    def _trajectory_fields(self, leg: Leg, joint: JointName, cycle: Cycle, result: Any, speed: float) -> dict:
+        grid = np.linspace(0.0, 1.0, self.cfg.trajectory.samples)
+        lp = self.legs[leg].msg
+        return {
+            "leg": leg, "joint": joint,
+            "knot_phase": result.keypoints[:, 0].tolist(), "knot_angle_rad": result.keypoints[:, 1].tolist(),
+            "phase": grid.tolist(), "position_rad": cycle.spline(grid).tolist(),
+            "velocity_rad_s": (cycle.spline.derivative(grid) / cycle.period_s).tolist(),
+            "period_s": cycle.period_s, "speed_m_s": speed, "cycle": lp.cycle if lp else 0,
+            "fallback": bool(result.fallback), "repaired": bool(result.repaired),
+        }
+
+    # --- 200 Hz stream --------------------------------------------------------------------------
+    def tick(self, t_ns: int) -> list[Output]:
+        if self.mode == "estop":
+            self.counters["estop_ticks"] += 1
+            for track in self.tracks.values():
+                track.reference, track.hold_rad = None, None
+            return []
+        out = []
+        for (leg, joint), track in self.tracks.items():
+            sp = self._setpoint(leg, joint, track, t_ns)
+            if sp is not None:
+                out.append((keys.joint_setpoint(leg, joint), sp))
+        self.counters["setpoints"] += len(out)
+        return out
+
+    def _setpoint(self, leg: Leg, joint: JointName, track: JointTrack, t_ns: int) -> dict | None:
+        if track.state is None or t_ns - track.state_t_ns > self.stale_ns:
+            self.counters["stale_state"] += 1
+            track.reference, track.hold_rad = None, None  # where it is now is unknown: stream nothing
+            return None
+        phase = self._phase_now(leg, t_ns) if self.mode == "walk" else None
+        if self.mode == "walk" and phase is None:
+            self.counters["hold:no_period" if self.period is None else "hold:stale_phase"] += 1
+        if phase is None or track.reference is None:
+            return self._hold(leg, joint, track)
+        assert self.period is not None
+        ahead = (phase + self.cfg.trajectory.lookahead_s / self.period.period_s) % 1.0
+        pos, vel = track.reference.at(ahead, t_ns)
+        track.reference = track.reference.settled(t_ns)
+        return self._fields(leg, joint, pos, vel, "track")
+
+    def _hold(self, leg: Leg, joint: JointName, track: JointTrack) -> dict:
+        if track.reference is not None:
+            track.reference = None
+            self.legs[leg].dirty = True  # walking resumes with a fresh, blended cycle
+        if track.hold_rad is None:
+            assert track.state is not None
+            track.hold_rad = self.limits[joint].target(track.state.position_rad)
+        return self._fields(leg, joint, track.hold_rad, 0.0, "hold")
+
+    def _fields(self, leg: Leg, joint: JointName, pos: float, vel: float, mode: str) -> dict:
+        lim = self.limits[joint]
+        safe_pos = min(max(pos, lim.position_min), lim.position_max)
+        safe_vel = min(max(vel, -lim.velocity_max), lim.velocity_max)
+        if safe_pos != pos or safe_vel != vel or not (math.isfinite(pos) and math.isfinite(vel)):
+            self.counters["clamped"] += 1  # last line of defence; the safety filter should make it 0
+            if not (math.isfinite(pos) and math.isfinite(vel)):
+                safe_pos, safe_vel = lim.target(self.tracks[(leg, joint)].state.position_rad), 0.0  # type: ignore[union-attr]
+        return {"leg": leg, "joint": joint, "position_rad": safe_pos, "velocity_rad_s": safe_vel, "mode": mode}
+
+    def health(self) -> dict[str, Any]:
+        counters = dict(self.counters)
+        counters.update({f"safety:{k}": v for k, v in self.model.safety.counters.items()})
+        degraded = any(t.fallback for t in self.tracks.values()) or self.counters["clamped"] > 0
+        return {"counters": counters, "state": "degraded" if degraded else "ok"}

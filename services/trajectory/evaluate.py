@@ -1,0 +1,123 @@
+"""`exo eval` for the trajectory model (protocol of issue 4).
+
+For every cycle and every current phase in {0, 0.25, 0.5, 0.75}, taking the true angle there as the
+current position: generate the cycle (network -> anchor shift -> safety filter), score
+relative RMSE = RMSE(predicted vs real, 101 samples) / (max - min of the real curve). The stride time
+of the cycle is the period the safety filter checks velocity and acceleration against.
+
+Reported per joint: `n, rel_rmse_mean, rel_rmse_p95, rel_rmse_max, unsafe` (outputs that still break a
+safety rule after filtering: must be 0), `fallbacks`, `repaired`; the unfiltered network
+(`raw_network`, diagnostic: the cost of the safety limits), and the two baselines on the same rows:
+the speed-matched population mean curve and a linear regression of the key points on the same inputs.
+
+Honesty note: on the tables the shipped model was trained on, these numbers are in-sample (the same
+subjects); the leave-subjects-out numbers are the training's GroupKFold out-of-fold metrics, stored
+in the artifact and echoed here as `trajectory.<joint>.leave_subjects_out` (docs/trajectory.md).
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pandas as pd
+
+from services.trajectory.data import Cycles, cycles, eval_anchor_phases, with_anchors
+from services.trajectory.generator import TrajectoryModel
+from services.trajectory.keypoints import KeypointError, reconstruct, relative_rmse_rows, sanitize_keypoints
+from services.trajectory.safety import is_safe
+from shared.config import Config
+from shared.keys import JOINTS, JointName
+
+
+def summary(errors: np.ndarray) -> dict[str, Any]:
+    errors = np.asarray(errors, dtype=float)
+    if len(errors) == 0:
+        return {"n": 0}
+    return {"n": len(errors), "rel_rmse_mean": float(errors.mean()),
+            "rel_rmse_p95": float(np.percentile(errors, 95)), "rel_rmse_max": float(errors.max())}
+
+
+def _curves(keypoints: np.ndarray) -> np.ndarray:
+    return reconstruct(keypoints) if len(keypoints) else np.empty((0, 101))
+
+
+def _linear_curves(model: TrajectoryModel, joint: JointName, X: np.ndarray) -> np.ndarray:
+    out = []
+    for kp in model.predict_linear(joint, X):
+        try:
+            out.append(reconstruct(sanitize_keypoints(kp)))  # the baseline has no ordering guarantee
+        except KeypointError:
+            out.append(np.full(101, np.nan))
+    return np.stack(out) if out else np.empty((0, 101))
+
+
+def score_joint(model: TrajectoryModel, joint: JointName, c: Cycles) -> dict[str, Any]:
+    """Per-sample errors and safety counts of `model` on the cycles `c` (eval anchors)."""
+    X, _, idx = with_anchors(c, eval_anchor_phases(len(c)))
+    real = c.curves[idx]
+    period = np.where(np.isfinite(c.period_s[idx]), c.period_s[idx], np.nanmedian(c.period_s) if len(c) else 1.0)
+    speed = c.speed[idx]
+    raw = model.predict_raw(joint, X)
+    filtered, unsafe, fallbacks, repaired = [], 0, 0, 0
+    for i, kp in enumerate(raw):
+        anchor = (float(X[i, 5]), float(X[i, 6]))
+        res = model.make_safe(joint, kp, float(speed[i]), float(period[i]), anchor)
+        unsafe += not is_safe(res.keypoints, float(period[i]), model.safety.limits[joint], anchor)
+        fallbacks += res.fallback
+        repaired += res.repaired
+        filtered.append(res.keypoints)
+    err = relative_rmse_rows(_curves(np.asarray(filtered)), real) if len(idx) else np.empty(0)
+    try:
+        raw_err = relative_rmse_rows(_curves(raw), real)
+    except KeypointError:
+        raw_err = np.full(len(idx), np.nan)
+    pop = np.stack([model.joints[joint].population.curve(v) for v in speed]) if len(idx) else np.empty((0, 101))
+    return {
+        "errors": err, "raw_errors": raw_err,
+        "population_errors": relative_rmse_rows(pop, real) if len(idx) else np.empty(0),
+        "linear_errors": relative_rmse_rows(_linear_curves(model, joint, X), real) if len(idx) else np.empty(0),
+        "unsafe": unsafe, "fallbacks": fallbacks, "repaired": repaired,
+        "groups": c.groups[idx], "speed": speed, "anchor_phase": X[:, 5], "cycle_index": idx,
+        "predicted": _curves(np.asarray(filtered)), "real": real,
+    }
+
+
+def joint_report(scores: dict[str, Any]) -> dict[str, Any]:
+    out = summary(scores["errors"])
+    out.update(unsafe=int(scores["unsafe"]), fallbacks=int(scores["fallbacks"]), repaired=int(scores["repaired"]))
+    out["raw_network"] = summary(scores["raw_errors"][np.isfinite(scores["raw_errors"])])
+    out["baseline_population_mean"] = summary(scores["population_errors"])
+    out["baseline_linear"] = summary(scores["linear_errors"][np.isfinite(scores["linear_errors"])])
+    if out["n"]:
+        out["beats_baselines"] = bool(out["rel_rmse_mean"] < out["baseline_population_mean"]["rel_rmse_mean"]
+                                      and out["rel_rmse_mean"] < out["baseline_linear"].get("rel_rmse_mean", np.inf))
+    return out
+
+
+def evaluate(df: pd.DataFrame, model_dir: Path, cfg: Config, plots_dir: Path | None) -> dict[str, Any]:
+    model = TrajectoryModel.load(Path(model_dir) / cfg.models.trajectory, cfg)
+    loso = model.meta.get("leave_subjects_out", {})
+    trained_on = set(model.meta.get("subjects", []))
+    result: dict[str, Any] = {"protocol": "anchors at phases 0/0.25/0.5/0.75, true angle as current position"}
+    for joint in JOINTS:
+        c = cycles(df, joint)
+        if len(c) == 0 or joint not in model.joints:
+            result[joint] = {"n": 0, "unsafe": 0, "fallbacks": 0}
+            continue
+        scores = score_joint(model, joint, c)
+        report = joint_report(scores)
+        report["dropped_cycles"] = {k: v for k, v in c.counts.items() if k.startswith(("dropped", "imputed"))}
+        seen = float(np.mean([g in trained_on for g in c.groups]))
+        report["subjects_seen_in_training"] = seen
+        if seen > 0:
+            report["note"] = "in-sample for the subjects the model was trained on; see leave_subjects_out"
+        if joint in loso:
+            report["leave_subjects_out"] = loso[joint]
+        result[joint] = report
+        if plots_dir is not None:
+            from services.trajectory.plots import plot_joint
+
+            plot_joint(scores, joint, Path(plots_dir))
+    return result

@@ -1,0 +1,125 @@
+"""The shipped trajectory model: per joint type the key-point network, the population mean and the
+linear baseline, plus the safety filter. Loading, saving and one call that yields a safe trajectory.
+
+The artifact (`models/trajectory.pt`, `shared.artifact` format, kind "trajectory") holds only numpy
+arrays and plain dicts, so it loads without torch and without pickled classes of this code.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from services.trajectory.keypoints import KeypointError, KeypointSpline
+from services.trajectory.model import FEATURES, KeypointNet
+from services.trajectory.population import PopulationMean
+from services.trajectory.safety import FilterResult, JointLimits, SafetyFilter
+from shared.artifact import ModelLoadError, load_artifact, save_artifact
+from shared.config import Config
+from shared.keys import JOINTS, JointName
+
+KIND = "trajectory"
+FORMAT_VERSION = 1
+
+__all__ = ["FORMAT_VERSION", "KIND", "ModelLoadError", "TrajectoryModel"]
+
+
+@dataclass
+class JointModel:
+    net: KeypointNet
+    population: PopulationMean
+    linear_coef: np.ndarray  # (7, 24): the Moissenet-style linear baseline, key points on the inputs
+    linear_intercept: np.ndarray  # (24,)
+    anchor_gain: float = 1.0  # share of the anchor error removed by shifting the curve (chosen out of fold)
+
+
+def pack_joint(net: KeypointNet, population: PopulationMean, linear: Any, anchor_gain: float) -> dict[str, Any]:
+    return {
+        "anchor_gain": float(anchor_gain),
+        "net": {"weights": [(W, b) for W, b in net.weights], "x_mean": net.x_mean, "x_scale": net.x_scale,
+                "angle_mean": net.angle_mean, "angle_scale": net.angle_scale},
+        "population": {"speed_grid": population.speed_grid_, "curves": population.curves_,
+                       "keypoints": population.keypoints_},
+        "linear": {"coef": np.asarray(linear.coef_).T, "intercept": np.asarray(linear.intercept_)},
+    }
+
+
+def _unpack_joint(d: dict[str, Any]) -> JointModel:
+    pop = PopulationMean()
+    pop.speed_grid_ = np.asarray(d["population"]["speed_grid"], dtype=float)
+    pop.curves_ = np.asarray(d["population"]["curves"], dtype=float)
+    pop.keypoints_ = np.asarray(d["population"]["keypoints"], dtype=float)
+    return JointModel(KeypointNet(**d["net"]), pop, np.asarray(d["linear"]["coef"], dtype=float),
+                      np.asarray(d["linear"]["intercept"], dtype=float), float(d["anchor_gain"]))
+
+
+def save_model(path: Path, joints: dict[str, dict[str, Any]], meta: dict[str, Any]) -> Path:
+    return save_artifact(path, KIND, FORMAT_VERSION, {"features": list(FEATURES), "joints": joints}, meta)
+
+
+def anchor_shift(keypoints: np.ndarray, X: np.ndarray, gain: float) -> np.ndarray:
+    """Shift each curve by `gain` x (anchor angle - curve at the anchor phase): the anchor carries the
+    pilot's offset from the population (e.g. the per-subject hip-flexion offset) that no other input has."""
+    if gain == 0:
+        return keypoints
+    out = np.array(keypoints, dtype=float, copy=True)
+    phase, angle = X[:, FEATURES.index("anchor_phase")], X[:, FEATURES.index("anchor_angle_rad")]
+    for i, kp in enumerate(out):
+        try:
+            kp[:, 1] += gain * (angle[i] - float(KeypointSpline(kp)(phase[i])))
+        except KeypointError:
+            continue  # left for the safety filter to replace
+    return out
+
+
+class TrajectoryModel:
+    """Loaded artifact + safety filter. `joints` lists the joint types the artifact covers."""
+
+    def __init__(self, joints: dict[str, JointModel], limits: dict[str, JointLimits], meta: dict[str, Any]) -> None:
+        self.joints = joints
+        self.meta = meta
+        self.safety = SafetyFilter(limits)
+
+    @classmethod
+    def load(cls, path: Path, cfg: Config) -> TrajectoryModel:
+        payload, header = load_artifact(path, KIND, FORMAT_VERSION)
+        try:
+            if list(payload["features"]) != list(FEATURES):
+                raise ModelLoadError(f"{path}: model inputs {payload['features']} differ from {list(FEATURES)}"
+                                     " — retrain with `exo train trajectory`")
+            joints = {j: _unpack_joint(payload["joints"][j]) for j in JOINTS if j in payload["joints"]}
+        except ModelLoadError:
+            raise
+        except Exception as exc:  # wrong layout inside a valid file: incompatible, not a crash later
+            raise ModelLoadError(f"{path}: trajectory model payload is incompatible ({exc!r})"
+                                 " — retrain with `exo train trajectory`") from exc
+        if not joints:
+            raise ModelLoadError(f"{path}: the trajectory model covers no joint")
+        limits = {j: JointLimits.from_config(cfg, j) for j in JOINTS}
+        return cls(joints, limits, header.get("meta", {}))
+
+    def predict_raw(self, joint: JointName, X: np.ndarray) -> np.ndarray:
+        """Network key points (n, 12, 2), anchored (`anchor_gain`), before the safety filter."""
+        X = np.atleast_2d(X)
+        return anchor_shift(self.joints[joint].net.predict(X), X, self.joints[joint].anchor_gain)
+
+    def predict_linear(self, joint: JointName, X: np.ndarray) -> np.ndarray:
+        m = self.joints[joint]
+        return (np.atleast_2d(X) @ m.linear_coef + m.linear_intercept).reshape(-1, 12, 2)
+
+    def fallback(self, joint: JointName, speed_m_s: float) -> np.ndarray:
+        return self.joints[joint].population.keypoints(speed_m_s)
+
+    def make_safe(self, joint: JointName, keypoints: np.ndarray, speed_m_s: float, period_s: float,
+                  anchor: tuple[float, float]) -> FilterResult:
+        return self.safety.filter(joint, keypoints, period_s, anchor, self.fallback(joint, speed_m_s))
+
+    def generate(self, joint: JointName, X: np.ndarray, period_s: float) -> FilterResult:
+        """A safe trajectory for one input row (`FEATURES` order; its anchor is the continuity target)."""
+        x = np.atleast_2d(X)
+        anchor = (float(x[0, FEATURES.index("anchor_phase")]), float(x[0, FEATURES.index("anchor_angle_rad")]))
+        return self.make_safe(joint, self.predict_raw(joint, x)[0], float(x[0, FEATURES.index("speed_m_s")]),
+                              period_s, anchor)

@@ -1,0 +1,232 @@
+"""The key-point network: pilot, speed and the joint's current (phase, angle) -> 12 key points.
+
+One `KeypointRegressor` per joint type (both legs share it). A scikit-learn estimator (hyperparameters
+stored in `__init__`, `fit`/`predict`, `get_params`) so `GridSearchCV`/`GroupKFold` run on it directly.
+
+Valid by construction (the baseline's worst failures were key points swapping order):
+- phases: 11 logits -> softmax -> positive increments of at least `MIN_GAP`, summed -> phases rise
+  strictly from exactly 0 to exactly 1;
+- angles: 11 outputs, the 12th angle is the first one (the cycle closes).
+
+Angles are predicted absolutely (anchor-relative targets were tried: worse out of fold on the hips);
+continuity with the anchor is then enforced by `anchor_gain` in the generator (docs/trajectory.md).
+
+Training uses torch; inference runs the same forward pass in numpy from the exported weights (a few
+tens of µs per call on one core, no torch thread pool on the control path).
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+from sklearn.base import BaseEstimator, RegressorMixin
+from sklearn.preprocessing import StandardScaler
+from sklearn.utils.validation import check_array, check_is_fitted
+
+N_KEYPOINTS = 12  # the key-point scheme of services/trajectory/keypoints.py
+MIN_GAP = 1e-3  # smallest phase increment between key points (keypoints.MIN_PHASE_GAP)
+NEGATIVE_SLOPE = 0.01  # LeakyReLU, as the baseline
+# Input columns, in this order. sex: 1 = M, 0 = F. anchor = the joint's current (phase, angle in rad).
+FEATURES = ("age_years", "sex_male", "height_m", "mass_kg", "speed_m_s", "anchor_phase", "anchor_angle_rad")
+ANCHOR_PHASE = FEATURES.index("anchor_phase")
+
+
+def encode_inputs(X: np.ndarray, x_mean: np.ndarray, x_scale: np.ndarray) -> np.ndarray:
+    """Standardise the inputs; the anchor phase is periodic, so it enters as sin/cos instead."""
+    z = (X - x_mean) / x_scale
+    angle = 2 * np.pi * X[:, ANCHOR_PHASE]
+    return np.column_stack([np.delete(z, ANCHOR_PHASE, axis=1), np.sin(angle), np.cos(angle)])
+
+
+def decode_outputs(out: np.ndarray, angle_mean: np.ndarray, angle_scale: np.ndarray) -> np.ndarray:
+    """Raw network outputs (n, 22) -> key points (n, 12, 2) (the numpy twin of the training decode)."""
+    logits, angles = out[:, : N_KEYPOINTS - 1], out[:, N_KEYPOINTS - 1:]
+    e = np.exp(logits - logits.max(axis=1, keepdims=True))
+    inc = MIN_GAP + (1 - (N_KEYPOINTS - 1) * MIN_GAP) * e / e.sum(axis=1, keepdims=True)
+    phase = np.zeros((len(out), N_KEYPOINTS))
+    phase[:, 1:-1] = np.cumsum(inc, axis=1)[:, :-1]
+    phase[:, -1] = 1.0
+    angle = np.empty((len(out), N_KEYPOINTS))
+    angle[:, :-1] = angles * angle_scale + angle_mean
+    angle[:, -1] = angle[:, 0]
+    return np.stack([phase, angle], axis=2)
+
+
+def forward_numpy(weights: list[tuple[np.ndarray, np.ndarray]], h: np.ndarray) -> np.ndarray:
+    for i, (W, b) in enumerate(weights):
+        h = h @ W + b
+        if i < len(weights) - 1:
+            h = np.where(h > 0, h, NEGATIVE_SLOPE * h)
+    return h
+
+
+class KeypointRegressor(RegressorMixin, BaseEstimator):
+    """MLP from `FEATURES` (n, 7) to key points (n, 12, 2) = (phase in [0, 1], angle in rad).
+
+    `y` may be given as (n, 12, 2) or flattened (n, 24). The loss is the MSE of the key points, each
+    coordinate standardised per key point index (phase errors weighted by `phase_weight`).
+    """
+
+    def __init__(self, hidden: tuple[int, ...] = (64, 64, 64), lr: float = 1e-3, batch_size: int = 32,
+                 epochs: int = 150, weight_decay: float = 0.0, dropout: float = 0.0, phase_weight: float = 1.0,
+                 seed: int = 0, n_threads: int = 1, verbose: bool = False) -> None:
+        self.hidden = hidden
+        self.lr = lr
+        self.batch_size = batch_size
+        self.epochs = epochs
+        self.weight_decay = weight_decay
+        self.dropout = dropout
+        self.phase_weight = phase_weight
+        self.seed = seed
+        self.n_threads = n_threads
+        self.verbose = verbose
+
+    # --- validation -----------------------------------------------------------------------------
+    @staticmethod
+    def _check_y(y: Any, n: int) -> np.ndarray:
+        y = np.asarray(y, dtype=float)
+        if y.ndim == 2 and y.shape[1] == 2 * N_KEYPOINTS:
+            y = y.reshape(-1, N_KEYPOINTS, 2)
+        if y.shape != (n, N_KEYPOINTS, 2):
+            raise ValueError(f"y must be ({n}, {N_KEYPOINTS}, 2) or ({n}, {2 * N_KEYPOINTS}) key points, got {y.shape}")
+        if not np.isfinite(y).all():
+            raise ValueError("y holds non-finite key points")
+        if np.any(np.diff(y[:, :, 0], axis=1) <= 0):
+            raise ValueError("y: key point phases must rise strictly within every sample")
+        return y
+
+    def _check_x(self, X: Any) -> np.ndarray:
+        X = check_array(X, dtype=float, ensure_all_finite=True)
+        if X.shape[1] != len(FEATURES):
+            raise ValueError(f"X must have {len(FEATURES)} columns {FEATURES}, got {X.shape[1]}")
+        return X
+
+    # --- fit ------------------------------------------------------------------------------------
+    def fit(self, X: Any, y: Any, eval_set: tuple[Any, Any] | None = None) -> KeypointRegressor:
+        """Learn the network. `eval_set=(X_val, y_val)` also records `val_loss_curve_` per epoch."""
+        import torch
+        from tqdm.auto import tqdm
+
+        X = self._check_x(X)
+        y = self._check_y(y, len(X))
+        torch.manual_seed(self.seed)
+        rng = np.random.default_rng(self.seed)
+        threads = torch.get_num_threads()
+        torch.set_num_threads(self.n_threads)
+        try:
+            scaler = StandardScaler().fit(X)
+            self.x_mean_ = scaler.mean_.copy()
+            self.x_scale_ = np.where(scaler.scale_ > 0, scaler.scale_, 1.0)
+            self.angle_mean_ = y[:, :-1, 1].mean(axis=0)
+            self.angle_scale_ = np.maximum(y[:, :-1, 1].std(axis=0), 1e-6)
+            self.phase_scale_ = np.maximum(y[:, 1:-1, 0].std(axis=0), 1e-3)
+            net = self._build(torch)
+            opt = torch.optim.AdamW(net.parameters(), lr=self.lr, weight_decay=self.weight_decay)  # decoupled decay
+            Xt = torch.as_tensor(encode_inputs(X, self.x_mean_, self.x_scale_), dtype=torch.float32)
+            yt = torch.as_tensor(y, dtype=torch.float32)
+            val = None
+            if eval_set is not None:
+                Xv = self._check_x(eval_set[0])
+                val = (torch.as_tensor(encode_inputs(Xv, self.x_mean_, self.x_scale_), dtype=torch.float32),
+                       torch.as_tensor(self._check_y(eval_set[1], len(Xv)), dtype=torch.float32))
+            self.loss_curve_: list[float] = []
+            self.val_loss_curve_: list[float] = []
+            epochs = tqdm(range(self.epochs), desc="fit", leave=False, disable=not self.verbose)
+            for _ in epochs:
+                net.train()
+                order = torch.as_tensor(rng.permutation(len(Xt)))
+                total = 0.0
+                for start in range(0, len(order), self.batch_size):
+                    idx = order[start:start + self.batch_size]
+                    loss = self._loss(torch, net(Xt[idx]), yt[idx])
+                    opt.zero_grad()
+                    loss.backward()
+                    opt.step()
+                    total += float(loss.detach()) * len(idx)
+                self.loss_curve_.append(total / len(Xt))
+                if val is not None:
+                    net.eval()
+                    with torch.no_grad():
+                        self.val_loss_curve_.append(float(self._loss(torch, net(val[0]), val[1])))
+            self.weights_ = [(m.weight.detach().numpy().T.astype(np.float64).copy(),
+                              m.bias.detach().numpy().astype(np.float64).copy())
+                             for m in net if isinstance(m, torch.nn.Linear)]
+        finally:
+            torch.set_num_threads(threads)
+        self.n_features_in_ = X.shape[1]
+        return self
+
+    def _build(self, torch):
+        layers: list = []
+        width = len(FEATURES) + 1  # anchor phase enters as sin and cos
+        for h in self.hidden:
+            lin = torch.nn.Linear(width, h)
+            torch.nn.init.kaiming_normal_(lin.weight, a=NEGATIVE_SLOPE, nonlinearity="leaky_relu")  # He normal
+            torch.nn.init.zeros_(lin.bias)
+            layers += [lin, torch.nn.LeakyReLU(NEGATIVE_SLOPE)]
+            if self.dropout > 0:
+                layers.append(torch.nn.Dropout(self.dropout))
+            width = h
+        out = torch.nn.Linear(width, 2 * (N_KEYPOINTS - 1))
+        torch.nn.init.xavier_normal_(out.weight, gain=0.1)  # start near the mean key points
+        torch.nn.init.zeros_(out.bias)
+        return torch.nn.Sequential(*layers, out)
+
+    def _loss(self, torch, out, y):
+        """Key-point MSE in standardised units: phase per index by its spread, angles likewise."""
+        logits, angles = out[:, : N_KEYPOINTS - 1], out[:, N_KEYPOINTS - 1:]
+        inc = MIN_GAP + (1 - (N_KEYPOINTS - 1) * MIN_GAP) * torch.softmax(logits, dim=1)
+        phase = torch.cumsum(inc, dim=1)[:, :-1]  # interior phases 1..10
+        ps = torch.as_tensor(self.phase_scale_, dtype=torch.float32)
+        am = torch.as_tensor(self.angle_mean_, dtype=torch.float32)
+        ascale = torch.as_tensor(self.angle_scale_, dtype=torch.float32)
+        phase_err = ((phase - y[:, 1:-1, 0]) / ps) ** 2
+        angle_err = (angles - (y[:, :-1, 1] - am) / ascale) ** 2
+        return self.phase_weight * phase_err.mean() + angle_err.mean()
+
+    # --- predict --------------------------------------------------------------------------------
+    def predict(self, X: Any) -> np.ndarray:
+        """Key points (n, 12, 2): phases strictly increasing 0 -> 1, first angle == last angle."""
+        check_is_fitted(self, "weights_")
+        X = self._check_x(X)
+        return self.export().predict(X)
+
+    def score(self, X: Any, y: Any, sample_weight: Any = None) -> float:
+        """Negative standardised key-point MSE (higher is better, as scikit-learn expects)."""
+        pred = self.predict(X)
+        y = self._check_y(y, len(pred))
+        phase = ((pred[:, 1:-1, 0] - y[:, 1:-1, 0]) / self.phase_scale_) ** 2
+        angle = ((pred[:, :-1, 1] - y[:, :-1, 1]) / self.angle_scale_) ** 2
+        return -float(self.phase_weight * phase.mean() + angle.mean())
+
+    def export(self) -> KeypointNet:
+        """The fitted network as plain numpy arrays (what the artifact stores)."""
+        check_is_fitted(self, "weights_")
+        return KeypointNet(self.weights_, self.x_mean_, self.x_scale_, self.angle_mean_, self.angle_scale_)
+
+
+class KeypointNet:
+    """Inference-only twin of a fitted `KeypointRegressor`: numpy weights and scalers, picklable."""
+
+    def __init__(self, weights: list[tuple[np.ndarray, np.ndarray]], x_mean: np.ndarray, x_scale: np.ndarray,
+                 angle_mean: np.ndarray, angle_scale: np.ndarray) -> None:
+        self.weights = [(np.asarray(W, dtype=float), np.asarray(b, dtype=float)) for W, b in weights]
+        self.x_mean = np.asarray(x_mean, dtype=float)
+        self.x_scale = np.asarray(x_scale, dtype=float)
+        self.angle_mean = np.asarray(angle_mean, dtype=float)
+        self.angle_scale = np.asarray(angle_scale, dtype=float)
+        if self.weights[0][0].shape[0] != len(FEATURES) + 1 or self.weights[-1][0].shape[1] != 2 * (N_KEYPOINTS - 1):
+            raise ValueError("network weights do not match the key-point model's input/output layout")
+
+    def predict(self, X: np.ndarray) -> np.ndarray:
+        X = np.atleast_2d(np.asarray(X, dtype=float))
+        out = forward_numpy(self.weights, encode_inputs(X, self.x_mean, self.x_scale))
+        return decode_outputs(out, self.angle_mean, self.angle_scale)
+
+
+def make_inputs(age_years: float, sex: str, height_m: float, mass_kg: float, speed_m_s: float,
+                anchor_phase: float, anchor_angle_rad: float) -> np.ndarray:
+    """One input row in `FEATURES` order."""
+    return np.array([[age_years, 1.0 if sex == "M" else 0.0, height_m, mass_kg, speed_m_s,
+                      anchor_phase, anchor_angle_rad]])

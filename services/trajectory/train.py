@@ -1,0 +1,204 @@
+"""`exo train trajectory`: search, leave-subjects-out evaluation and the shipped artifact.
+
+Per joint type, on the cycles that have it (knee: every table; hips: the tables that have them):
+1. a small hyperparameter search around the baseline (3 x 64 LeakyReLU, He normal, Adam 1e-3, batch
+   32, 150 epochs, no dropout), each candidate scored by GroupKFold over `subject_key` — nobody is in
+   both training and test — on the evaluation protocol (evaluate.py) after the safety filter, which
+   also picks the anchor gain;
+2. the out-of-fold metrics of the chosen candidate and of both baselines, fitted on the same folds:
+   the leave-subjects-out numbers of the model card;
+3. the final fit on all cycles, saved to `<out>/trajectory.pt` with those metrics in its metadata.
+Fixed seeds throughout; `--report DIR` adds the JSON, the run log and PNG plots.
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from sklearn.linear_model import LinearRegression
+from sklearn.model_selection import GroupKFold
+from tqdm.auto import tqdm
+
+from services.trajectory.data import Cycles, cycles, training_anchor_phases, with_anchors
+from services.trajectory.evaluate import joint_report, score_joint
+from services.trajectory.generator import JointModel, TrajectoryModel, pack_joint, save_model
+from services.trajectory.model import FEATURES, KeypointRegressor
+from services.trajectory.population import PopulationMean
+from services.trajectory.safety import JointLimits
+from shared.config import Config
+from shared.gaitdata import load_tables
+from shared.keys import JOINTS
+from shared.log import get_logger
+
+BASELINE_PARAMS: dict[str, Any] = {"hidden": (64, 64, 64), "lr": 1e-3, "batch_size": 32, "epochs": 150,
+                                   "weight_decay": 0.0, "dropout": 0.0}
+# Around the baseline; small on purpose (the whole search must fit the 2-core training budget).
+SEARCH: dict[str, list[dict[str, Any]]] = {
+    "small": [{}, {"weight_decay": 1e-3, "dropout": 0.1}, {"hidden": (32, 32), "weight_decay": 1e-3}],
+    "large": [{}, {"weight_decay": 1e-4}],
+}
+ANCHOR_GAINS = (0.0, 0.25, 0.5, 0.75, 1.0)
+ANCHORS_PER_CYCLE_TARGET = 6000  # samples per joint: anchors per cycle = this / cycles, in [4, 40]
+N_SPLITS = 5
+
+
+class RunLog:
+    """Logfmt events on stderr plus the same events kept for the report (`train.log`)."""
+
+    def __init__(self) -> None:
+        self.log = get_logger("trajectory-train")
+        self.lines: list[str] = []
+
+    def __call__(self, event: str, **fields: Any) -> None:
+        self.log.info(event, **fields)
+        stamp = time.strftime("%Y-%m-%dT%H:%M:%S", time.gmtime())
+        self.lines.append(f"{stamp} {event} " + " ".join(f"{k}={v}" for k, v in fields.items()))
+
+
+def anchors_per_cycle(n_cycles: int) -> int:
+    return int(np.clip(ANCHORS_PER_CYCLE_TARGET // max(n_cycles, 1), 4, 40))
+
+
+def fit_joint(c: Cycles, params: dict[str, Any], seed: int, gain: float = 1.0,
+              eval_set: Cycles | None = None, verbose: bool = False) -> tuple[JointModel, KeypointRegressor, Any]:
+    """Network, population mean and linear baseline fitted on the cycles `c`."""
+    rng = np.random.default_rng(seed)
+    X, y, _ = with_anchors(c, training_anchor_phases(len(c), anchors_per_cycle(len(c)), rng))
+    val = None
+    if eval_set is not None:
+        Xv, yv, _ = with_anchors(eval_set, training_anchor_phases(len(eval_set), 4, rng))
+        val = (Xv, yv)
+    net = KeypointRegressor(**{**BASELINE_PARAMS, **params}, seed=seed, verbose=verbose).fit(X, y, eval_set=val)
+    pop = PopulationMean().fit(c.speed, c.curves, c.keypoints, c.joint)
+    linear = LinearRegression().fit(X, y.reshape(len(y), -1))
+    jm = JointModel(net.export(), pop, linear.coef_.T, linear.intercept_, gain)
+    return jm, net, linear
+
+
+def _concat(parts: list[dict[str, Any]]) -> dict[str, Any]:
+    out = {}
+    for k in parts[0]:
+        v = [p[k] for p in parts]
+        out[k] = sum(v) if np.isscalar(v[0]) else np.concatenate(v)
+    return out
+
+
+def cross_validate(c: Cycles, params: dict[str, Any], seed: int, limits: dict[str, JointLimits],
+                   bar: tqdm) -> dict[float, dict[str, Any]]:
+    """Out-of-fold scores (evaluation protocol) per anchor gain, folds = subjects held out."""
+    n_splits = min(N_SPLITS, len(set(c.groups)))
+    by_gain: dict[float, list[dict[str, Any]]] = {g: [] for g in ANCHOR_GAINS}
+    for fold, (tr, te) in enumerate(GroupKFold(n_splits).split(c.pilot, groups=c.groups)):
+        jm, _, _ = fit_joint(c.subset(tr), params, seed + fold)
+        for g in ANCHOR_GAINS:
+            jm.anchor_gain = g
+            tm = TrajectoryModel({c.joint: jm}, limits, {})
+            by_gain[g].append(score_joint(tm, c.joint, c.subset(te)))  # type: ignore[arg-type]
+        bar.update(1)
+    return {g: _concat(parts) for g, parts in by_gain.items()}
+
+
+def _mean(scores: dict[str, Any]) -> float:
+    return float(np.mean(scores["errors"]))
+
+
+def search_joint(c: Cycles, seed: int, limits: dict[str, JointLimits], log: RunLog,
+                 bar: tqdm) -> tuple[dict[str, Any], float, dict[str, Any], list[dict[str, Any]]]:
+    grid = SEARCH["small" if len(c) < 500 else "large"]
+    results = []
+    best: tuple[float, dict[str, Any], float, dict[str, Any]] | None = None
+    for cand in grid:
+        t0 = time.monotonic()
+        by_gain = cross_validate(c, cand, seed, limits, bar)
+        for g, scores in by_gain.items():
+            results.append({"params": _jsonable(cand), "anchor_gain": g, "oof_rel_rmse_mean": _mean(scores)})
+            if best is None or _mean(scores) < best[0]:
+                best = (_mean(scores), cand, g, scores)
+        log("candidate scored", joint=c.joint, params=_jsonable(cand),
+            best_gain_mean=round(min(_mean(s) for s in by_gain.values()), 5), seconds=round(time.monotonic() - t0, 1))
+    assert best is not None
+    return best[1], best[2], best[3], results
+
+
+def _jsonable(d: dict[str, Any]) -> dict[str, Any]:
+    return {k: list(v) if isinstance(v, tuple) else v for k, v in d.items()}
+
+
+def train(paths: list[Path], out_dir: Path, report_dir: Path | None, cfg: Config, seed: int = 0) -> dict[str, Any]:
+    log = RunLog()
+    started = time.monotonic()
+    df = load_tables(paths)
+    df = df[~df["is_group_mean"]].reset_index(drop=True)
+    limits = {j: JointLimits.from_config(cfg, j) for j in JOINTS}
+    data = {j: cycles(df, j) for j in JOINTS}
+    data = {j: c for j, c in data.items() if len(c) >= 2 and len(set(c.groups)) >= 2}
+    for j, c in data.items():
+        log("data", joint=j, subjects=len(set(c.groups)), **c.counts)
+    if not data:
+        raise ValueError("no joint has cycles from at least two subjects: nothing to train")
+    n_steps = sum(len(SEARCH["small" if len(c) < 500 else "large"]) * min(N_SPLITS, len(set(c.groups)))
+                  for c in data.values())
+    packed, loso, chosen, searches, losses, oof_scores = {}, {}, {}, {}, {}, {}
+    with tqdm(total=n_steps + len(data), desc="trajectory: search + final fit", file=sys.stderr) as bar:
+        for joint, c in data.items():
+            params, gain, scores, results = search_joint(c, seed, limits, log, bar)
+            loso[joint] = joint_report(scores)
+            chosen[joint] = {"params": _jsonable({**BASELINE_PARAMS, **params}), "anchor_gain": gain,
+                             "anchors_per_cycle": anchors_per_cycle(len(c))}
+            searches[joint] = results
+            oof_scores[joint] = scores
+            log("chosen", joint=joint, **chosen[joint], oof_mean=round(loso[joint]["rel_rmse_mean"], 5))
+            # loss curves: one held-out split of the chosen candidate (validation = unseen subjects)
+            t0 = time.monotonic()
+            jm, net, linear = fit_joint(c, params, seed, gain)
+            packed[joint] = pack_joint(jm.net, jm.population, linear, gain)
+            losses[joint] = {"train (final fit)": net.loss_curve_}
+            log("final fit", joint=joint, seconds=round(time.monotonic() - t0, 1),
+                samples=len(c) * anchors_per_cycle(len(c)))
+            bar.update(1)
+    if report_dir is not None:
+        for joint, c in data.items():  # validation loss on held-out subjects, for the loss plot
+            tr, te = next(GroupKFold(min(N_SPLITS, len(set(c.groups)))).split(c.pilot, groups=c.groups))
+            params = {k: tuple(v) if isinstance(v, list) else v for k, v in chosen[joint]["params"].items()}
+            _, net, _ = fit_joint(c.subset(tr), params, seed, eval_set=c.subset(te))
+            losses[joint].update({"train (fold 1)": net.loss_curve_, "held-out subjects (fold 1)": net.val_loss_curve_})
+    meta = {
+        "trained_on": [str(p) for p in paths],
+        "command": "exo train trajectory " + " ".join(f"--data {p}" for p in paths) + f" --seed {seed}",
+        "date": time.strftime("%Y-%m-%d", time.gmtime()),
+        "seed": seed,
+        "features": list(FEATURES),
+        "subjects": sorted({g for c in data.values() for g in c.groups}),
+        "cycles": {j: c.counts for j, c in data.items()},
+        "chosen": chosen,
+        "leave_subjects_out": loso,
+        "train_seconds": round(time.monotonic() - started, 1),
+        "attribution": "Schreiber & Moissenet 2019 Sci Data 6:111; Moissenet, Leboeuf & Armand 2019 Sci Rep 9:9510",
+    }
+    path = save_model(out_dir / cfg.models.trajectory, packed, meta)
+    log("saved", path=str(path), seconds=meta["train_seconds"])
+    summary = {"artifact": str(path), "train_seconds": meta["train_seconds"], "chosen": chosen,
+               "leave_subjects_out": loso}
+    if report_dir is not None:
+        _write_report(report_dir, summary, searches, losses, oof_scores, log)
+    return summary
+
+
+def _write_report(report_dir: Path, summary: dict[str, Any], searches: dict[str, Any], losses: dict[str, Any],
+                  oof_scores: dict[str, Any], log: RunLog) -> None:
+    from services.trajectory.plots import plot_joint, plot_losses
+
+    report_dir.mkdir(parents=True, exist_ok=True)
+    plots = [str(plot_losses(losses, report_dir))]
+    for joint, scores in oof_scores.items():
+        plots += [str(p) for p in plot_joint(scores, joint, report_dir, tag="_oof")]
+    report = {**summary, "search": searches, "plots": plots,
+              "loss_curves": {j: {k: [round(x, 6) for x in v] for k, v in c.items()} for j, c in losses.items()}}
+    (report_dir / "trajectory_report.json").write_text(json.dumps(report, indent=2, default=str))
+    (report_dir / "train.log").write_text("\n".join(log.lines) + "\n")
+
