@@ -7,6 +7,7 @@ every tool (replay, report, offline re-run, recover): one code path for finished
 
 from __future__ import annotations
 
+import io
 import json
 import struct
 import zlib
@@ -14,9 +15,12 @@ from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 
+import lz4.frame
 import zstandard
+from mcap.data_stream import ReadDataStream
 from mcap.exceptions import McapError
-from mcap.records import Attachment, Channel, Footer, Message, Metadata, Schema
+from mcap.opcode import Opcode
+from mcap.records import Attachment, Channel, Chunk, Footer, Message, Metadata, Schema
 from mcap.stream_reader import StreamReader
 
 # What a truncated or damaged tail raises inside the mcap reader.
@@ -24,6 +28,49 @@ _TRUNCATION_ERRORS = (
     McapError, EOFError, ValueError, KeyError, IndexError, UnicodeDecodeError, struct.error, zlib.error,
     zstandard.ZstdError, RuntimeError,
 )
+
+
+_RECORD = struct.Struct("<BQ")  # opcode, length
+_MESSAGE = struct.Struct("<HIQQ")  # channel id, sequence, log time, publish time
+
+
+def _decompress(chunk: Chunk) -> bytes:
+    if chunk.compression == "zstd":
+        data = zstandard.decompress(chunk.data, chunk.uncompressed_size)
+    elif chunk.compression == "lz4":
+        data = lz4.frame.decompress(chunk.data)
+    elif chunk.compression == "":
+        data = chunk.data
+    else:
+        raise McapError(f"unsupported chunk compression {chunk.compression!r}")
+    if len(data) != chunk.uncompressed_size:
+        raise McapError("chunk decompressed to the wrong size")
+    return data
+
+
+def chunk_records(chunk: Chunk) -> list[Channel | Schema | Message]:
+    """The records of one chunk. Same result as mcap's `breakup_chunk`, several times faster on
+    messages (one `struct` call each instead of a stream read per field): readers of long
+    recordings (offline re-run, report) spend most of their time here."""
+    data = _decompress(chunk)
+    out: list[Channel | Schema | Message] = []
+    pos, size = 0, len(data)
+    while pos < size:
+        opcode, length = _RECORD.unpack_from(data, pos)
+        pos += _RECORD.size
+        end = pos + length
+        if end > size:
+            raise McapError("chunk record runs past the end of its chunk")
+        if opcode == Opcode.MESSAGE:
+            channel_id, sequence, log_time, publish_time = _MESSAGE.unpack_from(data, pos)
+            out.append(Message(channel_id=channel_id, log_time=log_time, data=data[pos + _MESSAGE.size:end],
+                               publish_time=publish_time, sequence=sequence))
+        elif opcode == Opcode.CHANNEL:
+            out.append(Channel.read(ReadDataStream(io.BytesIO(data[pos:end]))))
+        elif opcode == Opcode.SCHEMA:
+            out.append(Schema.read(ReadDataStream(io.BytesIO(data[pos:end]))))
+        pos = end
+    return out
 
 
 @dataclass
@@ -43,30 +90,31 @@ def scan(path: str | Path, result: ScanResult | None = None) -> Iterator[tuple[C
     attachments and whether the file was complete. Never raises on a truncated tail."""
     result = result if result is not None else ScanResult()
     with open(path, "rb") as f:
-        reader = StreamReader(f, record_size_limit=1 << 30)
-        records = reader.records
+        records = StreamReader(f, emit_chunks=True, record_size_limit=1 << 30).records
         while True:
             try:
                 record = next(records)
+                inner = chunk_records(record) if isinstance(record, Chunk) else [record]
             except StopIteration:
                 return
             except _TRUNCATION_ERRORS as exc:
                 result.error = f"{type(exc).__name__}: {exc}" if str(exc) else type(exc).__name__
                 return
-            if isinstance(record, Message):
-                channel = result.channels.get(record.channel_id)
-                if channel is not None:
-                    yield channel, record
-            elif isinstance(record, Channel):
-                result.channels.setdefault(record.id, record)
-            elif isinstance(record, Schema):
-                result.schemas.setdefault(record.id, record)
-            elif isinstance(record, Metadata):
-                result.metadata.append(record)
-            elif isinstance(record, Attachment):
-                result.attachments.append(record)
-            elif isinstance(record, Footer):
-                result.complete = True
+            for item in inner:
+                if isinstance(item, Message):
+                    channel = result.channels.get(item.channel_id)
+                    if channel is not None:
+                        yield channel, item
+                elif isinstance(item, Channel):
+                    result.channels.setdefault(item.id, item)
+                elif isinstance(item, Schema):
+                    result.schemas.setdefault(item.id, item)
+                elif isinstance(item, Metadata):
+                    result.metadata.append(item)
+                elif isinstance(item, Attachment):
+                    result.attachments.append(item)
+                elif isinstance(item, Footer):
+                    result.complete = True
 
 
 @dataclass

@@ -4,13 +4,17 @@ records; key set, message counts and payloads come out the same."""
 from __future__ import annotations
 
 import collections
+import importlib.util
+import json
 import signal
 import time
 
+import msgspec
+import pytest
 from conftest import run_exo, set_args
 from helpers.recording import Alive, series, start_publisher, start_recorder
 
-from recorder.reader import read_all
+from recorder.reader import read_all, wall_minus_monotonic_ns
 from shared import keys
 
 
@@ -82,3 +86,190 @@ def test_replay_filters_keys(router, overrides, tmp_path):
     phases = {keys.gait_phase(leg) for leg in keys.LEGS}
     assert set(replayed) - {keys.health("replay"), keys.health("recorder")} == phases
     assert all(replayed[k] == original[k] for k in phases)
+
+
+# -- offline re-run -------------------------------------------------------------------------------
+# Tiny cores with the ServiceCore interface: the offline loop is generic, so they exercise it fully
+# (feedback between cores, ticks, freshness on the monotonic clock) while the real ones are written.
+LATENCY_NS = 2_000_000  # recorded reception 2 ms after the stamp
+
+
+class FakePhase:
+    name = "phase"
+    inputs = (keys.ALL_JOINT_STATES,)
+    tick_hz = None
+
+    def __init__(self, shift: float = 0.0) -> None:
+        self.shift, self.stale = shift, 0
+
+    def handle(self, key, msg, t_ns):
+        if msg.joint != "hip_flexion":
+            return []
+        fresh = 0 <= t_ns - msg.stamp_ns < 50_000_000  # the same clock as stamp_ns, or this fails
+        self.stale += not fresh
+        phase = (msg.position_rad + self.shift) % 1.0
+        return [(keys.gait_phase(msg.leg), {"leg": msg.leg, "phase": phase, "uncertainty": 0.01, "valid": fresh})]
+
+    def tick(self, t_ns):
+        return []
+
+    def health(self):
+        return {}
+
+
+class FakePeriod:
+    name = "period"
+    inputs = (keys.ALL_GAIT_PHASES,)
+    tick_hz = 2.0
+
+    def __init__(self) -> None:
+        self.phases = 0
+
+    def handle(self, key, msg, t_ns):
+        self.phases += 1
+        return []
+
+    def tick(self, t_ns):
+        # Encodes how many phase outputs reached it: proves the phase → period feedback.
+        period = 1.0 + self.phases / 1e4
+        return [(keys.GAIT_PERIOD, {"period_s": period, "std_s": 0.0, "prior_s": 1.0, "prior_std_s": 0.0,
+                                    "speed_m_s": 1.0})]
+
+    def health(self):
+        return {}
+
+
+class FakeTrajectory:
+    name = "trajectory"
+    inputs = (keys.GAIT_PERIOD, keys.ALL_GAIT_PHASES)
+    tick_hz = 50.0
+
+    def __init__(self) -> None:
+        self.phase, self.period = None, None
+
+    def handle(self, key, msg, t_ns):
+        if key == keys.GAIT_PERIOD:
+            self.period = msg.period_s
+        elif msg.leg == "left":
+            self.phase = msg.phase
+        return []
+
+    def tick(self, t_ns):
+        if self.phase is None or self.period is None:
+            return []
+        return [(keys.joint_setpoint("left", "knee_flexion"),
+                 {"leg": "left", "joint": "knee_flexion", "position_rad": self.phase * self.period,
+                  "velocity_rad_s": 0.0})]
+
+    def health(self):
+        return {}
+
+
+def _synthetic_recording(path, cfg, seconds=3.0, hz=100.0, recorded_shift=0.1, setpoint_bias=0.05):
+    """A recording as the recorder writes it: joint states (bridge), the old services' outputs."""
+    from recorder.writer import RecordingWriter
+    from shared.messages import GaitPhase, JointSetpoint, JointState, encode
+
+    mono0, offset = 10_000_000_000, 1_700_000_000_000_000_000
+    writer = RecordingWriter(path, cfg.record, {}, [], clock=lambda: (mono0 + offset, mono0))
+    writer.open_next()
+    n = int(seconds * hz)
+    for i in range(n):
+        stamp = mono0 + int(i * 1e9 / hz)
+        for leg in keys.LEGS:
+            pos = (i / hz) % 1.0
+            for joint in keys.JOINTS:
+                state = JointState(stamp_ns=stamp, source="bridge", seq=i, leg=leg, joint=joint, position_rad=pos,
+                                   velocity_rad_s=1.0)
+                writer.write(stamp + LATENCY_NS + offset, keys.joint_state(leg, joint), encode(state))
+            old = GaitPhase(stamp_ns=stamp + 3_000_000, source="phase", seq=i, leg=leg,
+                            phase=(pos + recorded_shift) % 1.0, uncertainty=0.0, valid=True)
+            writer.write(stamp + 4_000_000 + offset, keys.gait_phase(leg), encode(old))
+        if i % 2 == 0 and i > 0:
+            sp = JointSetpoint(stamp_ns=stamp, source="trajectory", seq=i // 2, leg="left", joint="knee_flexion",
+                               position_rad=0.0, velocity_rad_s=0.0)
+            writer.write(stamp + 1_000_000 + offset, keys.joint_setpoint("left", "knee_flexion"), encode(sp))
+    writer.close()
+    return n
+
+
+def _outputs(path):
+    messages, _ = read_all(path)
+    return [(m.log_time_ns, m.key, m.data) for m in messages if m.key in _OUTPUT_KEYS]
+
+
+_OUTPUT_KEYS = {keys.gait_phase("left"), keys.gait_phase("right"), keys.GAIT_PERIOD,
+                keys.joint_setpoint("left", "knee_flexion")}
+
+
+def test_offline_rerun_feeds_outputs_between_cores_deterministically(cfg, tmp_path):
+    from exo.offline import rerun
+
+    source = tmp_path / "run.mcap"
+    n = _synthetic_recording(source, cfg)
+    results = []
+    for name in ("a.mcap", "b.mcap"):
+        phase = FakePhase()
+        result = rerun(cfg, [source], tmp_path, tmp_path / name, cores=[phase, FakePeriod(), FakeTrajectory()],
+                       progress=False)
+        assert phase.stale == 0, "recorded inputs must arrive on the clock of their stamps"
+        results.append(result)
+    assert _outputs(tmp_path / "a.mcap") == _outputs(tmp_path / "b.mcap"), "not deterministic"
+
+    result = results[0]
+    by_key = {k.key: k for k in result.keys}
+    assert result.inputs == n * 6  # the joint states; the old services' outputs are replaced, not fed
+    assert by_key[keys.gait_phase("left")].recorded == n and by_key[keys.gait_phase("left")].rerun == n
+    assert abs(by_key[keys.gait_phase("left")].difference - 0.1) < 1e-6  # circular MAE of the 0.1 shift
+    setpoints = by_key[keys.joint_setpoint("left", "knee_flexion")]
+    assert setpoints.metric.startswith("RMS") and setpoints.difference > 0.1
+
+    # Feedback: each period message counts the phase outputs produced before it; the last period
+    # that trajectory saw went into its setpoints.
+    messages, found = read_all(tmp_path / "a.mcap")
+    periods = [json.loads(m.data) for m in messages if m.key == keys.GAIT_PERIOD]
+    assert len(periods) == 6  # 2 Hz ticks over 3 s of inputs, from the first input on
+    assert periods[0]["period_s"] == 1.0 and periods[-1]["period_s"] > 1.0 + 2 * 2.5 * 100 / 1e4 - 1e-9
+    assert [p["seq"] for p in periods] == list(range(6)) and {p["source"] for p in periods} == {"period"}
+    # The new file holds the outputs only, on the original clock offset (lines up with the original).
+    assert {m.key for m in messages} == _OUTPUT_KEYS
+    assert wall_minus_monotonic_ns(found) == 1_700_000_000_000_000_000
+    assert "offline" in result.describe() and "circular MAE" in result.describe()
+
+
+def test_offline_loop_with_one_core_matches_drive_offline(cfg, tmp_path):
+    from exo.offline import load_inputs, run_cores
+    from shared.service import drive_offline
+
+    source = tmp_path / "run.mcap"
+    _synthetic_recording(source, cfg, seconds=1.0)
+    recorded, _offset, _ = load_inputs([source])
+    inputs = [(r.t_ns, r.key, r.msg) for r in recorded if r.msg.source == "bridge"]
+    ours = [(t, k, msgspec.to_builtins(m)) for t, _c, k, m, _p in run_cores([FakePhase(0.3)], inputs)]
+    theirs = [(t, k, f) for t, k, f in drive_offline(FakePhase(0.3), inputs)]
+    assert len(ours) == len(theirs) > 0
+    assert [(t, k) for t, k, _ in ours] == [(t, k) for t, k, _ in theirs]
+    assert all({f: m[f] for f in fields} == fields for (_, _, m), (_, _, fields) in zip(ours, theirs, strict=True))
+
+
+REAL_CORES = all(importlib.util.find_spec(m) for m in ("services.phase.core", "services.period.core",
+                                                        "services.trajectory.core"))
+
+
+@pytest.mark.skipif(not REAL_CORES, reason="the phase/period/trajectory service cores are not all present yet")
+def test_exo_replay_offline_with_the_real_cores(router, overrides, cfg, tmp_path):
+    from exo.offline import OfflineError, build_cores
+
+    try:
+        build_cores(cfg, cfg.resolve(cfg.models.dir))
+    except OfflineError as exc:
+        pytest.skip(f"models not loadable here: {exc}")
+    source = tmp_path / "run.mcap"
+    _synthetic_recording(source, cfg, seconds=2.0)
+    out = tmp_path / "new.mcap"
+    done = run_exo(*set_args(overrides), "replay", str(source), "--offline", "--models",
+                   str(cfg.resolve(cfg.models.dir)), "--out", str(out), "--json", str(tmp_path / "s.json"))
+    assert done.returncode == 0, done.stderr[-3000:]
+    summary = json.loads((tmp_path / "s.json").read_text())
+    assert summary["inputs"] > 0 and out.exists()
+    assert {"phase", "period", "trajectory"} == set(summary["cores"])
