@@ -295,6 +295,9 @@ class Bridge:
             if self.estop_latched or self.leg_held(ch.leg):
                 self.node.count("suppressed")
                 return
+            if reference is None:  # position never measured: a step from it cannot be bounded
+                self.node.count("no_position")
+                return
             if ch.holding:
                 ch.holding = False
                 if "timeout" in ch.setpoint_faults:

@@ -53,9 +53,15 @@ def ensure_vcan0() -> None:
     subprocess.run(["ip", "link", "set", "up", "vcan0"], check=True)
 
 
+# Frame timestamps are wall-clock (the kernel's for udp/socketcan, the sender's for virtual); faults
+# carry the sender's CLOCK_MONOTONIC. Both are put on this process's time.monotonic() axis, so that
+# the order of bus frames and faults does not depend on how late a loaded machine delivers them.
+WALL_MINUS_MONO = time.time() - time.monotonic()
+
+
 @dataclass
 class Seen:
-    t: float  # time.monotonic() of arrival at the observer
+    t: float  # when the frame was on the bus, time.monotonic() axis
     frame: protocol.Frame | None
     msg: can.Message
 
@@ -72,8 +78,9 @@ class BusObserver(can.Listener):
             frame = protocol.decode(msg)
         except FrameError:
             frame = None
+        t = msg.timestamp - WALL_MINUS_MONO if msg.timestamp else time.monotonic()
         with self.lock:
-            self.frames.append(Seen(time.monotonic(), frame, msg))
+            self.frames.append(Seen(t, frame, msg))
 
     def of(self, kind: FrameKind, nodes=None, since: float = 0.0, until: float = float("inf")) -> list[Seen]:
         with self.lock:
@@ -115,7 +122,7 @@ class Rig:
         self.notifier = can.Notifier(self.obs_bus, [self.observer], timeout=0.1)
         self.tester = Node("tester", self.cfg)
         self.nodes.append(self.tester)
-        self.tester.subscribe(keys.FAULT, lambda m, k: self.faults_seen.append((time.monotonic(), m)))
+        self.tester.subscribe(keys.FAULT, lambda m, k: self.faults_seen.append((m.stamp_ns / 1e9, m)))
         self.tester.subscribe(keys.ALL_JOINT_STATES, lambda m, k: self.states.__setitem__((m.leg, m.joint), m))
         self.tester.subscribe(keys.ALL_HEALTH, lambda m, k: self.health.__setitem__(m.service, m))
         self.raw_setpoint = self.tester.session.declare_publisher(keys.joint_setpoint("left", "knee_flexion"))
