@@ -77,7 +77,8 @@ def test_fit_learns_and_numpy_export_matches(knee):
     net = pickle.loads(pickle.dumps(est.export()))
     np.testing.assert_allclose(net.predict(X), pred)
     # same seed, same result
-    np.testing.assert_allclose(KeypointRegressor(hidden=(32, 32), epochs=40, lr=3e-3, seed=0).fit(X, y).predict(X), pred)
+    again = KeypointRegressor(hidden=(32, 32), epochs=40, lr=3e-3, seed=0).fit(X, y)
+    np.testing.assert_allclose(again.predict(X), pred)
 
 
 def test_input_validation_names_the_problem(knee):
@@ -163,13 +164,13 @@ def test_missing_corrupt_and_incompatible_artifacts_fail_clearly(trained, tmp_pa
         TrajectoryModel.load(tmp_path / "nope.pt", cfg)
     good = (tmp / "models" / "trajectory.pt").read_bytes()
     (tmp_path / "cut.pt").write_bytes(good[:-100])
-    with pytest.raises(ModelLoadError, match="corrupt|checksum"):
+    with pytest.raises(ModelLoadError, match=r"corrupt|checksum"):
         TrajectoryModel.load(tmp_path / "cut.pt", cfg)
     save_artifact(tmp_path / "old.pt", KIND, FORMAT_VERSION + 1, {}, {})
     with pytest.raises(ModelLoadError, match="version"):
         TrajectoryModel.load(tmp_path / "old.pt", cfg)
-    save_artifact(tmp_path / "odd.pt", KIND, FORMAT_VERSION, {"features": list(FEATURES), "joints": {"knee_flexion": {}}},
-                  {})
+    odd = {"features": list(FEATURES), "joints": {"knee_flexion": {}}}
+    save_artifact(tmp_path / "odd.pt", KIND, FORMAT_VERSION, odd, {})
     with pytest.raises(ModelLoadError, match="incompatible"):
         TrajectoryModel.load(tmp_path / "odd.pt", cfg)
 

@@ -39,8 +39,7 @@ class JointModel:
 def pack_joint(net: KeypointNet, population: PopulationMean, linear: Any, anchor_gain: float) -> dict[str, Any]:
     return {
         "anchor_gain": float(anchor_gain),
-        "net": {"weights": [(W, b) for W, b in net.weights], "x_mean": net.x_mean, "x_scale": net.x_scale,
-                "angle_mean": net.angle_mean, "angle_scale": net.angle_scale},
+        "net": net.to_dict(),
         "population": {"speed_grid": population.speed_grid_, "curves": population.curves_,
                        "keypoints": population.keypoints_},
         "linear": {"coef": np.asarray(linear.coef_).T, "intercept": np.asarray(linear.intercept_)},

@@ -8,6 +8,11 @@ Valid by construction (the baseline's worst failures were key points swapping or
   strictly from exactly 0 to exactly 1;
 - angles: 11 outputs, the 12th angle is the first one (the cycle closes).
 
+Both are residuals on a speed prior learnt in `fit`: the speed-kernel mean of the training key points
+(phase logits and angles on a speed grid, interpolated). The output layer starts near zero, so an
+untrained or strongly regularised network predicts the population's key points for the speed; the
+network only has to learn how pilot and anchor move them (on 13-43 subjects that matters).
+
 Angles are predicted absolutely (anchor-relative targets were tried: worse out of fold on the hips);
 continuity with the anchor is then enforced by `anchor_gain` in the generator (docs/trajectory.md).
 
@@ -30,25 +35,63 @@ NEGATIVE_SLOPE = 0.01  # LeakyReLU, as the baseline
 # Input columns, in this order. sex: 1 = M, 0 = F. anchor = the joint's current (phase, angle in rad).
 FEATURES = ("age_years", "sex_male", "height_m", "mass_kg", "speed_m_s", "anchor_phase", "anchor_angle_rad")
 ANCHOR_PHASE = FEATURES.index("anchor_phase")
+SPEED = FEATURES.index("speed_m_s")
+_NON_PHASE = [i for i in range(len(FEATURES)) if i != ANCHOR_PHASE]
 
 
 def encode_inputs(X: np.ndarray, x_mean: np.ndarray, x_scale: np.ndarray) -> np.ndarray:
     """Standardise the inputs; the anchor phase is periodic, so it enters as sin/cos instead."""
-    z = (X - x_mean) / x_scale
+    z = np.empty((len(X), len(FEATURES) + 1))
+    z[:, :-2] = ((X - x_mean) / x_scale)[:, _NON_PHASE]
     angle = 2 * np.pi * X[:, ANCHOR_PHASE]
-    return np.column_stack([np.delete(z, ANCHOR_PHASE, axis=1), np.sin(angle), np.cos(angle)])
+    z[:, -2], z[:, -1] = np.sin(angle), np.cos(angle)
+    return z
 
 
-def decode_outputs(out: np.ndarray, angle_mean: np.ndarray, angle_scale: np.ndarray) -> np.ndarray:
-    """Raw network outputs (n, 22) -> key points (n, 12, 2) (the numpy twin of the training decode)."""
-    logits, angles = out[:, : N_KEYPOINTS - 1], out[:, N_KEYPOINTS - 1:]
+def phase_logits(phases: np.ndarray) -> np.ndarray:
+    """Inverse of the phase decoding: (n, 12) phases -> (n, 11) logits (up to a constant)."""
+    inc = (np.diff(phases, axis=1) - MIN_GAP) / (1 - (N_KEYPOINTS - 1) * MIN_GAP)
+    return np.log(np.maximum(inc, 1e-6))
+
+
+def fit_speed_prior(speed: np.ndarray, keypoints: np.ndarray, n_grid: int = 25, bandwidth: float = 0.1,
+                    min_neighbours: int = 20) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Speed grid, prior phase logits (g, 11) and prior angles (g, 11): kernel means of the key points."""
+    grid = np.linspace(speed.min(), speed.max(), n_grid) if np.ptp(speed) > 0 else speed[:1].copy()
+    k = min(min_neighbours, len(speed))
+    logits, angles = [], []
+    for v in grid:
+        dist = np.abs(speed - v)
+        bw = max(bandwidth, float(np.partition(dist, k - 1)[k - 1]))
+        w = np.exp(-0.5 * (dist / bw) ** 2)
+        mean = np.tensordot(w / w.sum(), keypoints, axes=1)
+        logits.append(phase_logits(mean[None, :, 0])[0])
+        angles.append(mean[:-1, 1])
+    return grid, np.stack(logits), np.stack(angles)
+
+
+def speed_prior(grid: np.ndarray, logits: np.ndarray, angles: np.ndarray, speed: np.ndarray) -> np.ndarray:
+    """Prior outputs (n, 22) at `speed`, linear on the grid, clamped outside it."""
+    table = np.hstack([logits, angles])
+    if len(grid) == 1:
+        return np.repeat(table, len(speed), axis=0)
+    v = np.clip(speed, grid[0], grid[-1])
+    i = np.clip(np.searchsorted(grid, v) - 1, 0, len(grid) - 2)
+    t = ((v - grid[i]) / (grid[i + 1] - grid[i]))[:, None]
+    return (1 - t) * table[i] + t * table[i + 1]
+
+
+def decode_outputs(out: np.ndarray, prior: np.ndarray, angle_scale: np.ndarray) -> np.ndarray:
+    """Network outputs (n, 22) + speed prior (n, 22) -> key points (n, 12, 2) (twin of the torch decode)."""
+    logits = out[:, : N_KEYPOINTS - 1] + prior[:, : N_KEYPOINTS - 1]
+    angles = out[:, N_KEYPOINTS - 1:] * angle_scale + prior[:, N_KEYPOINTS - 1:]
     e = np.exp(logits - logits.max(axis=1, keepdims=True))
     inc = MIN_GAP + (1 - (N_KEYPOINTS - 1) * MIN_GAP) * e / e.sum(axis=1, keepdims=True)
     phase = np.zeros((len(out), N_KEYPOINTS))
     phase[:, 1:-1] = np.cumsum(inc, axis=1)[:, :-1]
     phase[:, -1] = 1.0
     angle = np.empty((len(out), N_KEYPOINTS))
-    angle[:, :-1] = angles * angle_scale + angle_mean
+    angle[:, :-1] = angles
     angle[:, -1] = angle[:, 0]
     return np.stack([phase, angle], axis=2)
 
@@ -118,18 +161,21 @@ class KeypointRegressor(RegressorMixin, BaseEstimator):
             scaler = StandardScaler().fit(X)
             self.x_mean_ = scaler.mean_.copy()
             self.x_scale_ = np.where(scaler.scale_ > 0, scaler.scale_, 1.0)
-            self.angle_mean_ = y[:, :-1, 1].mean(axis=0)
-            self.angle_scale_ = np.maximum(y[:, :-1, 1].std(axis=0), 1e-6)
+            self.prior_speed_, self.prior_logits_, self.prior_angles_ = fit_speed_prior(X[:, SPEED], y)
+            prior = self._prior(X)
+            self.angle_scale_ = np.maximum((y[:, :-1, 1] - prior[:, N_KEYPOINTS - 1:]).std(axis=0), 1e-6)
             self.phase_scale_ = np.maximum(y[:, 1:-1, 0].std(axis=0), 1e-3)
             net = self._build(torch)
             opt = torch.optim.AdamW(net.parameters(), lr=self.lr, weight_decay=self.weight_decay)  # decoupled decay
             Xt = torch.as_tensor(encode_inputs(X, self.x_mean_, self.x_scale_), dtype=torch.float32)
             yt = torch.as_tensor(y, dtype=torch.float32)
+            pt = torch.as_tensor(prior, dtype=torch.float32)
             val = None
             if eval_set is not None:
                 Xv = self._check_x(eval_set[0])
                 val = (torch.as_tensor(encode_inputs(Xv, self.x_mean_, self.x_scale_), dtype=torch.float32),
-                       torch.as_tensor(self._check_y(eval_set[1], len(Xv)), dtype=torch.float32))
+                       torch.as_tensor(self._check_y(eval_set[1], len(Xv)), dtype=torch.float32),
+                       torch.as_tensor(self._prior(Xv), dtype=torch.float32))
             self.loss_curve_: list[float] = []
             self.val_loss_curve_: list[float] = []
             epochs = tqdm(range(self.epochs), desc="fit", leave=False, disable=not self.verbose)
@@ -139,7 +185,7 @@ class KeypointRegressor(RegressorMixin, BaseEstimator):
                 total = 0.0
                 for start in range(0, len(order), self.batch_size):
                     idx = order[start:start + self.batch_size]
-                    loss = self._loss(torch, net(Xt[idx]), yt[idx])
+                    loss = self._loss(torch, net(Xt[idx]), yt[idx], pt[idx])
                     opt.zero_grad()
                     loss.backward()
                     opt.step()
@@ -148,7 +194,7 @@ class KeypointRegressor(RegressorMixin, BaseEstimator):
                 if val is not None:
                     net.eval()
                     with torch.no_grad():
-                        self.val_loss_curve_.append(float(self._loss(torch, net(val[0]), val[1])))
+                        self.val_loss_curve_.append(float(self._loss(torch, net(val[0]), val[1], val[2])))
             self.weights_ = [(m.weight.detach().numpy().T.astype(np.float64).copy(),
                               m.bias.detach().numpy().astype(np.float64).copy())
                              for m in net if isinstance(m, torch.nn.Linear)]
@@ -173,16 +219,19 @@ class KeypointRegressor(RegressorMixin, BaseEstimator):
         torch.nn.init.zeros_(out.bias)
         return torch.nn.Sequential(*layers, out)
 
-    def _loss(self, torch, out, y):
+    def _prior(self, X: np.ndarray) -> np.ndarray:
+        return speed_prior(self.prior_speed_, self.prior_logits_, self.prior_angles_, X[:, SPEED])
+
+    def _loss(self, torch, out, y, prior):
         """Key-point MSE in standardised units: phase per index by its spread, angles likewise."""
-        logits, angles = out[:, : N_KEYPOINTS - 1], out[:, N_KEYPOINTS - 1:]
+        logits = out[:, : N_KEYPOINTS - 1] + prior[:, : N_KEYPOINTS - 1]
+        angles = out[:, N_KEYPOINTS - 1:]
+        target = (y[:, :-1, 1] - prior[:, N_KEYPOINTS - 1:]) / torch.as_tensor(self.angle_scale_, dtype=torch.float32)
         inc = MIN_GAP + (1 - (N_KEYPOINTS - 1) * MIN_GAP) * torch.softmax(logits, dim=1)
         phase = torch.cumsum(inc, dim=1)[:, :-1]  # interior phases 1..10
         ps = torch.as_tensor(self.phase_scale_, dtype=torch.float32)
-        am = torch.as_tensor(self.angle_mean_, dtype=torch.float32)
-        ascale = torch.as_tensor(self.angle_scale_, dtype=torch.float32)
         phase_err = ((phase - y[:, 1:-1, 0]) / ps) ** 2
-        angle_err = (angles - (y[:, :-1, 1] - am) / ascale) ** 2
+        angle_err = (angles - target) ** 2
         return self.phase_weight * phase_err.mean() + angle_err.mean()
 
     # --- predict --------------------------------------------------------------------------------
@@ -203,26 +252,37 @@ class KeypointRegressor(RegressorMixin, BaseEstimator):
     def export(self) -> KeypointNet:
         """The fitted network as plain numpy arrays (what the artifact stores)."""
         check_is_fitted(self, "weights_")
-        return KeypointNet(self.weights_, self.x_mean_, self.x_scale_, self.angle_mean_, self.angle_scale_)
+        return KeypointNet(self.weights_, self.x_mean_, self.x_scale_, self.angle_scale_, self.prior_speed_,
+                           self.prior_logits_, self.prior_angles_)
 
 
 class KeypointNet:
     """Inference-only twin of a fitted `KeypointRegressor`: numpy weights and scalers, picklable."""
 
     def __init__(self, weights: list[tuple[np.ndarray, np.ndarray]], x_mean: np.ndarray, x_scale: np.ndarray,
-                 angle_mean: np.ndarray, angle_scale: np.ndarray) -> None:
+                 angle_scale: np.ndarray, prior_speed: np.ndarray, prior_logits: np.ndarray,
+                 prior_angles: np.ndarray) -> None:
         self.weights = [(np.asarray(W, dtype=float), np.asarray(b, dtype=float)) for W, b in weights]
         self.x_mean = np.asarray(x_mean, dtype=float)
         self.x_scale = np.asarray(x_scale, dtype=float)
-        self.angle_mean = np.asarray(angle_mean, dtype=float)
         self.angle_scale = np.asarray(angle_scale, dtype=float)
+        self.prior_speed = np.asarray(prior_speed, dtype=float)
+        self.prior_logits = np.asarray(prior_logits, dtype=float)
+        self.prior_angles = np.asarray(prior_angles, dtype=float)
         if self.weights[0][0].shape[0] != len(FEATURES) + 1 or self.weights[-1][0].shape[1] != 2 * (N_KEYPOINTS - 1):
             raise ValueError("network weights do not match the key-point model's input/output layout")
 
     def predict(self, X: np.ndarray) -> np.ndarray:
         X = np.atleast_2d(np.asarray(X, dtype=float))
         out = forward_numpy(self.weights, encode_inputs(X, self.x_mean, self.x_scale))
-        return decode_outputs(out, self.angle_mean, self.angle_scale)
+        prior = speed_prior(self.prior_speed, self.prior_logits, self.prior_angles, X[:, SPEED])
+        return decode_outputs(out, prior, self.angle_scale)
+
+    def to_dict(self) -> dict[str, Any]:
+        """Plain arrays (the artifact payload); `KeypointNet(**d)` rebuilds it."""
+        return {"weights": list(self.weights), "x_mean": self.x_mean, "x_scale": self.x_scale,
+                "angle_scale": self.angle_scale, "prior_speed": self.prior_speed, "prior_logits": self.prior_logits,
+                "prior_angles": self.prior_angles}
 
 
 def make_inputs(age_years: float, sex: str, height_m: float, mass_kg: float, speed_m_s: float,

@@ -41,7 +41,7 @@ SHIFT_MAX = math.radians(10.0)
 CLAMP_MAX = math.radians(12.0)
 MARGIN = math.radians(1.0)
 COMPRESS_MIN = 0.6  # fast walking needs up to ~1.5x the configured acceleration bound (docs/trajectory.md)
-GRID = np.linspace(0.0, 1.0, 401)[:-1]  # 0.25 % of the cycle
+GRID = np.linspace(0.0, 1.0, 201)[:-1]  # 0.5 % of the cycle (the service clamps between samples too)
 _STEP = GRID[1] - GRID[0]
 
 

@@ -1,0 +1,299 @@
+"""TrajectoryCore driven directly with messages (no Zenoh, given clock), and the real process:
+`exo service trajectory` with a real router, fed profile/command/period/phase/states."""
+
+from __future__ import annotations
+
+import math
+import subprocess
+import time
+
+import numpy as np
+import pytest
+from conftest import exo_cmd, run_exo, set_args
+from helpers.trajectory_fixture import SHAPES, build_artifact
+
+from services.trajectory.core import TrajectoryCore
+from services.trajectory.keypoints import KeypointSpline
+from shared import keys
+from shared.artifact import ModelLoadError, save_artifact
+from shared.config import load_config
+from shared.keys import ALL_JOINTS, JOINTS, LEGS
+from shared.messages import GaitPeriod, GaitPhase, JointSetpoint, JointState, PilotProfile, Trajectory, WalkCommand
+
+MS = 1_000_000
+PERIOD = 1.2
+
+
+@pytest.fixture(scope="module")
+def model_dir(tmp_path_factory):
+    d = tmp_path_factory.mktemp("trajectory_model")
+    build_artifact(d, load_config(environ={}))
+    return d
+
+
+def header(t_ns: int) -> dict:
+    return {"stamp_ns": t_ns, "source": "test", "seq": 0}
+
+
+class Rig:
+    """Feeds a core the inputs of a walking pilot; positions follow the synthetic shapes."""
+
+    def __init__(self, core: TrajectoryCore) -> None:
+        self.core = core
+        self.t = 10_000 * MS
+        self.phase = {leg: 0.1 if leg == "left" else 0.6 for leg in LEGS}
+        self.cycle = {leg: 0 for leg in LEGS}
+        self.outputs: list[tuple[int, str, dict]] = []
+
+    def send(self, key: str, msg) -> None:
+        for k, f in self.core.handle(key, msg, self.t):
+            self.outputs.append((self.t, k, f))
+
+    def angle(self, joint: str, phase: float) -> float:
+        x, y = zip(*SHAPES[joint], strict=True)
+        return math.radians(float(np.interp(phase, x, y)))
+
+    def start(self, mode: str = "walk", speed: float = 0.8) -> None:
+        self.send(keys.PILOT_PROFILE, PilotProfile(**header(self.t), age_years=30, sex="F", height_m=1.7, mass_kg=62))
+        self.send(keys.GAIT_PERIOD, GaitPeriod(**header(self.t), period_s=PERIOD, std_s=0.05, prior_s=PERIOD,
+                                               prior_std_s=0.05, speed_m_s=speed))
+        self.send(keys.PILOT_COMMAND, WalkCommand(**header(self.t), mode=mode, speed_m_s=speed))
+
+    def feed(self, states: bool = True, phases: bool = True, legs=LEGS) -> None:
+        for leg in legs:
+            if states:
+                for joint in JOINTS:
+                    self.send(keys.joint_state(leg, joint), JointState(
+                        **header(self.t), leg=leg, joint=joint, position_rad=self.angle(joint, self.phase[leg]),
+                        velocity_rad_s=0.0))
+            if phases:
+                self.send(keys.gait_phase(leg), GaitPhase(**header(self.t), leg=leg, phase=self.phase[leg],
+                                                          uncertainty=0.01, valid=True, cycle=self.cycle[leg]))
+
+    def step(self, dt_ms: float = 5.0, **feed) -> list[tuple[str, dict]]:
+        self.t += int(dt_ms * MS)
+        for leg in LEGS:
+            p = self.phase[leg] + dt_ms / 1000 / PERIOD
+            self.cycle[leg] += p >= 1.0
+            self.phase[leg] = p % 1.0
+        self.feed(**feed)
+        out = self.core.tick(self.t)
+        for k, f in out:
+            JointSetpoint(**header(self.t), **f)  # every output is a valid message
+            self.outputs.append((self.t, k, f))
+        return out
+
+
+def setpoints(out) -> dict[str, dict]:
+    return {k: f for k, f in out if k.endswith("/setpoint")}
+
+
+def within_limits(core: TrajectoryCore, out) -> bool:
+    for f in setpoints(out).values():
+        lim = core.limits[f["joint"]]
+        inside = lim.position_min <= f["position_rad"] <= lim.position_max
+        if not (inside and abs(f["velocity_rad_s"]) <= lim.velocity_max):
+            return False
+    return True
+
+
+def test_missing_or_incomplete_artifact_is_refused(tmp_path, model_dir):
+    cfg = load_config(environ={})
+    with pytest.raises(ModelLoadError, match="missing"):
+        TrajectoryCore(cfg, tmp_path)
+    from services.trajectory.generator import FORMAT_VERSION, KIND
+    from shared.artifact import load_artifact
+
+    payload, _ = load_artifact(model_dir / cfg.models.trajectory, KIND, FORMAT_VERSION)
+    del payload["joints"]["hip_abduction"]
+    save_artifact(tmp_path / cfg.models.trajectory, KIND, FORMAT_VERSION, payload, {})
+    with pytest.raises(ModelLoadError, match="lacks"):
+        TrajectoryCore(cfg, tmp_path)
+
+
+def test_stand_holds_the_pose_and_estop_stops_streaming(model_dir):
+    core = TrajectoryCore(load_config(environ={}), model_dir)
+    rig = Rig(core)
+    rig.start(mode="stand")
+    rig.feed()
+    out = setpoints(rig.step())
+    assert len(out) == 6
+    for leg, joint in ALL_JOINTS:
+        f = out[keys.joint_setpoint(leg, joint)]
+        assert f["mode"] == "hold" and f["velocity_rad_s"] == 0.0
+    held = out[keys.joint_setpoint("left", "knee_flexion")]["position_rad"]
+    for _ in range(20):  # the joint moves, the hold stays where it was latched
+        out = setpoints(rig.step())
+    assert out[keys.joint_setpoint("left", "knee_flexion")]["position_rad"] == held
+    assert not any(k.startswith("exo/trajectory") for _, k, _ in rig.outputs), "no cycle generated while standing"
+    rig.send(keys.PILOT_COMMAND, WalkCommand(**header(rig.t), mode="estop"))
+    assert rig.step() == [] and rig.step() == []
+
+
+def test_walk_generates_trajectories_streams_tracking_setpoints_without_a_jump(model_dir):
+    cfg = load_config(environ={})
+    core = TrajectoryCore(cfg, model_dir)
+    rig = Rig(core)
+    rig.start(mode="stand")
+    rig.feed()
+    hold = setpoints(rig.step())
+    rig.send(keys.PILOT_COMMAND, WalkCommand(**header(rig.t), mode="walk", speed_m_s=0.8))
+    first = setpoints(rig.step())
+    trajectories = {k: f for _, k, f in rig.outputs if k.startswith("exo/trajectory")}
+    assert set(trajectories) == {keys.trajectory(leg, j) for leg, j in ALL_JOINTS}
+    for f in trajectories.values():
+        Trajectory(**header(0), **f)
+        assert len(f["position_rad"]) == cfg.trajectory.samples
+    for key, f in first.items():
+        assert f["mode"] == "track"
+        assert abs(f["position_rad"] - hold[key]["position_rad"]) < math.radians(1.0), "walking must start smoothly"
+    prev = first
+    for _ in range(400):  # 2 s: blends settle, cycles roll over
+        out = setpoints(rig.step())
+        assert within_limits(core, [(k, f) for k, f in out.items()])
+        for key, f in out.items():
+            step = abs(f["position_rad"] - prev[key]["position_rad"])
+            assert step < core.limits[f["joint"]].velocity_max * 0.005 * 1.5 + 1e-9, "setpoint jumped"
+        prev = out
+    regenerated = [k for t, k, _ in rig.outputs if k == keys.trajectory("left", "knee_flexion")]
+    assert len(regenerated) >= 2, "a new cycle must regenerate the trajectory"
+    assert core.counters["generated"] >= 12
+
+
+def test_setpoint_is_the_trajectory_at_extrapolated_phase_plus_lookahead(model_dir):
+    cfg = load_config(environ={})
+    core = TrajectoryCore(cfg, model_dir)
+    rig = Rig(core)
+    rig.start()
+    rig.feed()
+    for _ in range(220):  # 1.1 s: past the blend of the right leg's new cycle at 0.48 s
+        rig.step()
+    key = keys.trajectory("right", "hip_flexion")
+    traj = [f for _, k, f in rig.outputs if k == key][-1]
+    spline = KeypointSpline(np.column_stack([traj["knot_phase"], traj["knot_angle_rad"]]))
+    phase_msg_t, phase_msg = rig.t, rig.phase["right"]
+    rig.t += 7 * MS  # no new phase: the core extrapolates with the period
+    out = setpoints(core.tick(rig.t))
+    expected = (phase_msg + 0.007 / PERIOD + cfg.trajectory.lookahead_s / PERIOD) % 1.0
+    f = out[keys.joint_setpoint("right", "hip_flexion")]
+    assert rig.t - phase_msg_t == 7 * MS
+    assert f["position_rad"] == pytest.approx(float(spline(expected)), abs=1e-9)
+    assert f["velocity_rad_s"] == pytest.approx(float(spline.derivative(expected)) / PERIOD, abs=1e-9)
+
+
+def test_speed_change_blends_without_a_jump(model_dir):
+    core = TrajectoryCore(load_config(environ={}), model_dir)
+    rig = Rig(core)
+    rig.start(speed=0.5)
+    rig.feed()
+    for _ in range(150):
+        prev = setpoints(rig.step())
+    n_before = sum(k.startswith("exo/trajectory") for _, k, _ in rig.outputs)
+    rig.send(keys.PILOT_COMMAND, WalkCommand(**header(rig.t), mode="walk", speed_m_s=1.3))
+    for _ in range(60):
+        out = setpoints(rig.step())
+        for key, f in out.items():
+            assert abs(f["position_rad"] - prev[key]["position_rad"]) < math.radians(2.0)
+        prev = out
+    new = [f for _, k, f in rig.outputs if k.startswith("exo/trajectory")][n_before:]
+    assert len(new) >= 6 and all(f["speed_m_s"] == pytest.approx(1.3) for f in new[:6])
+
+
+def test_stale_inputs_never_drive_the_joints(model_dir):
+    core = TrajectoryCore(load_config(environ={}), model_dir)
+    rig = Rig(core)
+    rig.start()
+    rig.feed()
+    for _ in range(10):
+        rig.step()
+    for _ in range(15):  # phases stop arriving: 75 ms > 50 ms
+        out = setpoints(rig.step(phases=False))
+    assert all(f["mode"] == "hold" for f in out.values()) and core.counters["hold:stale_phase"] > 0
+    for _ in range(15):  # states stop too: nothing is streamed at all
+        out = rig.step(phases=False, states=False)
+    assert out == [] and core.counters["stale_state"] > 0
+    for _ in range(3):  # inputs return: walking resumes from the pose
+        out = setpoints(rig.step())
+    assert len(out) == 6 and all(f["mode"] == "track" for f in out.values())
+
+
+def test_no_period_means_hold(model_dir):
+    core = TrajectoryCore(load_config(environ={}), model_dir)
+    rig = Rig(core)
+    rig.send(keys.PILOT_COMMAND, WalkCommand(**header(rig.t), mode="walk", speed_m_s=0.8))
+    rig.feed()
+    out = setpoints(rig.step())
+    assert len(out) == 6 and all(f["mode"] == "hold" for f in out.values())
+    assert core.counters["hold:no_period"] > 0
+
+
+def test_service_process_streams_setpoints_at_control_rate_and_stops_on_estop(router, cfg, overrides, model_dir):
+    from shared.node import Node
+
+    # inputs at 25 Hz, setpoints must come at the 200 Hz tick (stale threshold widened to the input rate)
+    extra = {"models.dir": str(model_dir), "trajectory.stale_after_ms": 200.0}
+    args = [*set_args({**overrides, **extra}), "service", "trajectory", "--duration", "40"]
+    child = subprocess.Popen(exo_cmd(*args), stderr=subprocess.PIPE, text=True)
+    try:
+        with Node("tester", cfg) as node:
+            got: list[tuple[float, JointSetpoint]] = []
+            node.subscribe(keys.ALL_JOINT_SETPOINTS, lambda m, k: got.append((time.monotonic(), m)))
+            alive: set[str] = set()
+            node.session.liveliness().declare_subscriber(keys.ALL_ALIVE, lambda s: alive.add(str(s.key_expr)),
+                                                         history=True)
+            deadline = time.monotonic() + 60
+            while keys.alive("trajectory") not in alive and time.monotonic() < deadline:
+                assert child.poll() is None, child.stderr.read()
+                time.sleep(0.05)
+            pubs = {k: node.publisher(k) for k in (keys.PILOT_PROFILE, keys.PILOT_COMMAND, keys.GAIT_PERIOD)}
+            states = {lj: node.publisher(keys.joint_state(*lj)) for lj in ALL_JOINTS}
+            phases = {leg: node.publisher(keys.gait_phase(leg)) for leg in LEGS}
+            time.sleep(0.3)
+            pubs[keys.PILOT_PROFILE].put(age_years=30, sex="F", height_m=1.7, mass_kg=62)
+            pubs[keys.GAIT_PERIOD].put(period_s=PERIOD, std_s=0.05, prior_s=PERIOD, prior_std_s=0.05, speed_m_s=0.8)
+            pubs[keys.PILOT_COMMAND].put(mode="walk", speed_m_s=0.8)
+            t0 = time.monotonic()
+
+            def feed_for(seconds: float) -> None:
+                end = time.monotonic() + seconds
+                while time.monotonic() < end:
+                    phase = ((time.monotonic() - t0) / PERIOD) % 1.0
+                    for (leg, joint), pub in states.items():
+                        x, y = zip(*SHAPES[joint], strict=True)
+                        pub.put(leg=leg, joint=joint, position_rad=math.radians(float(np.interp(phase, x, y))),
+                                velocity_rad_s=0.0)
+                    for leg, pub in phases.items():
+                        pub.put(leg=leg, phase=phase, uncertainty=0.01, valid=True)
+                    time.sleep(0.04)
+
+            feed_for(1.0)
+            mark = time.monotonic()
+            n0 = len(got)
+            feed_for(2.0)
+            window = [m for t, m in got[n0:] if mark + 0.2 <= t <= mark + 1.8]
+            per_joint = len([m for m in window if m.leg == "left" and m.joint == "knee_flexion"]) / 1.6
+            # ~200/s on an idle machine; the bound only proves tick-driven streaming (> 2x the input rate)
+            # on a loaded shared CPU: rates belong in bench/, not in tests
+            assert 60 <= per_joint <= 230, f"{per_joint:.0f} setpoints/s per joint, expected ~200"
+            assert {(m.leg, m.joint) for m in window} == set(ALL_JOINTS)
+            assert any(m.mode == "track" for m in window)
+            cfg_limits = load_config(environ={})
+            for m in window:
+                lim = cfg_limits.limits(m.joint)
+                assert lim.position_min_rad <= m.position_rad <= lim.position_max_rad
+                assert abs(m.velocity_rad_s) <= lim.velocity_max_rad_s
+            pubs[keys.PILOT_COMMAND].put(mode="estop", speed_m_s=0.0)
+            feed_for(0.5)
+            n_stop = len(got)
+            feed_for(0.8)
+            assert len(got) == n_stop, "setpoints kept streaming after estop"
+            assert child.poll() is None
+    finally:
+        child.terminate()
+        assert child.wait(20) == 0
+
+
+def test_service_refuses_to_start_without_its_model(overrides, tmp_path):
+    result = run_exo(*set_args({**overrides, "models.dir": str(tmp_path)}), "service", "trajectory", "--duration", "5")
+    assert result.returncode == 2
+    assert "cannot start" in result.stderr and "trajectory.pt" in result.stderr
