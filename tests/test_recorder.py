@@ -51,18 +51,16 @@ def test_recorded_run_matches_publisher_counters_and_every_message_its_schema(ro
     assert len(paths) >= 2, f"expected rotation into several files, got {paths}"
     assert paths[1].name == "run-001.mcap"
     counts = counts_by_key(paths)
-    for name in ("pubA", "pubB"):
-        expected = expected_counts(last_health(paths, name))
-        assert expected[keys.CAN_RX] > 0 and f"exo/debug/{name}" in expected
-        for key, n in expected.items():
-            if key in (keys.CAN_RX, keys.trajectory("left", "knee_flexion")) or key.startswith("exo/joint/") \
-                    or key.startswith("exo/gait/"):
-                continue  # shared by both publishers: checked in total below
-            assert counts[key] == n, (key, counts[key], n)
-    shared_keys = {k for k in counts if k.startswith(("exo/joint/", "exo/gait/", "exo/can/", "exo/trajectory/"))}
-    totals = {k: sum(expected_counts(last_health(paths, n)).get(k, 0) for n in ("pubA", "pubB")) for k in shared_keys}
+    expected = {name: expected_counts(last_health(paths, name)) for name in ("pubA", "pubB")}
+    own = {name: {keys.health(name), f"exo/debug/{name}"} for name in expected}
+    for name, sent in expected.items():  # keys of one publisher
+        assert own[name] <= set(sent)
+        assert {k: counts[k] for k in own[name]} == {k: sent[k] for k in own[name]}
+    shared_keys = (set(expected["pubA"]) | set(expected["pubB"])) - own["pubA"] - own["pubB"]
+    totals = {k: expected["pubA"].get(k, 0) + expected["pubB"].get(k, 0) for k in shared_keys}
     assert totals == {k: counts[k] for k in shared_keys}
-    assert len([k for k in shared_keys if k.startswith("exo/joint/")]) == 6
+    assert len([k for k in shared_keys if k.startswith("exo/joint/")]) == 6 and keys.CAN_RX in shared_keys
+    assert set(counts) == shared_keys | own["pubA"] | own["pubB"] | {keys.health("recorder")}
 
     # Every file is finished (summary + footer), compressed, carries metadata and the config file.
     total_messages = 0
@@ -74,6 +72,7 @@ def test_recorded_run_matches_publisher_counters_and_every_message_its_schema(ro
             assert {c.compression for c in summary.chunk_indexes} == {"zstd"}
             total_messages += summary.statistics.message_count
             meta = {m.name: m.metadata for m in reader.iter_metadata()}
+            assert {s.name for s in summary.schemas.values()} >= {"exo.JointState", "exo.CanFrame", "exo.Health"}
             assert meta["software"]["version"] and len(meta["software"]["git_commit"]) >= 7
             assert json.loads(meta["config"]["json"])["record"]["chunk_size_kb"] == 16
             assert set(meta["models"]) == {"phase", "period", "trajectory"}
@@ -86,10 +85,13 @@ def test_recorded_run_matches_publisher_counters_and_every_message_its_schema(ro
         messages, found = read_all(path)
         offset = wall_minus_monotonic_ns(found)
         validators = {}
-        by_topic = {c.topic: c for c in found.channels.values() if not c.metadata}
+        by_topic = {c.topic: c for c in found.channels.values()}
         for m in messages:
             channel = by_topic[m.key]
             schema = channel_schema(found, channel)
+            if m.key == keys.PILOT_COMMAND:  # only malformed ones were sent: kept, on a marked channel
+                assert channel.metadata == {"malformed": "true"} and "type" not in schema
+                continue
             assert schema.get("type") == "object" or m.key.startswith("exo/debug/")
             validator = validators.get(m.key) or validators.setdefault(m.key, jsonschema.Draft202012Validator(schema))
             body = json.loads(m.data)
@@ -103,6 +105,7 @@ def test_recorded_run_matches_publisher_counters_and_every_message_its_schema(ro
     assert final["written"] == total_messages and final["files"] == len(paths)
     assert final["drops"] == 0 and final["lost"] == 0 and final["gaps"] == 0
     assert final["outside_contract"] == counts["exo/debug/pubA"] + counts["exo/debug/pubB"]
+    assert final["malformed"] == counts[keys.PILOT_COMMAND] > 0
 
 
 def test_sigkill_leaves_a_readable_file_and_recover_salvages_it(router, overrides, tmp_path):
@@ -210,3 +213,31 @@ def test_full_disk_is_a_fault_and_the_file_stays_readable(router, overrides, tmp
     # What reached the disk is intact: every message decodes and belongs to a known channel.
     assert all(json.loads(m.data)["source"] == "pubF" for m in messages if m.key.startswith("exo/joint/"))
     assert sum(1 for _ in scan(out)) == len(messages)
+
+
+def test_writer_rotates_on_time_and_compresses_with_lz4(cfg, tmp_path):
+    import msgspec
+
+    from recorder.writer import RecordingWriter
+    from shared.messages import GaitPeriod, encode
+
+    record = msgspec.structs.replace(cfg.record, compression="lz4", rotate_minutes=0.5 / 60)
+    writer = RecordingWriter(tmp_path / "t.mcap", record, {"software": {"version": "x"}}, [])
+    writer.open_next()
+    for i in range(3):
+        msg = GaitPeriod(stamp_ns=i, source="period", seq=i, period_s=1.0, std_s=0.1, prior_s=1.0, prior_std_s=0.1,
+                         speed_m_s=1.0)
+        if writer.rotate_due():
+            writer.rotate()
+        writer.write(1_000 + i, keys.GAIT_PERIOD, encode(msg))
+        time.sleep(0.6)
+    writer.close()
+    assert [p.name for p in writer.paths] == ["t.mcap", "t-001.mcap", "t-002.mcap"]
+    for i, path in enumerate(writer.paths):
+        with open(path, "rb") as f:
+            reader = make_reader(f)
+            summary = reader.get_summary()
+            assert {c.compression for c in summary.chunk_indexes} == {"lz4"}
+            assert [m.sequence for _s, _c, m in reader.iter_messages()] == [i]
+            meta = {m.name: m.metadata for m in reader.iter_metadata()}
+            assert meta["recording"]["file_index"] == str(i) and meta["recording"]["first_file"] == "t.mcap"

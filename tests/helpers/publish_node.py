@@ -3,8 +3,9 @@
     python publish_node.py ENDPOINT NAME SECONDS RATE_HZ
 
 Every `RATE_HZ` tick it publishes the six joint states, both legs' phases and one CAN frame; every
-tenth tick one trajectory and one untyped payload on a key outside the contract. Its final
-`exo/health/NAME` message carries `pub:<key>` for every key, the untyped one included.
+tenth tick one trajectory and one untyped payload on a key outside the contract; every 50th tick a
+malformed payload (schema violation) on `exo/pilot/command`. Its final `exo/health/NAME` message
+carries `pub:<key>` for every key, the untyped and malformed ones included.
 """
 
 import math
@@ -26,6 +27,7 @@ with Node(name, cfg) as node:
     can_rx = node.publisher(keys.CAN_RX)
     traj = node.publisher(keys.trajectory("left", "knee_flexion"))
     raw = node.session.declare_publisher(UNTYPED, congestion_control=zenoh.CongestionControl.BLOCK)
+    bad = node.session.declare_publisher(keys.PILOT_COMMAND, congestion_control=zenoh.CongestionControl.BLOCK)
     # Lossless transport, so that tests can compare recorded counts with these counters exactly.
     # (The system's own publishers use DROP on purpose: under CPU starvation Zenoh sheds samples
     # before they ever reach the recorder; the recorder counts those as sequence `gaps`.)
@@ -51,5 +53,8 @@ with Node(name, cfg) as node:
                      period_s=1.1, speed_m_s=0.6, cycle=i // 10)
             raw.put(f'{{"note": "untyped", "i": {i}}}'.encode())
             node.count(f"pub:{UNTYPED}")
+        if i % 50 == 0:
+            bad.put(b'{"stamp_ns": 1, "source": "x", "seq": 0, "mode": "fly"}')  # no such mode
+            node.count(f"pub:{keys.PILOT_COMMAND}")
         i += 1
         time.sleep(max(0.0, start + i * period - time.monotonic()))
