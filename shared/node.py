@@ -23,7 +23,21 @@ import zenoh
 from shared import keys, sdnotify
 from shared.config import Config
 from shared.log import get_logger
-from shared.messages import Health, Message, PayloadError, decode, encode, message_type, now_ns
+from shared.messages import (
+    CanFrame,
+    Fault,
+    GaitPhase,
+    Health,
+    JointSetpoint,
+    JointState,
+    Message,
+    PayloadError,
+    WalkCommand,
+    decode,
+    encode,
+    message_type,
+    now_ns,
+)
 from shared.zenoh_session import open_session
 
 # Log the first few malformed payloads of a key, then one in this many.
@@ -46,6 +60,21 @@ class RateMeter:
         return len(self._stamps) / (self.window_ns / 1e9)
 
 
+# Streams where a newer sample supersedes an older one: under congestion drop rather than stall the
+# publisher (a control loop must never block on the network). Everything else is an event that
+# must arrive (faults, pilot commands, periods, trajectories): block the publisher until it is sent.
+_STREAM_TYPES = (JointState, JointSetpoint, GaitPhase, CanFrame)
+
+
+def delivery(cls: type[Message]) -> dict[str, Any]:
+    if cls in _STREAM_TYPES:
+        priority = zenoh.Priority.REAL_TIME if cls is JointSetpoint else zenoh.Priority.INTERACTIVE_HIGH
+        return {"congestion_control": zenoh.CongestionControl.DROP, "priority": priority}
+    priority = zenoh.Priority.REAL_TIME if cls in (Fault, WalkCommand) else zenoh.Priority.DATA
+    return {"congestion_control": zenoh.CongestionControl.BLOCK, "priority": priority,
+            "reliability": zenoh.Reliability.RELIABLE}
+
+
 class TypedPublisher:
     """Publishes one message type on one key; fills the header and counts what it sent."""
 
@@ -54,9 +83,7 @@ class TypedPublisher:
         if cls is None or any(c in key for c in "*$"):
             raise ValueError(f"{key!r} is not a concrete key of the contract")
         self.key, self.cls, self.node = key, cls, node
-        self._pub = node.session.declare_publisher(
-            key, express=express, congestion_control=zenoh.CongestionControl.DROP
-        )
+        self._pub = node.session.declare_publisher(key, express=express, **delivery(cls))
         self._seq = 0
         self._lock = threading.Lock()
         self.rate = RateMeter()
