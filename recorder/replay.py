@@ -3,7 +3,8 @@
 Each payload goes out verbatim on its key, paced by the recorded receive times (log_time) divided
 by `rate`. The messages keep their recorded headers (`stamp_ns`, `source`, `seq`): a tool such as
 Foxglove or `exo report` sees exactly what was recorded, while a live service that checks
-freshness will (rightly) find them stale.
+freshness will (rightly) find them stale. With `restamp`, `stamp_ns` is set to the moment of
+publication (everything else unchanged), so live services accept the replayed inputs.
 """
 
 from __future__ import annotations
@@ -14,10 +15,12 @@ from collections.abc import Iterable
 from pathlib import Path
 from typing import Any
 
+import msgspec
 import zenoh
 from tqdm import tqdm
 
 from recorder.reader import RecordedMessage, read_all
+from shared.messages import now_ns
 
 
 def select(messages: Iterable[RecordedMessage], pattern: str | None) -> list[RecordedMessage]:
@@ -44,8 +47,20 @@ def load(paths: Iterable[str | Path]) -> list[RecordedMessage]:
     return messages
 
 
+def restamped(payload: bytes) -> bytes:
+    """The payload with `stamp_ns` = now (CLOCK_MONOTONIC); untouched if it has no stamp."""
+    try:
+        body = msgspec.json.decode(payload)
+    except msgspec.DecodeError:
+        return payload
+    if not isinstance(body, dict) or not isinstance(body.get("stamp_ns"), int):
+        return payload
+    body["stamp_ns"] = now_ns()
+    return msgspec.json.encode(body)
+
+
 def replay(session: zenoh.Session, messages: list[RecordedMessage], rate: float = 1.0, loop: bool = False,
-           should_stop=lambda: False, progress: bool = True) -> collections.Counter[str]:
+           should_stop=lambda: False, progress: bool = True, restamp: bool = False) -> collections.Counter[str]:
     """Publish `messages` with their recorded spacing / `rate` (rate <= 0: as fast as possible).
     Returns the number of messages published per key."""
     sent: collections.Counter[str] = collections.Counter()
@@ -66,7 +81,7 @@ def replay(session: zenoh.Session, messages: list[RecordedMessage], rate: float 
                 delay = start + (m.log_time_ns - first) / 1e9 / rate - time.monotonic()
                 if delay > 0:
                     time.sleep(delay)
-            publishers[m.key].put(m.data)
+            publishers[m.key].put(restamped(m.data) if restamp else m.data)
             sent[m.key] += 1
         if not loop:
             return sent

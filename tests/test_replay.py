@@ -69,14 +69,16 @@ def test_replay_reproduces_key_set_and_counts(router, overrides, tmp_path):
     assert f"replayed {sum(len(original[k]) for k in original)} messages" in done.stdout
 
 
-def test_replay_filters_keys(router, overrides, tmp_path):
+def test_replay_filters_keys_and_restamps(router, overrides, tmp_path):
     alive = Alive(router)
     first, second = tmp_path / "first.mcap", tmp_path / "second.mcap"
     _record(overrides, first, alive, "pubC", seconds=0.5)
     rec = start_recorder(overrides, second)
     try:
         assert alive.wait("recorder")
-        done = run_exo(*set_args(overrides), "replay", str(first), "--rate", "0", "--keys", "exo/gait/*/phase")
+        started = time.monotonic_ns()
+        done = run_exo(*set_args(overrides), "replay", str(first), "--rate", "0", "--keys", "exo/gait/*/phase",
+                       "--restamp")
         assert done.returncode == 0, done.stderr[-2000:]
         time.sleep(0.5)
     finally:
@@ -85,7 +87,10 @@ def test_replay_filters_keys(router, overrides, tmp_path):
     original, replayed = _by_key(first), _by_key(second)
     phases = {keys.gait_phase(leg) for leg in keys.LEGS}
     assert set(replayed) - {keys.health("replay"), keys.health("recorder")} == phases
-    assert all(replayed[k] == original[k] for k in phases)
+    for key in phases:
+        old, new = [json.loads(d) for d in original[key]], [json.loads(d) for d in replayed[key]]
+        assert all(n["stamp_ns"] > started > o["stamp_ns"] for o, n in zip(old, new, strict=True))
+        assert [{**o, "stamp_ns": 0} for o in old] == [{**n, "stamp_ns": 0} for n in new]
 
 
 # -- offline re-run -------------------------------------------------------------------------------

@@ -13,6 +13,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--rate", type=float, default=1.0, help="speed factor (2 = twice as fast; 0 = as fast as possible)")
     p.add_argument("--keys", metavar="PATTERN", help="only keys matching this key expression, e.g. 'exo/joint/**'")
     p.add_argument("--loop", action="store_true", help="start again at the end (until Ctrl-C)")
+    p.add_argument("--restamp", action="store_true",
+                   help="set stamp_ns to the time of publication, so live services accept the messages as fresh")
     p.add_argument("--offline", action="store_true", help="re-run the services on the recorded inputs (no Zenoh)")
     p.add_argument("--models", metavar="DIR", help="(--offline) model directory (default: the configured one)")
     p.add_argument("--out", metavar="NEW.mcap", help="(--offline) where to write the re-run outputs")
@@ -47,7 +49,8 @@ def run(args: argparse.Namespace) -> int:
     with Node("replay", cfg) as node:
         node.install_signal_handlers()
         node.start_health()
-        sent = replay(node.session, messages, args.rate, args.loop, should_stop=lambda: node.stopping)
+        sent = replay(node.session, messages, args.rate, args.loop, should_stop=lambda: node.stopping,
+                      restamp=args.restamp)
         for key, n in sent.items():
             node.count(f"replayed:{key}", n)
     print(f"replayed {sum(sent.values())} messages on {len(sent)} keys")
