@@ -4,8 +4,10 @@ records; key set, message counts and payloads come out the same."""
 from __future__ import annotations
 
 import collections
+import importlib
 import importlib.util
 import json
+import math
 import signal
 import time
 
@@ -170,25 +172,36 @@ class FakeTrajectory:
         return {}
 
 
-def _synthetic_recording(path, cfg, seconds=3.0, hz=100.0, recorded_shift=0.1, setpoint_bias=0.05):
-    """A recording as the recorder writes it: joint states (bridge), the old services' outputs."""
+def _synthetic_recording(path, cfg, seconds=3.0, hz=100.0, recorded_shift=0.1):
+    """A recording as the recorder writes it: pilot profile and command, joint states of a walk
+    (bridge, 1.1 s cycles within the joint limits), the old services' phases and setpoints."""
     from recorder.writer import RecordingWriter
-    from shared.messages import GaitPhase, JointSetpoint, JointState, encode
+    from shared.messages import GaitPhase, JointSetpoint, JointState, PilotProfile, WalkCommand, encode
 
     mono0, offset = 10_000_000_000, 1_700_000_000_000_000_000
+    amplitude = {"hip_flexion": (0.2, 0.35), "hip_abduction": (0.0, 0.05), "knee_flexion": (0.6, 0.5)}
     writer = RecordingWriter(path, cfg.record, {}, [], clock=lambda: (mono0 + offset, mono0))
     writer.open_next()
+    pilot = PilotProfile(stamp_ns=mono0, source="cli", seq=0, age_years=30, sex="F", height_m=1.7, mass_kg=65)
+    walk = WalkCommand(stamp_ns=mono0, source="cli", seq=0, mode="walk", speed_m_s=1.0)
+    writer.write(mono0 + offset, keys.PILOT_PROFILE, encode(pilot))
+    writer.write(mono0 + offset, keys.PILOT_COMMAND, encode(walk))
     n = int(seconds * hz)
     for i in range(n):
-        stamp = mono0 + int(i * 1e9 / hz)
+        stamp = mono0 + 1_000_000 + int(i * 1e9 / hz)
         for leg in keys.LEGS:
-            pos = (i / hz) % 1.0
+            cycle = (i / hz / 1.1 + (0.5 if leg == "right" else 0.0)) % 1.0
             for joint in keys.JOINTS:
+                mean, amp = amplitude[joint]
+                pos = mean + amp * math.sin(2 * math.pi * cycle)
+                vel = amp * 2 * math.pi / 1.1 * math.cos(2 * math.pi * cycle)
                 state = JointState(stamp_ns=stamp, source="bridge", seq=i, leg=leg, joint=joint, position_rad=pos,
-                                   velocity_rad_s=1.0)
+                                   velocity_rad_s=vel)
                 writer.write(stamp + LATENCY_NS + offset, keys.joint_state(leg, joint), encode(state))
+                if joint == "hip_flexion":
+                    hip = pos
             old = GaitPhase(stamp_ns=stamp + 3_000_000, source="phase", seq=i, leg=leg,
-                            phase=(pos + recorded_shift) % 1.0, uncertainty=0.0, valid=True)
+                            phase=(hip + recorded_shift) % 1.0, uncertainty=0.0, valid=True)
             writer.write(stamp + 4_000_000 + offset, keys.gait_phase(leg), encode(old))
         if i % 2 == 0 and i > 0:
             sp = JointSetpoint(stamp_ns=stamp, source="trajectory", seq=i // 2, leg="left", joint="knee_flexion",
@@ -257,12 +270,50 @@ def test_offline_loop_with_one_core_matches_drive_offline(cfg, tmp_path):
     assert all({f: m[f] for f in fields} == fields for (_, _, m), (_, _, fields) in zip(ours, theirs, strict=True))
 
 
+def _real_cores_where_they_load(cfg):
+    """Each service's real core where its module and model load here, else its stand-in."""
+    from exo.offline import CORES
+
+    cores, real = [], []
+    for (module, name), fake in zip(CORES, (FakePhase, FakePeriod, FakeTrajectory), strict=True):
+        try:
+            core = getattr(importlib.import_module(module), name)(cfg, cfg.resolve(cfg.models.dir))
+            real.append(core.name)
+        except (ImportError, RuntimeError):  # absent module, ModelLoadError
+            core = fake()
+        cores.append(core)
+    return cores, real
+
+
+def test_offline_rerun_with_the_real_cores_that_load(cfg, tmp_path):
+    from exo.offline import rerun
+
+    if not _real_cores_where_they_load(cfg)[1]:
+        pytest.skip("no real service core loads here (models/ lacks trained artifacts)")
+    source = tmp_path / "run.mcap"
+    _synthetic_recording(source, cfg, seconds=3.0)
+    outputs = []
+    for name in ("a.mcap", "b.mcap"):
+        cores, real = _real_cores_where_they_load(cfg)
+        result = rerun(cfg, [source], cfg.resolve(cfg.models.dir), tmp_path / name, cores=cores, progress=False)
+        outputs.append(_all_outputs(tmp_path / name))
+    assert outputs[0] == outputs[1] and outputs[0], "the re-run must be deterministic and produce outputs"
+    sources = {json.loads(data)["source"] for _t, _k, data in outputs[0]}
+    assert set(real) <= sources, f"a real core produced nothing: {real} vs {sources}"
+    assert result.inputs > 0
+
+
+def _all_outputs(path):
+    messages, _ = read_all(path)
+    return [(m.log_time_ns, m.key, m.data) for m in messages]
+
+
 REAL_CORES = all(importlib.util.find_spec(m) for m in ("services.phase.core", "services.period.core",
                                                         "services.trajectory.core"))
 
 
 @pytest.mark.skipif(not REAL_CORES, reason="the phase/period/trajectory service cores are not all present yet")
-def test_exo_replay_offline_with_the_real_cores(router, overrides, cfg, tmp_path):
+def test_exo_replay_offline_with_the_real_cores(overrides, cfg, tmp_path):
     from exo.offline import OfflineError, build_cores
 
     try:
@@ -276,5 +327,17 @@ def test_exo_replay_offline_with_the_real_cores(router, overrides, cfg, tmp_path
                    str(cfg.resolve(cfg.models.dir)), "--out", str(out), "--json", str(tmp_path / "s.json"))
     assert done.returncode == 0, done.stderr[-3000:]
     summary = json.loads((tmp_path / "s.json").read_text())
-    assert summary["inputs"] > 0 and out.exists()
+    assert summary["inputs"] > 0 and summary["outputs"] > 0 and out.exists()
     assert {"phase", "period", "trajectory"} == set(summary["cores"])
+
+
+def test_exo_replay_offline_without_models_says_why(overrides, cfg, tmp_path):
+    source = tmp_path / "run.mcap"
+    _synthetic_recording(source, cfg, seconds=0.2)
+    empty = tmp_path / "no-models"
+    empty.mkdir()
+    done = run_exo(*set_args(overrides), "replay", str(source), "--offline", "--models", str(empty),
+                   "--out", str(tmp_path / "new.mcap"))
+    assert done.returncode == 2
+    assert "exo replay --offline:" in done.stderr and ("missing" in done.stderr or "not available" in done.stderr)
+    assert "Traceback" not in done.stderr and not (tmp_path / "new.mcap").exists()

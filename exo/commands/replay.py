@@ -27,14 +27,20 @@ def run(args: argparse.Namespace) -> int:
 
     cfg = config_from_args(args)
     if args.offline:
+        import sys
         from pathlib import Path
 
-        from exo.offline import rerun
+        from exo.offline import OfflineError, rerun
 
         if not args.out:
-            raise SystemExit("exo replay --offline needs --out NEW.mcap")
+            print("exo replay --offline needs --out NEW.mcap", file=sys.stderr)
+            return 2
         models = Path(args.models) if args.models else cfg.resolve(cfg.models.dir)
-        result = rerun(cfg, args.files, models, Path(args.out))
+        try:
+            result = rerun(cfg, args.files, models, Path(args.out))
+        except OfflineError as exc:
+            print(f"exo replay --offline: {exc}", file=sys.stderr)
+            return 2
         print(result.describe())
         if args.json:
             Path(args.json).write_text(json.dumps(result.to_dict(), indent=2))
