@@ -1,10 +1,16 @@
 """Recorder throughput: real publisher processes flood a real router while `exo record` writes to disk.
 
-    .venv/bin/python bench/bench_recorder.py --seconds 10 [--rate 25000] [--publishers 2]
+    .venv/bin/python bench/bench_recorder.py --seconds 10 [--rate 25000] [--publishers 1] [--qos block]
+    .venv/bin/python bench/bench_recorder.py --offline --seconds 60
 
 `msgs_per_s` is messages in the finished file divided by the span of their receive times;
 `drops` is everything published but not in the file (queue overflow, write loss or transport),
 so 0 means nothing was lost anywhere. `bench_recorder()` returns the same dict for `exo bench`.
+
+`--offline` times `exo replay --offline` on a synthetic walk of `--seconds` (joint states at
+`rates.sim_joint_hz` on six joints): with the real service cores when they all load, otherwise with
+stand-ins that consume the same inputs and produce outputs at the real rates (so the number is the
+framework's own cost: reading, decoding, the event loop, validation and writing).
 """
 
 from __future__ import annotations
@@ -123,6 +129,88 @@ def bench_recorder(seconds: float = 10.0, rate_hz: float = 25_000.0, publishers:
     }
 
 
+class _StandIn:
+    """Consumes a service's inputs and emits outputs at its real rate (no model)."""
+
+    def __init__(self, name: str, inputs: tuple[str, ...], tick_hz: float | None) -> None:
+        self.name, self.inputs, self.tick_hz = name, inputs, tick_hz
+        self.positions: dict[tuple[str, str], float] = {}
+
+    def handle(self, key: str, msg: Any, t_ns: int) -> list[tuple[str, dict]]:
+        if self.name != "phase" or not key.endswith("/state"):
+            return []
+        self.positions[(msg.leg, msg.joint)] = msg.position_rad
+        if msg.joint != "knee_flexion":
+            return []
+        return [(keys.gait_phase(msg.leg), {"leg": msg.leg, "phase": (t_ns / 1.1e9) % 1.0, "uncertainty": 0.05,
+                                            "valid": True})]
+
+    def tick(self, t_ns: int) -> list[tuple[str, dict]]:
+        if self.name == "period":
+            return [(keys.GAIT_PERIOD, {"period_s": 1.1, "std_s": 0.05, "prior_s": 1.1, "prior_std_s": 0.1,
+                                        "speed_m_s": 1.0})]
+        if self.name == "trajectory":
+            return [(keys.joint_setpoint(leg, joint), {"leg": leg, "joint": joint, "position_rad": 0.1,
+                                                       "velocity_rad_s": 0.0, "mode": "track"})
+                    for leg, joint in keys.ALL_JOINTS]
+        return []
+
+    def health(self) -> dict[str, Any]:
+        return {}
+
+
+def _synthetic_walk(path: Path, cfg: Any, seconds: float) -> int:
+    from recorder.writer import RecordingWriter
+    from shared.messages import PilotProfile, WalkCommand
+
+    hz = cfg.rates.sim_joint_hz
+    mono0 = now_ns()
+    offset = time.time_ns() - mono0
+    writer = RecordingWriter(path, cfg.record, {}, [], clock=lambda: (mono0 + offset, mono0))
+    writer.open_next()
+    writer.write(mono0 + offset, keys.PILOT_PROFILE, encode(PilotProfile(
+        stamp_ns=mono0, source="cli", seq=0, age_years=30, sex="F", height_m=1.7, mass_kg=65)))
+    writer.write(mono0 + offset, keys.PILOT_COMMAND, encode(WalkCommand(
+        stamp_ns=mono0, source="cli", seq=0, mode="walk", speed_m_s=1.0)))
+    amplitude = {"hip_flexion": (0.2, 0.35), "hip_abduction": (0.0, 0.05), "knee_flexion": (0.6, 0.5)}
+    n = 0
+    for i in range(int(seconds * hz)):
+        stamp = mono0 + 1_000_000 + int(i * 1e9 / hz)
+        for leg, joint in keys.ALL_JOINTS:
+            cycle = (i / hz / 1.1 + (0.5 if leg == "right" else 0.0)) % 1.0
+            mean, amp = amplitude[joint]
+            state = JointState(stamp_ns=stamp, source="bridge", seq=i, leg=leg, joint=joint,
+                               position_rad=mean + amp * math.sin(2 * math.pi * cycle),
+                               velocity_rad_s=amp * 2 * math.pi / 1.1 * math.cos(2 * math.pi * cycle))
+            writer.write(stamp + 500_000 + offset, keys.joint_state(leg, joint), encode(state))
+            n += 1
+    writer.close()
+    return n
+
+
+def bench_offline(seconds: float = 60.0) -> dict[str, Any]:
+    """Wall time of the offline re-run of a `seconds`-long recording."""
+    from exo.offline import OfflineError, build_cores, rerun
+
+    cfg = load_config(environ={})
+    models = cfg.resolve(cfg.models.dir)
+    try:
+        cores, kind = build_cores(cfg, models), "real"
+    except OfflineError as exc:
+        cores, kind = [
+            _StandIn("phase", (keys.ALL_JOINT_STATES, keys.GAIT_PERIOD), 20.0),
+            _StandIn("period", (keys.ALL_GAIT_PHASES, keys.PILOT_PROFILE, keys.PILOT_COMMAND), 1.0),
+            _StandIn("trajectory", (keys.PILOT_PROFILE, keys.PILOT_COMMAND, keys.GAIT_PERIOD, keys.ALL_GAIT_PHASES,
+                                    keys.ALL_JOINT_STATES), cfg.rates.control_hz),
+        ], f"stand-ins (real cores unavailable: {exc})"
+    with tempfile.TemporaryDirectory() as tmp:
+        source = Path(tmp) / "walk.mcap"
+        n = _synthetic_walk(source, cfg, seconds)
+        result = rerun(cfg, [source], models, Path(tmp) / "rerun.mcap", cores=cores, progress=False)
+    return {"recorded_s": result.recorded_s, "wall_s": result.wall_s, "inputs": n, "outputs": result.outputs,
+            "realtime_factor": result.recorded_s / result.wall_s, "cores": kind}
+
+
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--seconds", type=float, default=10.0, help="how long the publishers send")
@@ -130,11 +218,15 @@ def main() -> int:
     parser.add_argument("--publishers", type=int, default=1, help="publisher processes")
     parser.add_argument("--qos", choices=["block", "control"], default="block",
                         help="block: batched, back-pressured publishers; control: the system's express/DROP ones")
+    parser.add_argument("--offline", action="store_true", help="time the offline re-run instead")
     parser.add_argument("--publish", nargs=5, help=argparse.SUPPRESS)
     args = parser.parse_args()
     if args.publish:
         endpoint, name, seconds, rate, qos = args.publish
         print(json.dumps(publish(endpoint, name, float(seconds), float(rate), qos)))
+        return 0
+    if args.offline:
+        print(json.dumps(bench_offline(args.seconds), indent=2))
         return 0
     print(json.dumps(bench_recorder(args.seconds, args.rate, args.publishers, args.qos), indent=2))
     return 0
