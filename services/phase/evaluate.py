@@ -1,0 +1,162 @@
+"""`exo eval` section `phase`: the streaming estimator scored on replayed cycles.
+
+Protocol (issue 5): each cycle's curves are splined (periodic), played at 100 Hz in time order with
+velocities from its stride time (`playback.stride_times`: the fallback rule where it is missing)
+through the same `StreamingPhaseEstimator` the service runs, three repetitions of the cycle in a
+row; the third is scored against the true phase t / stride time (circular error). The estimator's
+period input (`set_period`, what the period service publishes) is the cycle's stride time, i.e. an
+adapted period service; `period_off_10pct` repeats the knee-only figure with that input 10 % too
+long, which the estimator's own cadence tracking must absorb. Invalid outputs count as missing and
+are reported (`valid_share`). The baseline GPR is scored on the same third repetition, sample by
+sample (it has no filter), linear error as in the thesis and circular.
+"""
+
+from __future__ import annotations
+
+import itertools
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pandas as pd
+from tqdm import tqdm
+
+from services.phase.estimator import StreamingPhaseEstimator
+from services.phase.model import EMA_TAUS, JOINT_SETS, PhaseModelSet, circular_error, load_model_set
+from services.phase.playback import CycleSplines, cycle_splines, play_cycle, stride_times
+from shared.config import Config
+from shared.gaitdata import joint_present
+from shared.keys import JointName
+
+RATE_HZ = 100.0
+REPETITIONS = 3
+
+
+def stream_cycle(models: PhaseModelSet, cfg: Config, splines: CycleSplines, stride_time_s: float,
+                 period_input_s: float | None = None) -> dict[str, np.ndarray]:
+    """Play one cycle REPETITIONS times through a fresh estimator; arrays of the last repetition."""
+    est = StreamingPhaseEstimator(models, cfg)
+    est.set_period(stride_time_s if period_input_s is None else period_input_s)
+    t, truth, angle, velocity = play_cycle(splines, stride_time_s, RATE_HZ, REPETITIONS)
+    pos, vel = np.radians(angle), np.radians(velocity)
+    start = round((REPETITIONS - 1) * stride_time_s * RATE_HZ)
+    n = len(t)
+    phase, valid, latency_ns = np.zeros(n), np.zeros(n, bool), np.zeros(n)
+    joints = splines.joints
+    for i in range(n):
+        t_ns = int(t[i] * 1e9)
+        sample = {j: (pos[i, k], vel[i, k], t_ns) for k, j in enumerate(joints)}
+        t0 = time.perf_counter_ns()
+        out = est.update(t_ns, sample)
+        latency_ns[i] = time.perf_counter_ns() - t0
+        phase[i], valid[i] = out.phase, out.valid
+    s = slice(start, n)
+    return {"truth": truth[s], "phase": phase[s], "valid": valid[s], "latency_ns": latency_ns,
+            "error": np.where(valid[s], circular_error(phase[s], truth[s]), np.nan), "t": t[s] - t[start],
+            "cycles": np.array([est.cycle]), "last_cycle_s": np.array([est.last_cycle_s or np.nan])}
+
+
+def rows_with(df: pd.DataFrame, joints: tuple[JointName, ...]) -> np.ndarray:
+    return np.flatnonzero(np.all([joint_present(df, j) for j in joints], axis=0))
+
+
+def stream_rows(models: PhaseModelSet, cfg: Config, df: pd.DataFrame, joints: tuple[JointName, ...],
+                rows: np.ndarray, period_scale: float = 1.0, desc: str = "") -> list[dict[str, np.ndarray]]:
+    sub = df.iloc[rows].reset_index(drop=True)
+    splines = cycle_splines(sub, joints, models.select(joints).ema_taus if models.select(joints) else EMA_TAUS)
+    periods = stride_times(sub, cfg.period.min_s, cfg.period.max_s)
+    out = []
+    for spl, period in tqdm(list(zip(splines, periods, strict=True)), desc=desc or "+".join(joints), leave=False):
+        out.append(stream_cycle(models, cfg, spl, period, period * period_scale))
+    return out
+
+
+def summarize(results: list[dict[str, np.ndarray]], df: pd.DataFrame | None = None,
+              rows: np.ndarray | None = None) -> dict[str, Any]:
+    errors = np.concatenate([r["error"] for r in results])
+    valid = ~np.isnan(errors)
+    latency_us = np.concatenate([r["latency_ns"] for r in results]) / 1e3
+    summary = {
+        "n": int(valid.sum()),
+        "cycles": len(results),
+        "rmse_pct": float(100 * np.sqrt(np.mean(errors[valid] ** 2))) if valid.any() else None,
+        "max_abs_pct": float(100 * np.max(np.abs(errors[valid]))) if valid.any() else None,
+        "p95_abs_pct": float(100 * np.percentile(np.abs(errors[valid]), 95)) if valid.any() else None,
+        "valid_share": float(valid.mean()),
+        "latency_us_p50": float(np.percentile(latency_us, 50)),
+        "latency_us_p99": float(np.percentile(latency_us, 99)),
+    }
+    if df is not None and rows is not None:
+        per_cycle = np.array([np.sqrt(np.nanmean(r["error"] ** 2)) if np.isfinite(r["error"]).any() else np.nan
+                              for r in results])
+        speeds = df["speed_m_s"].to_numpy(dtype=float)[rows]
+        bins = [0.0, 0.5, 0.8, 1.1, 1.4, 3.0]
+        summary["rmse_pct_by_speed"] = {
+            f"{lo:.1f}-{hi:.1f}": float(100 * np.sqrt(np.nanmean(per_cycle[(speeds >= lo) & (speeds < hi)] ** 2)))
+            for lo, hi in itertools.pairwise(bins) if ((speeds >= lo) & (speeds < hi)).any()
+        }
+    return summary
+
+
+def baseline_errors(baseline: Any, results: list[dict[str, np.ndarray]],
+                    splines: list[CycleSplines | None]) -> dict[str, Any]:
+    """The baseline GPR on the samples of the scored repetitions (angle, velocity × period)."""
+    xs, truth = [], []
+    for r, spl in zip(results, splines, strict=True):
+        xs.append(np.hstack([spl.angle(r["truth"]), spl.slope(r["truth"])]))
+        truth.append(r["truth"])
+    X, y = np.vstack(xs), np.concatenate(truth)
+    estimate = baseline.predict(X)
+    circ = circular_error(estimate, y)
+    lat = []
+    for i in range(min(200, len(X))):
+        t0 = time.perf_counter_ns()
+        baseline.predict(X[i:i + 1])
+        lat.append((time.perf_counter_ns() - t0) / 1e3)
+    return {"n": len(y), "rmse_pct": float(100 * np.sqrt(np.mean((estimate - y) ** 2))),
+            "circular_rmse_pct": float(100 * np.sqrt(np.mean(circ**2))),
+            "max_abs_pct": float(100 * np.max(np.abs(circ))), "latency_us_p99": float(np.percentile(lat, 99))}
+
+
+def evaluate(df: pd.DataFrame, model_dir: Path, cfg: Config, plots_dir: Path | None) -> dict[str, Any]:
+    path = Path(model_dir) / cfg.models.phase
+    models, header = load_model_set(path)
+    out: dict[str, Any] = {"model": str(path), "protocol": f"{REPETITIONS} repetitions at {RATE_HZ:.0f} Hz, "
+                           "third scored, period input = stride time", "by_inputs": {}}
+    plots: dict[str, tuple] = {}
+    for joints in JOINT_SETS:
+        if models.select(joints) is None or models.select(joints).joints != joints:
+            continue
+        rows = rows_with(df, joints)
+        if len(rows) == 0:
+            continue
+        name = "+".join(joints)
+        results = stream_rows(models, cfg, df, joints, rows)
+        section = summarize(results, df, rows)
+        sub = df.iloc[rows].reset_index(drop=True)
+        baseline = models.baselines.get(name)
+        if baseline is not None:
+            section["baseline_gpr"] = baseline_errors(baseline, results, cycle_splines(sub, joints))
+        if joints == ("knee_flexion",):
+            off = summarize(stream_rows(models, cfg, df, joints, rows, 1.1, desc="period +10 %"))
+            section["period_off_10pct"] = {"rmse_pct": off["rmse_pct"], "max_abs_pct": off["max_abs_pct"]}
+        out["by_inputs"][name] = section
+        plots[name] = (results, sub)
+    if not out["by_inputs"]:
+        raise ValueError("no evaluation cycle has the joints of any phase sub-model")
+    # Headline figures: the richest joint set present in the data (the issue's `inputs`).
+    head_name = next(iter(out["by_inputs"]))
+    head = out["by_inputs"][head_name]
+    out.update({"n": head["n"], "rmse_pct": head["rmse_pct"], "max_abs_pct": head["max_abs_pct"],
+                "inputs": head_name.split("+"), "latency_us_p99": head["latency_us_p99"],
+                "baseline_gpr": head.get("baseline_gpr"),
+                "leave_subjects_out": header.get("meta", {}).get("cross_validation"),
+                "note": "the shipped model was trained on ../shared/data: figures on that data are in-sample; "
+                        "leave_subjects_out holds the GroupKFold out-of-fold figures from training"})
+    if plots_dir is not None:
+        from services.phase.plots import plot_streams
+
+        plot_streams(plots, Path(plots_dir))
+        out["plots"] = str(plots_dir)
+    return out
