@@ -8,9 +8,10 @@
 so 0 means nothing was lost anywhere. `bench_recorder()` returns the same dict for `exo bench`.
 
 `--offline` times `exo replay --offline` on a synthetic walk of `--seconds` (joint states at
-`rates.sim_joint_hz` on six joints): with the real service cores when they all load, otherwise with
-stand-ins that consume the same inputs and produce outputs at the real rates (so the number is the
-framework's own cost: reading, decoding, the event loop, validation and writing).
+`rates.sim_joint_hz` on six joints): each service's real core where its module and model load,
+otherwise a stand-in that consumes the same inputs and produces outputs at the real rates (with
+stand-ins only, the number is the framework's own cost: reading, decoding, the event loop,
+validation and writing). The result says which cores were real.
 """
 
 from __future__ import annotations
@@ -190,25 +191,33 @@ def _synthetic_walk(path: Path, cfg: Any, seconds: float) -> int:
 
 def bench_offline(seconds: float = 60.0) -> dict[str, Any]:
     """Wall time of the offline re-run of a `seconds`-long recording."""
-    from exo.offline import OfflineError, build_cores, rerun
+    import importlib
+
+    from exo.offline import CORES, rerun
 
     cfg = load_config(environ={})
     models = cfg.resolve(cfg.models.dir)
-    try:
-        cores, kind = build_cores(cfg, models), "real"
-    except OfflineError as exc:
-        cores, kind = [
-            _StandIn("phase", (keys.ALL_JOINT_STATES, keys.GAIT_PERIOD), 20.0),
-            _StandIn("period", (keys.ALL_GAIT_PHASES, keys.PILOT_PROFILE, keys.PILOT_COMMAND), 1.0),
-            _StandIn("trajectory", (keys.PILOT_PROFILE, keys.PILOT_COMMAND, keys.GAIT_PERIOD, keys.ALL_GAIT_PHASES,
-                                    keys.ALL_JOINT_STATES), cfg.rates.control_hz),
-        ], f"stand-ins (real cores unavailable: {exc})"
+    stand_ins = {
+        "phase": _StandIn("phase", (keys.ALL_JOINT_STATES, keys.GAIT_PERIOD), 20.0),
+        "period": _StandIn("period", (keys.ALL_GAIT_PHASES, keys.PILOT_PROFILE, keys.PILOT_COMMAND), 1.0),
+        "trajectory": _StandIn("trajectory", (keys.PILOT_PROFILE, keys.PILOT_COMMAND, keys.GAIT_PERIOD,
+                                              keys.ALL_GAIT_PHASES, keys.ALL_JOINT_STATES), cfg.rates.control_hz),
+    }
+    cores, kinds = [], {}
+    for module, name in CORES:
+        service = module.split(".")[1]
+        try:
+            cores.append(getattr(importlib.import_module(module), name)(cfg, models))
+            kinds[service] = "real"
+        except (ImportError, RuntimeError) as exc:  # absent module or model
+            cores.append(stand_ins[service])
+            kinds[service] = f"stand-in ({str(exc)[:80]})"
     with tempfile.TemporaryDirectory() as tmp:
         source = Path(tmp) / "walk.mcap"
         n = _synthetic_walk(source, cfg, seconds)
         result = rerun(cfg, [source], models, Path(tmp) / "rerun.mcap", cores=cores, progress=False)
     return {"recorded_s": result.recorded_s, "wall_s": result.wall_s, "inputs": n, "outputs": result.outputs,
-            "realtime_factor": result.recorded_s / result.wall_s, "cores": kind}
+            "realtime_factor": result.recorded_s / result.wall_s, "cores": kinds}
 
 
 def main() -> int:

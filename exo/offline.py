@@ -167,9 +167,11 @@ def run_cores(cores: Sequence[ServiceCore], inputs: list[tuple[int, str, Message
     pending = next(feed, None)
     bar = tqdm(total=len(inputs), desc="offline", unit="msg", disable=not progress, mininterval=1.0)
 
+    types: dict[str, type[Message] | None] = {}
+
     def emit(core: ServiceCore, t_ns: int, outputs: list[Output]):
         for key, fields in outputs:
-            cls = message_type(key)
+            cls = types[key] if key in types else types.setdefault(key, message_type(key))
             if cls is None:
                 raise OfflineError(f"{core.name} produced {key!r}, a key outside the contract")
             # Through the codec, as online: the output must validate like any received message.

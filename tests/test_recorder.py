@@ -10,6 +10,7 @@ import signal
 import time
 
 import jsonschema
+import msgspec
 import pytest
 from conftest import run_exo, set_args
 from helpers.recording import (
@@ -216,8 +217,6 @@ def test_full_disk_is_a_fault_and_the_file_stays_readable(router, overrides, tmp
 
 
 def test_writer_rotates_on_time_and_compresses_with_lz4(cfg, tmp_path):
-    import msgspec
-
     from recorder.writer import RecordingWriter
     from shared.messages import GaitPeriod, encode
 
@@ -241,3 +240,35 @@ def test_writer_rotates_on_time_and_compresses_with_lz4(cfg, tmp_path):
             assert [m.sequence for _s, _c, m in reader.iter_messages()] == [i]
             meta = {m.name: m.metadata for m in reader.iter_metadata()}
             assert meta["recording"]["file_index"] == str(i) and meta["recording"]["first_file"] == "t.mcap"
+
+
+def test_queue_overflow_is_counted_reported_and_accounted(router, overrides, tmp_path):
+    """A one-slot queue must overflow: every sample is either written or counted as a drop."""
+    out = tmp_path / "tiny.mcap"
+    faults, healths, alive = _faults(router), _healths(router), Alive(router)
+    publisher_health: list[Health] = []
+    router.subscribe(keys.health("pubQ"), lambda m, _k: publisher_health.append(m))
+    rec = start_recorder(overrides, out, "record.queue_size=1")
+    try:
+        assert alive.wait("recorder")
+        pub = start_publisher(overrides["zenoh.connect"][0], "pubQ", 1.0)
+        assert pub.wait(30) == 0
+        assert wait_for(lambda: any(f.code == "record_drops" for f in faults))
+        time.sleep(0.5)
+    finally:
+        rec.send_signal(signal.SIGTERM)
+        _, err = rec.communicate(timeout=30)
+    assert rec.returncode == 1, "drops: the exit code says so"
+    fault = next(f for f in faults if f.code == "record_drops")
+    assert fault.severity == "warning" and "queue full" in fault.message and "record_drops" in err
+    assert wait_for(lambda: healths and healths[-1].state == "stopping")
+    assert wait_for(lambda: publisher_health and publisher_health[-1].state == "stopping")
+    final = healths[-1].counters
+    counts = counts_by_key([out])
+    assert final["drops"] > 0 and final["written"] == sum(counts.values())
+    # The transport is lossless here: what the publisher sent and is missing from the file was
+    # dropped by the recorder's queue; the only other drops can be the recorder's own messages.
+    sent = expected_counts(msgspec.to_builtins(publisher_health[-1]))
+    missing = sum(n - counts[k] for k, n in sent.items())
+    own = final.get(f"pub:{keys.health('recorder')}", 0) + final.get(f"pub:{keys.FAULT}", 0)
+    assert missing <= final["drops"] <= missing + own
