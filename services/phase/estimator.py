@@ -13,7 +13,8 @@ Per sample (joint angles and velocities of the leg, in time order):
    detected reset: the measurement wrapping into a new cycle ahead of the filter, or re-acquisition
    after an invalid spell. Each crossing of 100 % is a heel strike; the time between two
    consecutive crossings of an uninterrupted track is a completed cycle (`cycle`, `last_cycle_s`);
-4. standing: the RMS joint speed (EMA over half a period) below `min_motion_deg_s` → invalid,
+4. standing: every joint slower than `min_motion_deg_s` for 0.2 periods (0.2–0.5 s; a joint's
+   velocity crosses zero at the turning points of walking, but only for an instant) → invalid,
    phase held, track restarted on the next movement.
 Velocities are normalised by the estimator's own period (1 / cadence), seeded by the period
 service (`set_period`) or `default_period_s` before one arrives.
@@ -43,7 +44,9 @@ class FilterParams:
     damping: float = 1.0
     outlier_scale: float = 0.1  # innovation (cycles) at which a measurement's weight is halved
     uncertainty_tau_s: float = 1.0
-    motion_window_periods: float = 0.5
+    still_periods: float = 0.2  # every joint slower than min_motion_deg_s this long (in periods) = standing
+    still_min_s: float = 0.2
+    still_max_s: float = 0.5
     min_period_s: float = 0.7
     max_period_s: float = 5.0
 
@@ -115,10 +118,10 @@ class StreamingPhaseEstimator:
         self._t_ns = t_ns
         period = self.period_s
         joints = net.joints
-        speed2 = sum(fresh[j][1] ** 2 for j in joints) / len(joints)
-        alpha = min(1.0, dt / max(1e-3, p.motion_window_periods * period)) if self._motion2 is not None else 1.0
-        self._motion2 = speed2 if self._motion2 is None else self._motion2 + alpha * (speed2 - self._motion2)
-        if self._motion2 < self.min_motion**2:
+        moving = max(abs(fresh[j][1]) for j in joints) >= self.min_motion
+        self._still_s = 0.0 if moving else self._still_s + dt
+        hold_s = min(max(p.still_periods * period, p.still_min_s), p.still_max_s)
+        if self._still_s >= hold_s:
             self._locked = False
             self._last_wrap_s = None
             self._warm_s = 0.0
@@ -203,7 +206,7 @@ class StreamingPhaseEstimator:
         self._started = getattr(self, "_started", False)
         self._t_ns: int | None = None
         self._rate = 1.0
-        self._motion2: float | None = None
+        self._still_s = 0.0
         self._innov2 = 0.05**2
         self._measured_prev = 0.0
         self._last_wrap_s: float | None = None

@@ -1,0 +1,193 @@
+"""The streaming phase estimator: circular error, post-filter, cycle counting, invalid inputs."""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+from sklearn.base import clone
+
+from services.phase.estimator import StreamingPhaseEstimator
+from services.phase.evaluate import stream_cycle
+from services.phase.model import (
+    HIP_KNEE,
+    KNEE_ONLY,
+    ModelLoadError,
+    PhaseModelSet,
+    PhaseRegressor,
+    circular_error,
+    load_model_set,
+)
+from services.phase.playback import CycleSplines, close_cycle, cycle_splines, play_cycle
+from shared.config import load_config
+from shared.gaitdata import load_tables
+from tests.conftest import MOISSENET, SCHREIBER, needs_data
+
+CFG = load_config(environ={})
+
+
+@pytest.fixture(scope="module")
+def models() -> PhaseModelSet:
+    return load_model_set(CFG.model_path("phase"))[0]
+
+
+@pytest.fixture(scope="module")
+def schreiber_cycles():
+    df = load_tables([SCHREIBER])
+    return df, cycle_splines(df, HIP_KNEE)
+
+
+def knee_only(models: PhaseModelSet) -> PhaseModelSet:
+    return PhaseModelSet({KNEE_ONLY: models.select(KNEE_ONLY)})
+
+
+def test_circular_error_has_no_boundary() -> None:
+    assert circular_error(0.99, 0.01) == pytest.approx(-0.02)
+    assert circular_error(0.01, 0.99) == pytest.approx(0.02)
+    assert circular_error(0.3, 0.8) == pytest.approx(-0.5)
+    assert np.all(np.abs(circular_error(np.linspace(0, 1, 50), np.linspace(0, 1, 50))) < 1e-12)
+
+
+def test_cycle_splines_are_closed_and_periodic() -> None:
+    curve = np.sin(np.linspace(0, 2 * np.pi, 101)) * 20 + np.linspace(0, 3, 101)  # 3° mismatch at the ends
+    closed = close_cycle(curve)
+    assert closed[0] == pytest.approx(closed[-1])
+    spl = CycleSplines({"knee_flexion": curve}, (0.1,))
+    eps = 1e-6
+    assert spl.angle(np.array([1 - eps]))[0, 0] == pytest.approx(spl.angle(np.array([0.0]))[0, 0], abs=1e-3)
+    assert spl.slope(np.array([1 - eps]))[0, 0] == pytest.approx(spl.slope(np.array([0.0]))[0, 0], abs=1e-2)
+    # the EMA lags a sine by atan(2π τ) and shrinks it by 1/sqrt(1 + (2π τ)²)
+    ema = spl.ema(np.linspace(0, 1, 400, endpoint=False))[:, 0]
+    assert np.ptp(ema) == pytest.approx(np.ptp(closed) / math.hypot(1, 2 * np.pi * 0.1), rel=0.05)
+
+
+def test_regressor_follows_the_estimator_api() -> None:
+    rng = np.random.default_rng(0)
+    phase = rng.uniform(0, 1, 2000)
+    X = np.column_stack([np.cos(2 * np.pi * phase), np.sin(2 * np.pi * phase)]) * 10
+    model = PhaseRegressor(hidden=(16,), epochs=15, lr=1e-2)
+    assert clone(model).get_params()["hidden"] == (16,)
+    with pytest.raises(ValueError, match="fitted"):
+        model.predict(X)
+    with pytest.raises(ValueError, match=r"\[0, 1\)"):
+        clone(model).fit(X, phase + 1)
+    model.fit(X, phase)
+    assert -model.score(X, phase) < 0.03  # circular RMSE in cycles, including across 0/1
+    assert hasattr(model, "weights_") and model.predict(X).min() >= 0 and model.predict(X).max() < 1
+
+
+def test_corrupt_or_wrong_artifact_is_refused(tmp_path: Path) -> None:
+    good = CFG.model_path("phase").read_bytes()
+    bad = tmp_path / "phase.pt"
+    bad.write_bytes(good[:-100])
+    with pytest.raises(ModelLoadError, match="checksum"):
+        load_model_set(bad)
+    with pytest.raises(ModelLoadError, match="missing"):
+        load_model_set(tmp_path / "absent.pt")
+
+
+@needs_data(SCHREIBER)
+@pytest.mark.parametrize("joints", [KNEE_ONLY, HIP_KNEE], ids=["knee_only", "hip_knee"])
+def test_tracks_real_cycles_with_knee_only_and_all_joints(models, schreiber_cycles, joints) -> None:
+    df, _ = schreiber_cycles
+    subset = models if joints == HIP_KNEE else knee_only(models)
+    errors = []
+    for i in range(0, len(df), 9):
+        spl = cycle_splines(df.iloc[[i]], joints)[0]
+        result = stream_cycle(subset, CFG, spl, float(df["stride_time_s"].iloc[i]))
+        assert result["valid"].all()
+        errors.append(result["error"])
+    rmse = np.sqrt(np.mean(np.concatenate(errors) ** 2))
+    assert rmse < 0.05, f"{'+'.join(joints)}: circular RMSE {rmse:.3f} cycles"
+
+
+def run_stream(est: StreamingPhaseEstimator, spl: CycleSplines, stride: float, reps: int = 4, hz: float = 100.0):
+    t, truth, angle, vel = play_cycle(spl, stride, hz, reps)
+    outs = []
+    for i in range(len(t)):
+        t_ns = int(t[i] * 1e9)
+        outs.append(est.update(t_ns, {j: (math.radians(angle[i, k]), math.radians(vel[i, k]), t_ns)
+                                      for k, j in enumerate(spl.joints)}))
+    return t, truth, outs
+
+
+@needs_data(SCHREIBER)
+def test_phase_is_monotone_resets_at_new_cycle_and_counts_cycles(models, schreiber_cycles) -> None:
+    df, splines = schreiber_cycles
+    stride = float(df["stride_time_s"].iloc[0])
+    est = StreamingPhaseEstimator(models, CFG)
+    est.set_period(stride * 1.08)  # a period prior 8 % off: the estimator's cadence must absorb it
+    _t, truth, outs = run_stream(est, splines[0], stride)
+    valid = [o for o in outs if o.valid]
+    phases = np.array([o.phase for o in valid])
+    steps = np.diff(phases)
+    wraps = (phases[:-1] > 0.8) & (phases[1:] < 0.2)
+    assert np.all((steps >= 0) | wraps), "published phase moved backwards"
+    assert np.all(steps[~wraps] < 0.05), "a forward jump outside a reset"
+    assert 3 <= wraps.sum() <= 4
+    assert outs[-1].cycle == wraps.sum() - 1  # the first heel strike only starts the first full cycle
+    assert outs[-1].last_cycle_s == pytest.approx(stride, rel=0.05)
+    assert est.period_s == pytest.approx(stride, rel=0.05)
+    # no boundary error: near 0/100 % the estimate is close on the circle
+    last = slice(len(outs) - len(outs) // 4, len(outs))
+    err = circular_error([o.phase for o in outs[last]], truth[last])
+    near = (truth[last] < 0.05) | (truth[last] > 0.95)
+    assert np.abs(err[near]).max() < 0.06
+
+
+def steady(t_s: float, pos_deg: float = 5.0, vel_deg_s: float = 0.0, joints=("knee_flexion",)):
+    t_ns = int(t_s * 1e9)
+    return t_ns, {j: (math.radians(pos_deg), math.radians(vel_deg_s), t_ns) for j in joints}
+
+
+def test_invalid_when_standing_still(models) -> None:
+    est = StreamingPhaseEstimator(models, CFG)
+    outs = [est.update(*steady(i / 100)) for i in range(200)]
+    assert not any(o.valid for o in outs)
+    assert outs[-1].reason == "standing"
+
+
+@needs_data(SCHREIBER)
+def test_stops_and_restarts_with_the_pilot(models, schreiber_cycles) -> None:
+    df, splines = schreiber_cycles
+    stride = float(df["stride_time_s"].iloc[0])
+    est = StreamingPhaseEstimator(models, CFG)
+    est.set_period(stride)
+    t, _truth, outs = run_stream(est, splines[0], stride, reps=2)
+    assert outs[-1].valid
+    held = [est.update(*steady(t[-1] + 0.01 * (i + 1), 5.0, 0.0, HIP_KNEE)) for i in range(300)]
+    assert not held[-1].valid and held[-1].reason == "standing"
+    assert held[-1].cycle == outs[-1].cycle  # a stop is not a completed cycle
+
+
+@needs_data(SCHREIBER)
+def test_invalid_on_stale_nan_and_out_of_range_inputs(models, schreiber_cycles) -> None:
+    df, splines = schreiber_cycles
+    stride = float(df["stride_time_s"].iloc[0])
+    est = StreamingPhaseEstimator(models, CFG)
+    est.set_period(stride)
+    t, _truth, outs = run_stream(est, splines[0], stride, reps=2)
+    assert outs[-1].valid and outs[-1].inputs == HIP_KNEE
+    t_ns = int((t[-1] + 0.01) * 1e9)
+    pos, vel = math.radians(20.0), math.radians(50.0)
+    fresh = {"hip_flexion": (0.2, 0.5, t_ns), "hip_abduction": (0.0, 0.1, t_ns), "knee_flexion": (pos, vel, t_ns)}
+
+    stale_hips = {**fresh, "hip_flexion": (0.2, 0.5, t_ns - 10**9), "hip_abduction": (0.0, 0.1, t_ns - 10**9)}
+    assert est.update(t_ns, stale_hips).inputs == KNEE_ONLY  # falls back to the knee-only model
+    stale_knee = {**fresh, "knee_flexion": (pos, vel, t_ns - int(0.2e9))}
+    out = est.update(t_ns + 10**7, stale_knee)
+    assert not out.valid and out.reason == "stale"
+    for bad in [(math.nan, vel), (pos, math.inf), (math.radians(200.0), vel), (pos, math.radians(5000.0))]:
+        out = est.update(t_ns + 2 * 10**7, {**fresh, "knee_flexion": (*bad, t_ns + 2 * 10**7)})
+        assert not out.valid and out.reason == "invalid_input", bad
+    assert 0.0 <= out.phase < 1.0
+
+
+@needs_data(MOISSENET)
+def test_knee_only_table_works_end_to_end(models) -> None:
+    df = load_tables([MOISSENET]).iloc[::200]
+    splines = cycle_splines(df, KNEE_ONLY)
+    result = stream_cycle(models, CFG, splines[0], float(df["stride_time_s"].iloc[0]))
+    assert result["valid"].all() and np.sqrt(np.mean(result["error"] ** 2)) < 0.06
