@@ -1,9 +1,10 @@
 """`exo up`: starts the router and every process as separate OS processes, restarts crashed ones
 with backoff, and shuts everything down in order on SIGINT/SIGTERM or after `--duration`.
 
-Start order: router → simulator (with `--sim`) → recorder → bridge → period → phase → trajectory.
+Start order: router → recorder → simulator (with `--sim`) → bridge → period → phase → trajectory.
 Stop order is the reverse, so that the trajectory service stops streaming first (the bridge then
-holds the joints), the bridge stops before the simulated PCBs, and the recorder sees everything.
+holds the joints), the bridge stops before the simulated PCBs, and the recorder, last before the
+router, sees everything from the first announcement to every process's final health message.
 """
 
 from __future__ import annotations
@@ -62,10 +63,10 @@ def process_specs(cfg: Config, sim: bool, record: str | None, sim_args: list[str
     specs = []
     if cfg.zenoh.embedded_router:
         specs.append(ProcessSpec("router", ["router"], "exo.commands.router"))
-    if sim:
-        specs.append(ProcessSpec("sim", ["sim", "pcb", *(sim_args or [])], "bridge_can.sim"))
     if record is not None:
         specs.append(ProcessSpec("recorder", ["record", "--out", record], "recorder.recorder"))
+    if sim:
+        specs.append(ProcessSpec("sim", ["sim", "pcb", *(sim_args or [])], "bridge_can.sim"))
     specs += [
         ProcessSpec("bridge", ["bridge"], "bridge_can.bridge"),
         ProcessSpec("period", ["service", "period"], "services.period.service"),
