@@ -11,6 +11,7 @@ from helpers.trajectory_fixture import synthetic_curve
 
 from services.trajectory.keypoints import KeypointSpline, extract_keypoints
 from services.trajectory.safety import (
+    COMPRESS_MIN,
     CONTINUITY_TOL,
     MARGIN,
     JointLimits,
@@ -105,7 +106,7 @@ def test_acceleration_excess_is_compressed_about_the_current_position():
     prof = profile(KeypointSpline(kp), period)
     needed = KNEE.acceleration_max / np.abs(prof.acceleration).max()
     res = make_filter().filter("knee_flexion", kp, period, anchor, knee_keypoints(0.5))
-    if needed >= 0.6:
+    if needed >= COMPRESS_MIN:
         assert res.repaired and not res.fallback
     assert is_safe(res.keypoints, period, KNEE, anchor)
 

@@ -32,7 +32,7 @@ class Cycles:
     pilot: np.ndarray  # (m, 5) PILOT_COLUMNS
     curves: np.ndarray  # (m, 101) rad
     keypoints: np.ndarray  # (m, 12, 2) rad
-    groups: np.ndarray  # (m,) subject_key
+    groups: np.ndarray  # (m,) person key (person_keys): the GroupKFold groups
     period_s: np.ndarray  # (m,) stride time (NaN where unknown)
     rows: np.ndarray  # (m,) index into the table
     counts: dict[str, int]
@@ -67,6 +67,15 @@ def impute_anthropometrics(df: pd.DataFrame) -> tuple[pd.DataFrame, int]:
     return df, int(filled.sum())
 
 
+def person_keys(df: pd.DataFrame) -> np.ndarray:
+    """The unit of leave-subjects-out splits: one person, across tables. schreiber2019 and
+    moissenet2019 are the same Rehazenter cohort with the same participant ids (12 of 13 schreiber ids
+    recur with the same sex; ages may differ by a year between sessions), so `subject_key`
+    ("dataset/id") would put one person on both sides of a split. A person = (subject_id, sex): when
+    unsure, merging two people into one group only makes the split stricter, never leaky."""
+    return (df["subject_id"].astype(str) + "|" + df["sex"].astype(str)).to_numpy()
+
+
 def pilot_inputs(df: pd.DataFrame) -> np.ndarray:
     sex = (df["sex"].astype(str) == "M").astype(float).to_numpy()
     return np.column_stack([df["age_years"].to_numpy(float), sex, df["height_m"].to_numpy(float),
@@ -87,7 +96,7 @@ def cycles(df: pd.DataFrame, joint: JointName) -> Cycles:
     counts = {"rows": len(df), "with_joint": int(present.sum()), "imputed_height_mass": imputed,
               "dropped_inputs": int((present & ~inputs_ok).sum()), "dropped_keypoints": int((~kept).sum()),
               "used": len(rows)}
-    return Cycles(joint, pilot[rows], curves[rows], kp, df["subject_key"].to_numpy()[rows],
+    return Cycles(joint, pilot[rows], curves[rows], kp, person_keys(df)[rows],
                   df["stride_time_s"].to_numpy(float)[rows], rows, counts)
 
 

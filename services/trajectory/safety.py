@@ -13,9 +13,12 @@ period turning phase derivatives into time derivatives:
 
 Repairs (`SafetyFilter.filter`), in this order, each small and exact on the key points (the spline is
 linear in the key-point angles at fixed phases):
-  shift     continuity error up to SHIFT_MAX: add it to every angle (the shape is kept)
   clamp     key points beyond a position limit by up to CLAMP_MAX: set to MARGIN inside it (a local
             change: the curve flattens against the limit there, elsewhere it is unchanged)
+  shift     continuity error up to SHIFT_MAX: add it to every angle (the shape is kept)
+  bend      continuity error beyond that, up to SHIFT_MAX + BEND_MAX: the rest moves only the two key
+            points around the current phase (on steep parts a small timing error is a large angle
+            error; shifting the whole cycle by it would distort everything else)
   compress  remaining position/velocity/acceleration excess: scale the curve about the continuity
             target by s >= COMPRESS_MIN (amplitude and all derivatives shrink by s; continuity kept)
 Anything else (non-finite or malformed output, larger errors) is replaced by the population-mean
@@ -37,10 +40,11 @@ from shared.config import Config
 from shared.keys import JointName
 
 CONTINUITY_TOL = math.radians(2.0)  # below the bridge's 3° step limit; the service blends the rest
-SHIFT_MAX = math.radians(10.0)
+SHIFT_MAX = math.radians(5.0)
+BEND_MAX = math.radians(20.0)
 CLAMP_MAX = math.radians(12.0)
 MARGIN = math.radians(1.0)
-COMPRESS_MIN = 0.6  # fast walking needs up to ~1.5x the configured acceleration bound (docs/trajectory.md)
+COMPRESS_MIN = 0.5  # fast walking needs up to ~2x the configured acceleration bound (docs/trajectory.md)
 GRID = np.linspace(0.0, 1.0, 201)[:-1]  # 0.5 % of the cycle (the service clamps between samples too)
 _STEP = GRID[1] - GRID[0]
 
@@ -163,13 +167,13 @@ class SafetyFilter:
         for v in raw:
             self.counters[f"violation:{v}"] += 1
         if not ({"finite", "structure", "period"} & set(raw)):
-            fixed = self._repair(keypoints, period_s, limits, anchor, SHIFT_MAX, CLAMP_MAX, COMPRESS_MIN)
+            fixed = self._repair(keypoints, period_s, limits, anchor, SHIFT_MAX, BEND_MAX, CLAMP_MAX, COMPRESS_MIN)
             if fixed is not None:
                 self.counters["repaired"] += 1
                 return FilterResult(fixed, repaired=True, reasons=raw)
         self.counters["fallback"] += 1
         safe_period = period_s if period_s > 0 and math.isfinite(period_s) else 1.0
-        fixed = self._repair(fallback_keypoints, safe_period, limits, anchor, math.inf, math.inf, 0.0)
+        fixed = self._repair(fallback_keypoints, safe_period, limits, anchor, SHIFT_MAX, math.inf, math.inf, 0.0)
         if fixed is None:  # only reachable with a degenerate fallback: hold the current position
             self.counters["hold"] += 1
             fixed = np.asarray(fallback_keypoints, dtype=float).copy()
@@ -178,29 +182,51 @@ class SafetyFilter:
 
     @staticmethod
     def _repair(keypoints: np.ndarray, period_s: float, limits: JointLimits, anchor: tuple[float, float],
-                shift_max: float, clamp_max: float, compress_min: float) -> np.ndarray | None:
+                shift_max: float, bend_max: float, clamp_max: float, compress_min: float) -> np.ndarray | None:
         kp = np.asarray(keypoints, dtype=float).copy()
         try:
-            spline = KeypointSpline(kp)
+            KeypointSpline(kp)
         except KeypointError:
             return None
         phase, angle = anchor
         target = limits.target(angle)
-        delta = target - float(spline(phase))
-        if abs(delta) > CONTINUITY_TOL:
-            if abs(delta) > shift_max:
-                return None
-            kp[:, 1] += delta
         lo, hi = limits.position_min + MARGIN, limits.position_max - MARGIN
         excess = max(float(kp[:, 1].max()) - limits.position_max, limits.position_min - float(kp[:, 1].min()), 0.0)
         if excess > clamp_max:
             return None
         kp[:, 1] = np.clip(kp[:, 1], lo, hi)
-        spline = KeypointSpline(kp)
-        prof = profile(spline, period_s)
+        delta = target - float(KeypointSpline(kp)(phase))
+        if abs(delta) > CONTINUITY_TOL:
+            shift = float(np.clip(delta, -shift_max, shift_max))
+            if abs(delta - shift) > bend_max:
+                return None
+            kp[:, 1] += shift
+            if delta != shift:
+                kp = _bend(kp, phase, delta - shift)
+            kp[:, 1] = np.clip(kp[:, 1], lo, hi)  # what the shift pushed past a limit (at most shift_max)
+        prof = profile(KeypointSpline(kp), period_s)
         s = _compress_factor(prof, target, limits)
         if s < 1.0:
             if s < compress_min:
                 return None
             kp = _compress(kp, target, s)
         return kp if is_safe(kp, period_s, limits, anchor) else None
+
+
+def _bend(kp: np.ndarray, phase: float, delta: float) -> np.ndarray:
+    """Move the two key points around `phase` (least squares) so the curve there moves by `delta`:
+    the spline is linear in the key-point angles, so one probe per key point gives the exact weights."""
+    i = int(np.clip(np.searchsorted(kp[:, 0], phase, side="right") - 1, 0, len(kp) - 2))
+    knots = [i, i + 1]
+    base = float(KeypointSpline(kp)(phase))
+    weights = []
+    for k in knots:
+        probe = kp.copy()
+        tied = [0, len(kp) - 1] if k in (0, len(kp) - 1) else [k]  # first and last are one key point
+        probe[tied, 1] += 1.0
+        weights.append((float(KeypointSpline(probe)(phase)) - base, tied))
+    norm = sum(w * w for w, _ in weights)
+    out = kp.copy()
+    for w, tied in weights:
+        out[tied, 1] += delta * w / norm
+    return out

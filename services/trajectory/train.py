@@ -38,11 +38,14 @@ from shared.log import get_logger
 BASELINE_PARAMS: dict[str, Any] = {"hidden": (64, 64, 64), "lr": 1e-3, "batch_size": 32, "epochs": 150,
                                    "weight_decay": 0.0, "dropout": 0.0}
 # Around the baseline; small on purpose (the whole search must fit the 2-core training budget).
+# Out of fold, longer training hurt: the net learns the training subjects (age/height/mass identify
+# them) more than the population, so the search leans towards short, decayed training (docs/trajectory.md).
 SEARCH: dict[str, list[dict[str, Any]]] = {
-    "small": [{}, {"weight_decay": 1e-3, "dropout": 0.1}, {"hidden": (32, 32), "weight_decay": 1e-3}],
-    "large": [{}, {"weight_decay": 1e-4}],
+    "small": [{}, {"epochs": 20, "weight_decay": 0.05},
+              {"hidden": (32, 32), "weight_decay": 0.05, "dropout": 0.2}],
+    "large": [{"epochs": 10, "weight_decay": 0.05}, {"epochs": 40, "weight_decay": 0.05}],
 }
-ANCHOR_GAINS = (0.0, 0.25, 0.5, 0.75, 1.0)
+ANCHOR_GAINS = (0.0, 0.5, 1.0)
 ANCHORS_PER_CYCLE_TARGET = 6000  # samples per joint: anchors per cycle = this / cycles, in [4, 40]
 N_SPLITS = 5
 
