@@ -1,0 +1,154 @@
+"""`exo eval` section `period`: prior accuracy and calibration, and accuracy after online adaptation.
+
+Protocol (issue 5): rows with a stride time and complete inputs; the prior is the model's median and
+95 % interval; `adapted_mape` scores every cycle that has three preceding cycles of the same subject
+and speed condition (cycles in their stored order), the Kalman filter having been fed the true stride
+times of those three. Evaluated on the shipped model's own training data this leaks (the subjects
+were seen); the honest leave-subjects-out figures are the training's out-of-fold metrics, reported
+alongside as `leave_subjects_out` (see docs/period.md).
+"""
+
+from __future__ import annotations
+
+import itertools
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pandas as pd
+
+from services.period.adapt import AdaptSettings, adapted_estimate
+from services.period.model import PeriodPrediction, PeriodRegressor, feature_matrix
+from shared.artifact import load_artifact
+from shared.config import Config
+
+ARTIFACT_KIND = "period"
+ARTIFACT_VERSION = 1
+ADAPT_OBSERVATIONS = 3
+CONDITION_SPEED_JUMP = 0.15  # |Δ log speed| between consecutive cycles that starts a new speed condition
+SAME_COHORT = ("schreiber2019", "moissenet2019")  # one Rehazenter cohort: the same subject ids are one person
+
+
+def load_period_model(path: Path) -> tuple[PeriodRegressor, AdaptSettings, dict[str, Any]]:
+    """(model, adaptation settings, artifact header); raises shared.artifact.ModelLoadError."""
+    from shared.artifact import ModelLoadError
+
+    payload, header = load_artifact(path, ARTIFACT_KIND, ARTIFACT_VERSION)
+    model = payload.get("model") if isinstance(payload, dict) else None
+    if not isinstance(model, PeriodRegressor) or not hasattr(model, "gp_"):
+        raise ModelLoadError(f"{path}: the period artifact holds no fitted PeriodRegressor — retrain with "
+                             "`exo train period`")
+    return model, AdaptSettings(**payload.get("adapt", {})), header
+
+
+def person_groups(df: pd.DataFrame) -> np.ndarray:
+    """Leave-subjects-out groups: `subject_key`, except that the datasets of one cohort share ids."""
+    same = df["dataset"].isin(SAME_COHORT)
+    return np.where(same, "rehazenter/" + df["subject_id"].astype(str), df["subject_key"]).astype(str)
+
+
+def usable_rows(df: pd.DataFrame) -> tuple[pd.DataFrame, dict[str, int]]:
+    """Rows with a stride time and every input, in stored order within each subject; with counts."""
+    df = df[~df["is_group_mean"]] if "is_group_mean" in df else df
+    has_time = np.isfinite(pd.to_numeric(df["stride_time_s"], errors="coerce").to_numpy(dtype=float))
+    complete = np.isfinite(feature_matrix(df)).all(axis=1)
+    counts = {"rows": len(df), "no_stride_time": int((~has_time).sum()),
+              "missing_inputs": int((has_time & ~complete).sum())}
+    out = df[has_time & complete].copy()
+    out["_order"] = np.arange(len(out))
+    out = out.sort_values(["subject_key", "stride_index", "_order"], kind="stable").reset_index(drop=True)
+    out["speed_condition"] = speed_conditions(out)
+    return out.drop(columns="_order"), counts
+
+
+def speed_conditions(df: pd.DataFrame) -> np.ndarray:
+    """Speed condition per row: the table's `condition` where given, else a new condition whenever the
+    speed jumps by more than 15 % between consecutive cycles of a subject (Moissenet has none)."""
+    labels = np.empty(len(df), dtype=object)
+    prev_subject, prev_speed, index = None, np.nan, 0
+    cond = df["condition"] if "condition" in df else pd.Series([None] * len(df), index=df.index)
+    for i, (subject, speed, given) in enumerate(zip(df["subject_key"], df["speed_m_s"], cond, strict=True)):
+        if isinstance(given, str) and given:
+            labels[i] = f"{subject}/{given}"
+            continue
+        if subject != prev_subject or abs(np.log(speed / prev_speed)) > CONDITION_SPEED_JUMP:
+            index = index + 1 if subject == prev_subject else 0
+        prev_subject, prev_speed = subject, speed
+        labels[i] = f"{subject}/speed{index}"
+    return labels
+
+
+def prior_metrics(true_s: np.ndarray, pred: PeriodPrediction) -> dict[str, Any]:
+    err = pred.period_s - true_s
+    inside = (true_s >= pred.lower_s) & (true_s <= pred.upper_s)
+    return {
+        "n": len(true_s),
+        "rmse_s": float(np.sqrt(np.mean(err**2))),
+        "mape": float(np.mean(np.abs(err) / true_s)),
+        "max_abs_s": float(np.max(np.abs(err))),
+        "coverage95": float(np.mean(inside)),
+        "extrapolated": int(pred.extrapolated.sum()),
+    }
+
+
+def adapted_errors(rows: pd.DataFrame, pred: PeriodPrediction, settings: AdaptSettings,
+                   n_observed: int = ADAPT_OBSERVATIONS) -> np.ndarray:
+    """Relative error of the adapted period, for each row preceded by `n_observed` cycles of its condition."""
+    true_s = rows["stride_time_s"].to_numpy(dtype=float)
+    errors = []
+    for _, idx in rows.groupby("speed_condition", sort=False).indices.items():
+        idx = np.sort(idx)
+        for k in range(n_observed, len(idx)):
+            i = idx[k]
+            observed = true_s[idx[k - n_observed:k]].tolist()
+            estimate = adapted_estimate(float(pred.period_s[i]), float(pred.log_std[i]), observed, settings)
+            errors.append(abs(estimate - true_s[i]) / true_s[i])
+    return np.asarray(errors)
+
+
+def metrics_by_speed(true_s: np.ndarray, speed: np.ndarray, pred: PeriodPrediction) -> list[dict[str, Any]]:
+    edges = [0.0, 0.4, 0.8, 1.2, 1.6, 10.0]
+    out = []
+    for lo, hi in itertools.pairwise(edges):
+        m = (speed >= lo) & (speed < hi)
+        if m.any():
+            rel = np.abs(pred.period_s[m] - true_s[m]) / true_s[m]
+            inside = (true_s[m] >= pred.lower_s[m]) & (true_s[m] <= pred.upper_s[m])
+            out.append({"speed_m_s": [lo, hi], "n": int(m.sum()), "mape": float(rel.mean()),
+                        "coverage95": float(inside.mean())})
+    return out
+
+
+def full_metrics(rows: pd.DataFrame, pred: PeriodPrediction, settings: AdaptSettings) -> dict[str, Any]:
+    true_s = rows["stride_time_s"].to_numpy(dtype=float)
+    out = prior_metrics(true_s, pred)
+    adapted = adapted_errors(rows, pred, settings)
+    out["adapted_n"] = len(adapted)
+    out["adapted_mape"] = float(adapted.mean()) if len(adapted) else None
+    out["by_speed"] = metrics_by_speed(true_s, rows["speed_m_s"].to_numpy(dtype=float), pred)
+    return out
+
+
+def evaluate(df: pd.DataFrame, model_dir: Path, cfg: Config, plots_dir: Path | None) -> dict[str, Any]:
+    model, settings, header = load_period_model(Path(model_dir) / cfg.models.period)
+    rows, counts = usable_rows(df)
+    if rows.empty:
+        return {"n": 0, "skipped": counts, "note": "no cycle with a stride time and complete inputs"}
+    pred = model.predict_period(feature_matrix(rows))
+    result = full_metrics(rows, pred, settings)
+    meta = header.get("meta", {})
+    trained_on = set(meta.get("training_groups", []))
+    seen = np.isin(person_groups(rows), list(trained_on))
+    result.update({
+        "skipped": counts,
+        "subjects_seen_in_training": len(set(person_groups(rows)[seen])),
+        "rows_seen_in_training": int(seen.sum()),
+        "leave_subjects_out": meta.get("cv_metrics"),
+        "note": ("rows of subjects the shipped model was trained on score optimistically; the honest "
+                 "figures are `leave_subjects_out` (GroupKFold out-of-fold from training)") if seen.any() else "",
+    })
+    if plots_dir is not None:
+        from services.period.plots import plot_period_report
+
+        plot_period_report(rows, pred, Path(plots_dir), model)
+    return result

@@ -1,0 +1,197 @@
+"""Gait period prior: Gaussian process regression from pilot parameters and speed to the stride time.
+
+Inputs are the five columns of `FEATURES` (sex coded F=0, M=1), standardised; speed enters as
+log(speed) because the period grows like a power of 1/speed towards slow walking. The target is
+log(period) by default (periods span 0.7–4 s and their spread grows with them; see docs/period.md for
+the measurement that chose it). Outside the training range the predictive std is inflated with the
+standardised distance outside, the output is clamped to [min_period_s, max_period_s] and flagged
+`extrapolated`: the model never extrapolates silently.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import pandas as pd
+from sklearn.base import BaseEstimator, RegressorMixin
+from sklearn.gaussian_process import GaussianProcessRegressor
+from sklearn.gaussian_process.kernels import (
+    RBF,
+    ConstantKernel,
+    DotProduct,
+    ExpSineSquared,
+    Kernel,
+    Matern,
+    RationalQuadratic,
+    WhiteKernel,
+)
+from sklearn.preprocessing import StandardScaler
+from sklearn.utils.validation import check_array, check_is_fitted
+
+FEATURES = ("age_years", "sex", "height_m", "mass_kg", "speed_m_s")
+SPEED_COLUMN = FEATURES.index("speed_m_s")
+MIN_SPEED_FOR_LOG = 0.05  # m/s; speeds below (standing) are far outside the data and flagged anyway
+Z95 = 1.959964
+
+KERNEL_NAMES = ("rbf", "matern05", "matern15", "matern25", "rational_quadratic", "dot_product", "exp_sine_squared")
+
+
+def make_kernel(name: str, n_features: int = len(FEATURES), pilot_length_scale_min: float = 1e-2) -> Kernel:
+    """ConstantKernel × <variable kernel> + WhiteKernel, as in the baseline's search.
+
+    Stationary kernels get one length scale per feature (ARD). `pilot_length_scale_min` bounds the
+    length scales of the pilot features (all but speed) from below, in standard deviations: with
+    ~50 subjects, short length scales on age/height/mass only memorise individuals (measured in
+    docs/period.md), so this bound is chosen by leave-subjects-out search.
+    """
+    bounds = np.array([(pilot_length_scale_min, 1e3)] * n_features)
+    bounds[SPEED_COLUMN] = (1e-2, 1e3)
+    start = np.clip(np.ones(n_features), bounds[:, 0] * 2, None)
+    variable: Kernel
+    if name == "rbf":
+        variable = RBF(start, bounds)
+    elif name.startswith("matern"):
+        variable = Matern(start, bounds, nu={"matern05": 0.5, "matern15": 1.5, "matern25": 2.5}[name])
+    elif name == "rational_quadratic":
+        variable = RationalQuadratic(1.0, 1.0, (1e-2, 1e3), (1e-4, 1e2))
+    elif name == "dot_product":
+        variable = DotProduct(1.0, (1e-4, 1e2))
+    elif name == "exp_sine_squared":
+        variable = ExpSineSquared(1.0, 5.0, (1e-2, 1e3), (1e-2, 1e2))
+    else:
+        raise ValueError(f"unknown kernel {name!r}; choose one of {', '.join(KERNEL_NAMES)}")
+    return ConstantKernel(1.0, (1e-3, 1e2)) * variable + WhiteKernel(1e-2, (1e-6, 1e0))
+
+
+def feature_matrix(df: pd.DataFrame) -> np.ndarray:
+    """(n, 5) float array of `FEATURES` from a stride table; NaN where a value is unknown."""
+    sex = df["sex"].map({"F": 0.0, "M": 1.0}).astype(float)
+    cols = [sex if c == "sex" else pd.to_numeric(df[c], errors="coerce").astype(float) for c in FEATURES]
+    return np.column_stack([np.asarray(c, dtype=float) for c in cols])
+
+
+def profile_features(age_years: float, sex: str, height_m: float, mass_kg: float, speed_m_s: float) -> np.ndarray:
+    if sex not in ("F", "M"):
+        raise ValueError(f"sex must be 'F' or 'M', got {sex!r}")
+    return np.array([[age_years, 0.0 if sex == "F" else 1.0, height_m, mass_kg, speed_m_s]], dtype=float)
+
+
+@dataclass(frozen=True)
+class PeriodPrediction:
+    """Per row: median period, std (s), 95 % interval, and whether it left the training range."""
+
+    period_s: np.ndarray
+    std_s: np.ndarray
+    lower_s: np.ndarray
+    upper_s: np.ndarray
+    log_std: np.ndarray
+    extrapolated: np.ndarray
+
+
+class PeriodRegressor(RegressorMixin, BaseEstimator):
+    """GPR gait period model with the scikit-learn estimator API (clone, GridSearchCV, GroupKFold)."""
+
+    def __init__(
+        self,
+        kernel: str | Kernel = "matern15",
+        log_target: bool = True,
+        pilot_length_scale_min: float = 1e-2,
+        min_period_s: float = 0.7,
+        max_period_s: float = 5.0,
+        extrapolation_std: float = 0.25,
+        n_restarts_optimizer: int = 0,
+        random_state: int | None = 0,
+    ) -> None:
+        self.kernel = kernel
+        self.log_target = log_target
+        self.pilot_length_scale_min = pilot_length_scale_min
+        self.min_period_s = min_period_s
+        self.max_period_s = max_period_s
+        self.extrapolation_std = extrapolation_std
+        self.n_restarts_optimizer = n_restarts_optimizer
+        self.random_state = random_state
+
+    # -- fitting -------------------------------------------------------------------------------
+    def fit(self, X, y) -> PeriodRegressor:
+        """Rows with any non-finite input or a non-positive/non-finite period are dropped and
+        counted in `n_dropped_` (the data has unknown height/mass for some subjects)."""
+        X = check_array(X, dtype=float, ensure_all_finite=False)
+        y = np.asarray(y, dtype=float).ravel()
+        if X.shape[1] != len(FEATURES):
+            raise ValueError(f"X has {X.shape[1]} columns, expected {len(FEATURES)}: {', '.join(FEATURES)}")
+        if len(y) != len(X):
+            raise ValueError(f"X has {len(X)} rows but y has {len(y)}")
+        if not self.min_period_s < self.max_period_s:
+            raise ValueError("min_period_s must be < max_period_s")
+        keep = np.isfinite(X).all(axis=1) & np.isfinite(y) & (y > 0)
+        self.n_dropped_ = int((~keep).sum())
+        if keep.sum() < 2:
+            raise ValueError(f"need at least 2 complete rows to fit, got {int(keep.sum())}")
+        X, y = X[keep], y[keep]
+        Z = self._transform_raw(X)
+        self.feature_min_ = X.min(axis=0)
+        self.feature_max_ = X.max(axis=0)
+        self.scaler_ = StandardScaler().fit(Z)
+        self.scaler_.scale_[self.scaler_.scale_ == 0] = 1.0
+        kernel = self.kernel
+        if isinstance(kernel, str):
+            kernel = make_kernel(kernel, len(FEATURES), self.pilot_length_scale_min)
+        self.gp_ = GaussianProcessRegressor(
+            kernel=kernel, normalize_y=True, alpha=1e-6, n_restarts_optimizer=self.n_restarts_optimizer,
+            random_state=self.random_state,
+        )
+        self.gp_.fit(self.scaler_.transform(Z), np.log(y) if self.log_target else y)
+        self.kernel_ = self.gp_.kernel_
+        self.n_train_ = len(y)
+        self.n_features_in_ = len(FEATURES)
+        return self
+
+    @staticmethod
+    def _transform_raw(X: np.ndarray) -> np.ndarray:
+        Z = X.copy()
+        Z[:, SPEED_COLUMN] = np.log(np.maximum(Z[:, SPEED_COLUMN], MIN_SPEED_FOR_LOG))
+        return Z
+
+    # -- prediction ----------------------------------------------------------------------------
+    def predict_period(self, X) -> PeriodPrediction:
+        """Median period, std, 95 % interval and the extrapolation flag, clamped to the period range."""
+        check_is_fitted(self, "gp_")
+        X = check_array(X, dtype=float, ensure_all_finite=False)
+        if X.shape[1] != len(FEATURES):
+            raise ValueError(f"X has {X.shape[1]} columns, expected {len(FEATURES)}: {', '.join(FEATURES)}")
+        bad = ~np.isfinite(X)
+        if bad.any():
+            names = sorted({FEATURES[j] for j in np.nonzero(bad)[1]})
+            raise ValueError(f"non-finite input in {', '.join(names)}: the period model needs every feature")
+        Z = self.scaler_.transform(self._transform_raw(X))
+        mu, sd = self.gp_.predict(Z, return_std=True)
+        outside = self._outside_distance(X)
+        sd = np.sqrt(sd**2 + (self.extrapolation_std * outside) ** 2)
+        if self.log_target:
+            period, lower, upper = np.exp(mu), np.exp(mu - Z95 * sd), np.exp(mu + Z95 * sd)
+            log_sd = sd
+        else:
+            period, lower, upper = mu, mu - Z95 * sd, mu + Z95 * sd
+            log_sd = sd / np.maximum(np.abs(mu), self.min_period_s)
+        clamped = (period < self.min_period_s) | (period > self.max_period_s)
+        lo, hi = self.min_period_s, self.max_period_s
+        period, lower, upper = np.clip(period, lo, hi), np.clip(lower, lo, hi), np.clip(upper, lo, hi)
+        return PeriodPrediction(period, period * log_sd, lower, upper, log_sd, (outside > 0) | clamped)
+
+    def _outside_distance(self, X: np.ndarray) -> np.ndarray:
+        """Euclidean distance outside the training box, in standardised (transformed) units."""
+        Zx = self._transform_raw(X)
+        zmin = self._transform_raw(self.feature_min_[None])[0]
+        zmax = self._transform_raw(self.feature_max_[None])[0]
+        excess = np.maximum(Zx - zmax, 0) + np.maximum(zmin - Zx, 0)
+        return np.sqrt(((excess / self.scaler_.scale_) ** 2).sum(axis=1))
+
+    def predict(self, X, return_std: bool = False):
+        pred = self.predict_period(X)
+        return (pred.period_s, pred.std_s) if return_std else pred.period_s
+
+    def predict_one(self, age_years: float, sex: str, height_m: float, mass_kg: float, speed_m_s: float):
+        """(period_s, std_s, log_std, extrapolated) for one pilot at one speed."""
+        pred = self.predict_period(profile_features(age_years, sex, height_m, mass_kg, speed_m_s))
+        return float(pred.period_s[0]), float(pred.std_s[0]), float(pred.log_std[0]), bool(pred.extrapolated[0])

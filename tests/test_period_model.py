@@ -1,0 +1,102 @@
+"""The period GPR estimator: scikit-learn API, extrapolation safety, NaN handling, artifact errors."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from sklearn.base import clone
+from sklearn.exceptions import NotFittedError
+from sklearn.model_selection import GridSearchCV, GroupKFold
+
+from services.period.evaluate import ARTIFACT_KIND, ARTIFACT_VERSION, load_period_model
+from services.period.model import PeriodRegressor, profile_features
+from shared.artifact import ModelLoadError, save_artifact
+
+
+def synthetic_pilots(n_subjects: int = 8, per_subject: int = 5, seed: int = 0):
+    """Rows (age, sex, height, mass, speed) -> period with a cadence law and a per-subject offset."""
+    rng = np.random.default_rng(seed)
+    X, y, groups = [], [], []
+    for s in range(n_subjects):
+        age, sex, height = rng.uniform(20, 60), float(s % 2), rng.uniform(1.6, 1.9)
+        mass, offset = 25 * height**2 + rng.normal(0, 5), rng.normal(0, 0.03)
+        for speed in np.linspace(0.5, 1.5, per_subject):
+            X.append([age, sex, height, mass, speed])
+            y.append(1.05 * speed**-0.45 * (height / 1.75) ** 0.3 * np.exp(offset + rng.normal(0, 0.01)))
+            groups.append(s)
+    return np.array(X), np.array(y), np.array(groups)
+
+
+@pytest.fixture(scope="module")
+def fitted() -> PeriodRegressor:
+    X, y, _ = synthetic_pilots()
+    return PeriodRegressor(kernel="matern15").fit(X, y)
+
+
+def test_estimator_api_clone_and_grid_search_with_groups():
+    X, y, groups = synthetic_pilots()
+    model = PeriodRegressor(kernel="rbf", log_target=False)
+    assert clone(model).get_params() == model.get_params()
+    search = GridSearchCV(PeriodRegressor(), {"kernel": ["matern15", "dot_product"]}, cv=GroupKFold(n_splits=4),
+                          scoring="neg_root_mean_squared_error")
+    search.fit(X, y, groups=groups)
+    assert search.best_params_["kernel"] in ("matern15", "dot_product")
+    assert -search.best_score_ < 0.1  # seconds: the synthetic law is learnable across subjects
+    with pytest.raises(NotFittedError):
+        PeriodRegressor().predict(X)
+
+
+def test_inside_range_accurate_and_not_flagged(fitted):
+    X, y, _ = synthetic_pilots(n_subjects=3, seed=7)
+    pred = fitted.predict_period(np.clip(X, fitted.feature_min_, fitted.feature_max_))
+    assert not pred.extrapolated.any()
+    assert np.all((pred.lower_s < pred.period_s) & (pred.period_s < pred.upper_s))
+    assert np.mean(np.abs(pred.period_s - y) / y) < 0.06
+
+
+def test_extrapolation_grows_std_clamps_and_flags(fitted):
+    inside = fitted.predict_period(profile_features(40, "M", 1.75, 75, 1.0))
+    slow = fitted.predict_period(np.vstack([profile_features(40, "M", 1.75, 75, v) for v in (0.3, 0.1, 0.0)]))
+    assert not inside.extrapolated[0] and slow.extrapolated.all()
+    assert np.all(np.diff(np.r_[inside.log_std, slow.log_std]) > 0), "std must grow away from the data"
+    assert np.all(slow.period_s <= fitted.max_period_s) and np.all(slow.upper_s <= fitted.max_period_s)
+    tall_old = fitted.predict_period(profile_features(95, "F", 2.2, 180, 1.0))
+    assert tall_old.extrapolated[0] and tall_old.log_std[0] > inside.log_std[0]
+    fast = fitted.predict_period(profile_features(40, "M", 1.75, 75, 3.0))
+    assert fast.extrapolated[0] and fast.period_s[0] >= fitted.min_period_s
+
+
+def test_nan_rows_dropped_with_count_and_nan_inputs_rejected():
+    X, y, _ = synthetic_pilots()
+    X[:4, 2] = np.nan  # unknown height
+    y[5] = np.nan
+    model = PeriodRegressor(kernel="dot_product").fit(X, y)
+    assert model.n_dropped_ == 5 and model.n_train_ == len(y) - 5
+    with pytest.raises(ValueError, match="height_m"):
+        model.predict(X[:1])
+    with pytest.raises(ValueError, match="columns"):
+        model.predict(X[:, :4])
+
+
+def test_artifact_round_trip_and_load_errors(tmp_path, fitted):
+    path = tmp_path / "period.joblib"
+    with pytest.raises(ModelLoadError, match="missing"):
+        load_period_model(path)
+    save_artifact(path, ARTIFACT_KIND, ARTIFACT_VERSION, {"model": fitted, "adapt": {"obs_std_log": 0.04}}, {})
+    model, settings, _ = load_period_model(path)
+    assert settings.obs_std_log == 0.04
+    np.testing.assert_allclose(model.predict(profile_features(40, "F", 1.7, 60, 1.0)),
+                               fitted.predict(profile_features(40, "F", 1.7, 60, 1.0)))
+    raw = path.read_bytes()
+    path.write_bytes(raw[:-20])
+    with pytest.raises(ModelLoadError, match="checksum"):
+        load_period_model(path)
+    save_artifact(path, ARTIFACT_KIND, ARTIFACT_VERSION + 1, {"model": fitted}, {})
+    with pytest.raises(ModelLoadError, match="version"):
+        load_period_model(path)
+    save_artifact(path, "phase", ARTIFACT_VERSION, {"model": fitted}, {})
+    with pytest.raises(ModelLoadError, match="expected 'period'"):
+        load_period_model(path)
+    save_artifact(path, ARTIFACT_KIND, ARTIFACT_VERSION, {"model": PeriodRegressor()}, {})
+    with pytest.raises(ModelLoadError, match="no fitted"):
+        load_period_model(path)
