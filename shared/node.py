@@ -102,6 +102,16 @@ class TypedPublisher:
     def sent(self) -> int:
         return self._seq
 
+    def wait_matched(self, timeout_s: float) -> bool:
+        """Wait until a subscriber matches this key (the route exists); False on timeout. For
+        short-lived publishers (e.g. `exo pilot`) that must not send one message into the void."""
+        deadline = time.monotonic() + timeout_s
+        while not self._pub.matching_status.matching:
+            if time.monotonic() >= deadline:
+                return False
+            time.sleep(0.01)
+        return True
+
 
 class Worker:
     """A thread that runs submitted jobs in order, so that callbacks return at once.
