@@ -40,6 +40,22 @@ class BaselinePhaseGPR(RegressorMixin, BaseEstimator):
         self.n_features_in_ = X.shape[1]
         return self
 
+    def __getstate__(self) -> dict:
+        """Pickle the training subset and the fitted kernel only (KBs instead of the 800×800 Cholesky
+        factor); `__setstate__` refactors it without re-optimising, so predictions are identical."""
+        state = dict(self.__dict__)
+        gpr = state.pop("gpr_", None)
+        if gpr is not None:
+            state["_fitted"] = (gpr.kernel_, gpr.X_train_, gpr._y_train_mean + gpr._y_train_std * gpr.y_train_)
+        return state
+
+    def __setstate__(self, state: dict) -> None:
+        fitted = state.pop("_fitted", None)
+        self.__dict__.update(state)
+        if fitted is not None:
+            kernel, X, y = fitted
+            self.gpr_ = GaussianProcessRegressor(kernel, normalize_y=True, optimizer=None).fit(X, y)
+
     def predict(self, X: np.ndarray, return_std: bool = False):
         check_is_fitted(self, "gpr_")
         X = validate_data(self, X, reset=False, dtype=np.float64)

@@ -119,9 +119,15 @@ class StreamingPhaseEstimator:
         period = self.period_s
         joints = net.joints
         moving = max(abs(fresh[j][1]) for j in joints) >= self.min_motion
+        if not moving and self._still_s == 0.0:  # stillness begins: remember where, in case it is a stop
+            self._before_still = (self._phase, self.cycle, self.last_cycle_s)
         self._still_s = 0.0 if moving else self._still_s + dt
         hold_s = min(max(p.still_periods * period, p.still_min_s), p.still_max_s)
         if self._still_s >= hold_s:
+            if self._locked and self._before_still is not None:
+                # A stop: undo what the filter extrapolated while the leg was already still (the
+                # held phase is where it stopped; a heel strike "seen" meanwhile was not one).
+                self._phase, self.cycle, self.last_cycle_s = self._before_still
             self._locked = False
             self._last_wrap_s = None
             self._warm_s = 0.0
@@ -207,6 +213,7 @@ class StreamingPhaseEstimator:
         self._t_ns: int | None = None
         self._rate = 1.0
         self._still_s = 0.0
+        self._before_still: tuple[float, int, float | None] | None = None
         self._innov2 = 0.05**2
         self._measured_prev = 0.0
         self._last_wrap_s: float | None = None
