@@ -104,6 +104,8 @@ class Bridge:
         self._rx_pub = node.publisher(keys.CAN_RX)
         self._tx_pub = node.publisher(keys.CAN_TX)
         self._latency_ns: collections.deque[int] = collections.deque(maxlen=2000)
+        # CAN state frame arrival → the setpoint computed from it sent (via phase and trajectory).
+        self._e2e_ns: collections.deque[int] = collections.deque(maxlen=2000)
         started = now_ns()  # a PCB gets one heartbeat timeout to appear before it counts as silent
         for ch in self.channels.values():
             ch.last_state_ns = ch.last_heartbeat_ns = started
@@ -218,7 +220,7 @@ class Bridge:
             ch.measured_rad, ch.last_state_ns, ch.status = s["position"], t0, status
             self._set_status_condition(ch, t0)
         self._state_pubs[(ch.leg, ch.joint)].put(
-            leg=ch.leg, joint=ch.joint, position_rad=s["position"], velocity_rad_s=s["velocity"],
+            stamp_ns=t0, leg=ch.leg, joint=ch.joint, position_rad=s["position"], velocity_rad_s=s["velocity"],
             status=status, counter=counter,
         )
         self._latency_ns.append(now_ns() - t0)
@@ -306,6 +308,8 @@ class Bridge:
                                     active=False, leg=ch.leg, joint=ch.joint)
             if self._send_setpoint(ch, verdict.position_rad, verdict.velocity_rad_s, sp.mode):
                 self.node.count("setpoints_sent")
+                if sp.input_stamp_ns is not None:
+                    self._e2e_ns.append(now_ns() - sp.input_stamp_ns)
 
     def _setpoint_faults(self, ch: JointChannel, reasons: list[str], sp: JointSetpoint) -> None:
         for reason, counter in ((NONFINITE, "rejected"), (STALE, "stale"), (CLAMPED, "clamped"),
@@ -427,10 +431,11 @@ class Bridge:
 
     # -- health ----------------------------------------------------------------------------------
     def _health(self) -> dict[str, Any]:
-        lat = sorted(self._latency_ns)
-        if lat:
-            self.node.latency_us["can_to_state_p50"] = lat[len(lat) // 2] / 1e3
-            self.node.latency_us["can_to_state_p99"] = lat[min(len(lat) - 1, int(len(lat) * 0.99))] / 1e3
+        for name, samples in (("can_to_state", self._latency_ns), ("can_to_setpoint", self._e2e_ns)):
+            lat = sorted(samples)
+            if lat:
+                self.node.latency_us[f"{name}_p50"] = lat[len(lat) // 2] / 1e3
+                self.node.latency_us[f"{name}_p99"] = lat[min(len(lat) - 1, int(len(lat) * 0.99))] / 1e3
         held = [leg for leg in keys.LEGS if self.leg_held(leg)]
         state = "fault" if self.estop_latched or self._bus_down.is_set() else ("degraded" if held else "ok")
         return {"state": state, "counters": {"watchdog_overruns": self._watchdog.overruns,

@@ -88,11 +88,15 @@ class TypedPublisher:
         self._lock = threading.Lock()
         self.rate = RateMeter()
 
-    def put(self, **fields: Any) -> Message:
-        """Build, stamp, encode and publish a message; returns it."""
+    def put(self, stamp_ns: int | None = None, **fields: Any) -> Message:
+        """Build, stamp, encode and publish a message; returns it.
+
+        `stamp_ns` defaults to now; a measurement may carry the time it was taken instead (the bridge
+        stamps a joint state with its CAN frame's arrival)."""
         with self._lock:
             seq, self._seq = self._seq, self._seq + 1
-            msg = self.cls(stamp_ns=now_ns(), source=self.node.name, seq=seq, **fields)
+            stamp = now_ns() if stamp_ns is None else stamp_ns
+            msg = self.cls(stamp_ns=stamp, source=self.node.name, seq=seq, **fields)
             self._pub.put(encode(msg))
         self.node.count(f"pub:{self.key}")
         self.rate.tick(msg.stamp_ns)
