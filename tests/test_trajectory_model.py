@@ -131,6 +131,9 @@ def test_training_writes_artifact_report_and_leave_subjects_out_metrics(trained)
         assert loso["n"] == 6 * 6 * 4 and 0 < loso["rel_rmse_mean"] <= loso["rel_rmse_max"]
         assert loso["unsafe"] == 0
         assert summary["chosen"][joint]["anchor_gain"] in train_mod.ANCHOR_GAINS
+        # each synthetic person is offset from the population: conditioning on the current position
+        # removes that, so out of fold the model must beat the speed-matched population mean
+        assert loso["rel_rmse_mean"] < loso["baseline_population_mean"]["rel_rmse_mean"]
     report = tmp / "report"
     assert (report / "trajectory_report.json").exists() and (report / "train.log").read_text().count("chosen") == 3
     pngs = sorted(p.name for p in report.glob("*.png"))
@@ -188,6 +191,13 @@ def test_shipped_model_on_real_hips_is_safe_and_beats_the_population_mean():
         assert r["n"] > 0 and r["unsafe"] == 0
         assert r["rel_rmse_mean"] < r["baseline_population_mean"]["rel_rmse_mean"]
         assert "leave_subjects_out" in r
+
+
+def test_zero_epochs_is_the_speed_prior_exactly(knee):
+    _, X, y = knee
+    est = KeypointRegressor(hidden=(8,), epochs=0).fit(X, y)
+    prior = train_mod.prior_keypoints(est, X)
+    np.testing.assert_allclose(est.predict(X), prior, atol=1e-12)
 
 
 def test_spline_of_predictions_is_periodic(knee):

@@ -22,9 +22,9 @@ from typing import Any
 import numpy as np
 
 from services.trajectory.generator import TrajectoryModel
-from services.trajectory.keypoints import KeypointSpline
 from services.trajectory.model import make_inputs
 from services.trajectory.safety import JointLimits
+from services.trajectory.spline import PeriodicSpline
 from shared import keys
 from shared.artifact import ModelLoadError
 from shared.config import Config
@@ -53,7 +53,7 @@ class Cycle:
     """One generated cycle: spline over phase, the period turns d/dphase into d/dt."""
 
     def __init__(self, keypoints: np.ndarray, period_s: float) -> None:
-        self.spline = KeypointSpline(keypoints)
+        self.spline = PeriodicSpline(keypoints)  # = KeypointSpline(keypoints), cheaper to build
         self.period_s = period_s
 
     def at(self, phase: float, t_ns: int) -> tuple[float, float]:

@@ -13,7 +13,7 @@ from typing import Any
 
 import numpy as np
 
-from services.trajectory.keypoints import KeypointError, KeypointSpline
+from services.trajectory.anchor import condition
 from services.trajectory.model import FEATURES, KeypointNet
 from services.trajectory.population import PopulationMean
 from services.trajectory.safety import FilterResult, JointLimits, SafetyFilter
@@ -22,7 +22,7 @@ from shared.config import Config
 from shared.keys import JOINTS, JointName
 
 KIND = "trajectory"
-FORMAT_VERSION = 1
+FORMAT_VERSION = 2  # 2: anchor conditioning (key-point residual covariance) replaces the plain anchor shift
 
 __all__ = ["FORMAT_VERSION", "KIND", "ModelLoadError", "TrajectoryModel"]
 
@@ -33,12 +33,17 @@ class JointModel:
     population: PopulationMean
     linear_coef: np.ndarray  # (7, 24): the Moissenet-style linear baseline, key points on the inputs
     linear_intercept: np.ndarray  # (24,)
-    anchor_gain: float = 1.0  # share of the anchor error removed by shifting the curve (chosen out of fold)
+    anchor_gain: float = 1.0  # share of the anchor error removed by conditioning (chosen out of fold)
+    anchor_cov: np.ndarray | None = None  # (11, 11) key-point residual covariance (anchor.py); None: shift
+    anchor_noise: float = 0.0
 
 
-def pack_joint(net: KeypointNet, population: PopulationMean, linear: Any, anchor_gain: float) -> dict[str, Any]:
+def pack_joint(net: KeypointNet, population: PopulationMean, linear: Any, anchor_gain: float,
+               anchor_cov: np.ndarray | None = None, anchor_noise: float = 0.0) -> dict[str, Any]:
     return {
         "anchor_gain": float(anchor_gain),
+        "anchor_cov": None if anchor_cov is None else np.asarray(anchor_cov, dtype=float),
+        "anchor_noise": float(anchor_noise),
         "net": net.to_dict(),
         "population": {"speed_grid": population.speed_grid_, "curves": population.curves_,
                        "keypoints": population.keypoints_},
@@ -51,27 +56,24 @@ def _unpack_joint(d: dict[str, Any]) -> JointModel:
     pop.speed_grid_ = np.asarray(d["population"]["speed_grid"], dtype=float)
     pop.curves_ = np.asarray(d["population"]["curves"], dtype=float)
     pop.keypoints_ = np.asarray(d["population"]["keypoints"], dtype=float)
+    cov = d.get("anchor_cov")
     return JointModel(KeypointNet(**d["net"]), pop, np.asarray(d["linear"]["coef"], dtype=float),
-                      np.asarray(d["linear"]["intercept"], dtype=float), float(d["anchor_gain"]))
+                      np.asarray(d["linear"]["intercept"], dtype=float), float(d["anchor_gain"]),
+                      None if cov is None else np.asarray(cov, dtype=float).reshape(11, 11),
+                      float(d.get("anchor_noise", 0.0)))
 
 
 def save_model(path: Path, joints: dict[str, dict[str, Any]], meta: dict[str, Any]) -> Path:
     return save_artifact(path, KIND, FORMAT_VERSION, {"features": list(FEATURES), "joints": joints}, meta)
 
 
-def anchor_shift(keypoints: np.ndarray, X: np.ndarray, gain: float) -> np.ndarray:
-    """Shift each curve by `gain` x (anchor angle - curve at the anchor phase): the anchor carries the
-    pilot's offset from the population (e.g. the per-subject hip-flexion offset) that no other input has."""
-    if gain == 0:
-        return keypoints
-    out = np.array(keypoints, dtype=float, copy=True)
+def anchor_keypoints(keypoints: np.ndarray, X: np.ndarray, jm: JointModel) -> np.ndarray:
+    """Condition each predicted cycle on its anchor (anchor.py): the anchor carries the pilot's offset
+    from the population (e.g. the per-subject hip-flexion offset) that no other input has. Without a
+    covariance the correction is a plain shift by `anchor_gain` x the anchor error."""
+    cov = jm.anchor_cov if jm.anchor_cov is not None else np.ones((11, 11))
     phase, angle = X[:, FEATURES.index("anchor_phase")], X[:, FEATURES.index("anchor_angle_rad")]
-    for i, kp in enumerate(out):
-        try:
-            kp[:, 1] += gain * (angle[i] - float(KeypointSpline(kp)(phase[i])))
-        except KeypointError:
-            continue  # left for the safety filter to replace
-    return out
+    return condition(keypoints, np.mod(phase, 1.0), angle, cov, jm.anchor_gain, jm.anchor_noise)
 
 
 class TrajectoryModel:
@@ -103,7 +105,7 @@ class TrajectoryModel:
     def predict_raw(self, joint: JointName, X: np.ndarray) -> np.ndarray:
         """Network key points (n, 12, 2), anchored (`anchor_gain`), before the safety filter."""
         X = np.atleast_2d(X)
-        return anchor_shift(self.joints[joint].net.predict(X), X, self.joints[joint].anchor_gain)
+        return anchor_keypoints(self.joints[joint].net.predict(X), X, self.joints[joint])
 
     def predict_linear(self, joint: JointName, X: np.ndarray) -> np.ndarray:
         m = self.joints[joint]
@@ -112,9 +114,17 @@ class TrajectoryModel:
     def fallback(self, joint: JointName, speed_m_s: float) -> np.ndarray:
         return self.joints[joint].population.keypoints(speed_m_s)
 
+    def fallback_anchored(self, joint: JointName, speed_m_s: float, anchor: tuple[float, float]) -> np.ndarray:
+        """The population mean for the speed, conditioned on the anchor like the network's output."""
+        x = np.zeros((1, len(FEATURES)))
+        x[0, FEATURES.index("anchor_phase")], x[0, FEATURES.index("anchor_angle_rad")] = anchor
+        return anchor_keypoints(self.fallback(joint, speed_m_s)[None], x, self.joints[joint])[0]
+
     def make_safe(self, joint: JointName, keypoints: np.ndarray, speed_m_s: float, period_s: float,
                   anchor: tuple[float, float]) -> FilterResult:
-        return self.safety.filter(joint, keypoints, period_s, anchor, self.fallback(joint, speed_m_s))
+        jm = self.joints[joint]
+        return self.safety.filter(joint, keypoints, period_s, anchor,
+                                  lambda: self.fallback_anchored(joint, speed_m_s, anchor), cov=jm.anchor_cov)
 
     def generate(self, joint: JointName, X: np.ndarray, period_s: float) -> FilterResult:
         """A safe trajectory for one input row (`FEATURES` order; its anchor is the continuity target)."""

@@ -198,6 +198,8 @@ class KeypointRegressor(RegressorMixin, BaseEstimator):
             self.weights_ = [(m.weight.detach().numpy().T.astype(np.float64).copy(),
                               m.bias.detach().numpy().astype(np.float64).copy())
                              for m in net if isinstance(m, torch.nn.Linear)]
+            if self.epochs == 0:  # no training: the model is its speed prior exactly (a search candidate)
+                self.weights_[-1] = (np.zeros_like(self.weights_[-1][0]), np.zeros_like(self.weights_[-1][1]))
         finally:
             torch.set_num_threads(threads)
         self.n_features_in_ = X.shape[1]

@@ -11,37 +11,40 @@ period turning phase derivatives into time derivatives:
               (the position clipped to MARGIN inside the limits: a joint measured at or beyond a limit
               is led back in)
 
-Repairs (`SafetyFilter.filter`), in this order, each small and exact on the key points (the spline is
-linear in the key-point angles at fixed phases):
+Repairs (`SafetyFilter.filter`), in this order, exact array operations on the key-point angles (at
+fixed phases the spline is linear in them: `spline.CurveOps`, no spline rebuild):
   clamp     key points beyond a position limit by up to CLAMP_MAX: set to MARGIN inside it (a local
             change: the curve flattens against the limit there, elsewhere it is unchanged)
-  shift     continuity error up to SHIFT_MAX: add it to every angle (the shape is kept)
-  bend      continuity error beyond that, up to SHIFT_MAX + BEND_MAX: the rest moves only the two key
-            points around the current phase (on steep parts a small timing error is a large angle
-            error; shifting the whole cycle by it would distort everything else)
+  connect   continuity error up to CONNECT_MAX: a smooth offset over the whole cycle along the model's
+            anchor direction (anchor.py: Σ b / bᵀΣb, the same correction the generator applies; a plain
+            shift without Σ) puts the curve on the target; re-clamp; twice at most
   compress  remaining position/velocity/acceleration excess: scale the curve about the continuity
             target by s >= COMPRESS_MIN (amplitude and all derivatives shrink by s; continuity kept)
 Anything else (non-finite or malformed output, larger errors) is replaced by the population-mean
-trajectory for the speed, shifted to the current position and compressed as far as needed; should
-even that fail (it cannot while the current position is within the limits) the joint holds: a flat
-curve at the current position. Every event is counted.
+trajectory for the speed (conditioned on the anchor by the generator), repaired the same way without
+bounds, or — if clamping keeps it off the target — shifted onto the target and compressed
+(`connect_and_compress`), which cannot fail while the target is inside the limits: no flat hold for a
+fitted population mean. Only a malformed fallback holds (a flat curve at the target). Every event is
+counted.
 """
 
 from __future__ import annotations
 
 import math
 from collections import Counter
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import numpy as np
 
+from services.trajectory.anchor import direction as anchor_direction
 from services.trajectory.keypoints import KeypointError, KeypointSpline
+from services.trajectory.spline import CurveOps
 from shared.config import Config
 from shared.keys import JointName
 
 CONTINUITY_TOL = math.radians(2.0)  # below the bridge's 3° step limit; the service blends the rest
-SHIFT_MAX = math.radians(5.0)
-BEND_MAX = math.radians(20.0)
+CONNECT_MAX = math.radians(10.0)  # a network output further than this from the current position is replaced
 CLAMP_MAX = math.radians(12.0)
 MARGIN = math.radians(1.0)
 COMPRESS_MIN = 0.5  # fast walking needs up to ~2x the configured acceleration bound (docs/trajectory.md)
@@ -149,6 +152,83 @@ class FilterResult:
     reasons: list[str] = field(default_factory=list)  # what the raw output violated / what was done
 
 
+def _well_formed(kp: np.ndarray, period_s: float) -> list[str]:
+    """The rules checked before any spline exists (same as `violations`)."""
+    if kp.shape != (12, 2) or not np.isfinite(kp).all():
+        return ["finite"]
+    if not (period_s > 0 and math.isfinite(period_s)):
+        return ["period"]
+    phase = kp[:, 0]
+    span = max(float(np.ptp(kp[:, 1])), 1e-12)
+    if (abs(phase[0]) > 1e-9 or abs(phase[-1] - 1.0) > 1e-9 or np.any(np.diff(phase) <= 0)
+            or abs(kp[0, 1] - kp[-1, 1]) > 1e-6 * span):
+        return ["structure"]
+    return []
+
+
+class _Cycle:
+    """One candidate's angles on its fixed phases, checked and repaired with `spline.CurveOps` (array
+    operations: no spline rebuild). Mirrors `violations` exactly (same grid, same difference scheme)."""
+
+    def __init__(self, kp: np.ndarray, period_s: float, limits: JointLimits, anchor: tuple[float, float],
+                 cov: np.ndarray | None) -> None:
+        self.x = kp[:, 0].copy()
+        self.y = kp[:, 1].copy()
+        self.y[-1] = self.y[0]
+        self.ops = CurveOps(self.x, GRID)
+        self.period_s, self.limits, self.cov = period_s, limits, cov
+        self.phase = float(np.mod(anchor[0], 1.0)) if np.isfinite(anchor[0]) else 0.0
+        self.target = limits.target(anchor[1]) if np.isfinite(anchor[1]) else limits.target(0.0)
+        self.lo, self.hi = limits.position_min + MARGIN, limits.position_max - MARGIN
+
+    def keypoints(self) -> np.ndarray:
+        return np.column_stack([self.x, self.y])
+
+    def profile(self) -> Profile:
+        pos, dpos = self.ops.profile(self.y)
+        ddpos = np.empty_like(dpos)  # periodic central difference, as `profile`
+        ddpos[1:-1] = dpos[2:] - dpos[:-2]
+        ddpos[0], ddpos[-1] = dpos[1] - dpos[-1], dpos[0] - dpos[-2]
+        ddpos /= 2 * _STEP
+        return Profile(pos, dpos / self.period_s, ddpos / self.period_s**2)
+
+    def continuity_error(self) -> float:
+        return self.target - float(self.ops.row(self.phase, self.y) @ self.y)
+
+    def violations(self) -> list[str]:
+        prof, lim, eps = self.profile(), self.limits, 1e-9
+        found = []
+        if prof.position.min() < lim.position_min - eps or prof.position.max() > lim.position_max + eps:
+            found.append("position")
+        if np.abs(prof.velocity).max() > lim.velocity_max + eps:
+            found.append("velocity")
+        if np.abs(prof.acceleration).max() > lim.acceleration_max + eps:
+            found.append("accel")
+        if abs(self.continuity_error()) > CONTINUITY_TOL:
+            found.append("continuity")
+        return found
+
+    def clamp(self) -> None:
+        self.y = np.clip(self.y, self.lo, self.hi)
+
+    def connect(self) -> float:
+        """Move the curve at the current phase onto the target along the anchor direction (a smooth
+        offset over the whole cycle: Σ-weighted, or a plain shift); returns the error it removed."""
+        delta = self.continuity_error()
+        self.y += delta * anchor_direction(self.ops.row(self.phase, self.y), self.cov)
+        self.y[-1] = self.y[0]
+        return delta
+
+    def compress(self, compress_min: float) -> bool:
+        """Scale about the target so position, velocity and acceleration fit (continuity kept)."""
+        s = _compress_factor(self.profile(), self.target, self.limits)
+        if s < 1.0:
+            if s < compress_min:
+                return False
+            self.y = self.target + s * (self.y - self.target)
+        return True
+
+
 class SafetyFilter:
     """Repairs or replaces unsafe key points; `counters` tallies every event."""
 
@@ -157,76 +237,80 @@ class SafetyFilter:
         self.counters: Counter[str] = Counter()
 
     def filter(self, joint: JointName, keypoints: np.ndarray, period_s: float, anchor: tuple[float, float],
-               fallback_keypoints: np.ndarray) -> FilterResult:
-        """Safe key points for `joint`. `fallback_keypoints`: the population mean for the speed."""
+               fallback_keypoints: np.ndarray | Callable[[], np.ndarray],
+               cov: np.ndarray | None = None) -> FilterResult:
+        """Safe key points for `joint`. `fallback_keypoints`: the population mean for the speed (or a
+        function returning it, called only when needed). `cov`: the model's key-point residual
+        covariance (anchor.py): continuity repairs follow it."""
         limits = self.limits[joint]
         self.counters["checked"] += 1
-        raw = violations(keypoints, period_s, limits, anchor)
+        kp = np.asarray(keypoints, dtype=float)
+        raw = _well_formed(kp, period_s)
         if not raw:
-            return FilterResult(np.asarray(keypoints, dtype=float))
+            cycle = _Cycle(kp, period_s, limits, anchor, cov)
+            raw = cycle.violations()
+            if not raw:
+                return FilterResult(kp)
         for v in raw:
             self.counters[f"violation:{v}"] += 1
         if not ({"finite", "structure", "period"} & set(raw)):
-            fixed = self._repair(keypoints, period_s, limits, anchor, SHIFT_MAX, BEND_MAX, CLAMP_MAX, COMPRESS_MIN)
+            fixed = _repair(cycle, CONNECT_MAX, CLAMP_MAX, COMPRESS_MIN)
             if fixed is not None:
                 self.counters["repaired"] += 1
                 return FilterResult(fixed, repaired=True, reasons=raw)
         self.counters["fallback"] += 1
         safe_period = period_s if period_s > 0 and math.isfinite(period_s) else 1.0
-        fixed = self._repair(fallback_keypoints, safe_period, limits, anchor, SHIFT_MAX, math.inf, math.inf, 0.0)
-        if fixed is None:  # only reachable with a degenerate fallback: hold the current position
-            self.counters["hold"] += 1
-            fixed = np.asarray(fallback_keypoints, dtype=float).copy()
-            fixed[:, 1] = limits.target(anchor[1])
+        fb = fallback_keypoints() if callable(fallback_keypoints) else fallback_keypoints
+        fixed = self._fallback(joint, fb, safe_period, anchor, cov)
         return FilterResult(fixed, fallback=True, reasons=[*raw, "fallback"])
 
-    @staticmethod
-    def _repair(keypoints: np.ndarray, period_s: float, limits: JointLimits, anchor: tuple[float, float],
-                shift_max: float, bend_max: float, clamp_max: float, compress_min: float) -> np.ndarray | None:
-        kp = np.asarray(keypoints, dtype=float).copy()
-        try:
-            KeypointSpline(kp)
-        except KeypointError:
-            return None
-        phase, angle = anchor
-        target = limits.target(angle)
-        lo, hi = limits.position_min + MARGIN, limits.position_max - MARGIN
-        excess = max(float(kp[:, 1].max()) - limits.position_max, limits.position_min - float(kp[:, 1].min()), 0.0)
-        if excess > clamp_max:
-            return None
-        kp[:, 1] = np.clip(kp[:, 1], lo, hi)
-        delta = target - float(KeypointSpline(kp)(phase))
-        if abs(delta) > CONTINUITY_TOL:
-            shift = float(np.clip(delta, -shift_max, shift_max))
-            if abs(delta - shift) > bend_max:
-                return None
-            kp[:, 1] += shift
-            if delta != shift:
-                kp = _bend(kp, phase, delta - shift)
-            kp[:, 1] = np.clip(kp[:, 1], lo, hi)  # what the shift pushed past a limit (at most shift_max)
-        prof = profile(KeypointSpline(kp), period_s)
-        s = _compress_factor(prof, target, limits)
-        if s < 1.0:
-            if s < compress_min:
-                return None
-            kp = _compress(kp, target, s)
-        return kp if is_safe(kp, period_s, limits, anchor) else None
+    def _fallback(self, joint: JointName, fallback_keypoints: np.ndarray, period_s: float,
+                  anchor: tuple[float, float], cov: np.ndarray | None) -> np.ndarray:
+        """The population mean made safe. First the gentle repair (clamp, connect, compress); if that
+        cannot meet continuity, connect then compress only, which cannot fail (see `connect_and_compress`)."""
+        limits = self.limits[joint]
+        fb = np.asarray(fallback_keypoints, dtype=float)
+        if not _well_formed(fb, period_s):
+            fixed = _repair(_Cycle(fb, period_s, limits, anchor, cov), math.inf, math.inf, 0.0)
+            if fixed is None:
+                self.counters["fallback_compressed"] += 1
+                fixed = connect_and_compress(_Cycle(fb, period_s, limits, anchor, None))
+            if fixed is not None:
+                return fixed
+        self.counters["hold"] += 1  # only a malformed fallback (not a fitted population mean) gets here
+        fixed = np.column_stack([np.linspace(0.0, 1.0, 12), np.full(12, limits.target(anchor[1])
+                                                                     if np.isfinite(anchor[1]) else 0.0)])
+        if not np.isfinite(fixed).all():
+            fixed[:, 1] = limits.target(0.0)
+        return fixed
 
 
-def _bend(kp: np.ndarray, phase: float, delta: float) -> np.ndarray:
-    """Move the two key points around `phase` (least squares) so the curve there moves by `delta`:
-    the spline is linear in the key-point angles, so one probe per key point gives the exact weights."""
-    i = int(np.clip(np.searchsorted(kp[:, 0], phase, side="right") - 1, 0, len(kp) - 2))
-    knots = [i, i + 1]
-    base = float(KeypointSpline(kp)(phase))
-    weights = []
-    for k in knots:
-        probe = kp.copy()
-        tied = [0, len(kp) - 1] if k in (0, len(kp) - 1) else [k]  # first and last are one key point
-        probe[tied, 1] += 1.0
-        weights.append((float(KeypointSpline(probe)(phase)) - base, tied))
-    norm = sum(w * w for w, _ in weights)
-    out = kp.copy()
-    for w, tied in weights:
-        out[tied, 1] += delta * w / norm
-    return out
+def _repair(cycle: _Cycle, connect_max: float, clamp_max: float, compress_min: float) -> np.ndarray | None:
+    """clamp -> connect (twice: a connect can push a clamped key point out again) -> compress; None
+    when a step would exceed its bound or the result is still unsafe."""
+    excess = max(float(cycle.y.max()) - cycle.limits.position_max, cycle.limits.position_min - float(cycle.y.min()),
+                 0.0)
+    if excess > clamp_max:
+        return None
+    cycle.clamp()
+    for _ in range(2):
+        if abs(cycle.continuity_error()) <= CONTINUITY_TOL:
+            break
+        if abs(cycle.connect()) > connect_max:
+            return None
+        cycle.clamp()
+    if not cycle.compress(compress_min):
+        return None
+    return cycle.keypoints() if not cycle.violations() else None
+
+
+def connect_and_compress(cycle: _Cycle) -> np.ndarray | None:
+    """The repair that always succeeds on a well-formed cycle whose target lies inside the limits:
+    a plain shift puts the curve exactly on the target at the current phase (the basis rows sum to 1
+    and a shift keeps every step sign, so the spline shifts exactly); scaling about the target by
+    s in (0, 1] keeps that point, keeps the extremum pattern (so the spline scales exactly), and with
+    s = the `_compress_factor` brings position, velocity and acceleration inside their limits, since
+    the target is MARGIN inside the position limits (s > 0). Returns None only on round-off surprises."""
+    cycle.connect()
+    cycle.compress(0.0)
+    return cycle.keypoints() if not cycle.violations() else None

@@ -24,10 +24,11 @@ from sklearn.linear_model import LinearRegression
 from sklearn.model_selection import GroupKFold
 from tqdm.auto import tqdm
 
+from services.trajectory.anchor import fit_covariance
 from services.trajectory.data import Cycles, cycles, training_anchor_phases, with_anchors
 from services.trajectory.evaluate import joint_report, score_joint
 from services.trajectory.generator import JointModel, TrajectoryModel, pack_joint, save_model
-from services.trajectory.model import FEATURES, KeypointRegressor
+from services.trajectory.model import FEATURES, KeypointRegressor, decode_outputs
 from services.trajectory.population import PopulationMean
 from services.trajectory.safety import JointLimits
 from shared.config import Config
@@ -37,13 +38,14 @@ from shared.log import get_logger
 
 BASELINE_PARAMS: dict[str, Any] = {"hidden": (64, 64, 64), "lr": 1e-3, "batch_size": 32, "epochs": 150,
                                    "weight_decay": 0.0, "dropout": 0.0}
-# Around the baseline; small on purpose (the whole search must fit the 2-core training budget).
+# {"epochs": 0} = the speed prior alone (+ anchor conditioning). Around the baseline; small on purpose
+# (the whole search must fit the 2-core training budget).
 # Out of fold, longer training hurt: the net learns the training subjects (age/height/mass identify
 # them) more than the population, so the search leans towards short, decayed training (docs/trajectory.md).
 SEARCH: dict[str, list[dict[str, Any]]] = {
-    "small": [{}, {"epochs": 20, "weight_decay": 0.05},
+    "small": [{"epochs": 0}, {}, {"epochs": 20, "weight_decay": 0.05},
               {"hidden": (32, 32), "weight_decay": 0.05, "dropout": 0.2}],
-    "large": [{"epochs": 10, "weight_decay": 0.05}, {"epochs": 40, "weight_decay": 0.05}],
+    "large": [{"epochs": 0}, {"epochs": 10, "weight_decay": 0.05}, {"epochs": 40, "weight_decay": 0.05}],
 }
 ANCHOR_GAINS = (0.0, 0.5, 1.0)
 ANCHORS_PER_CYCLE_TARGET = 6000  # samples per joint: anchors per cycle = this / cycles, in [4, 40]
@@ -79,8 +81,17 @@ def fit_joint(c: Cycles, params: dict[str, Any], seed: int, gain: float = 1.0,
     net = KeypointRegressor(**{**BASELINE_PARAMS, **params}, seed=seed, verbose=verbose).fit(X, y, eval_set=val)
     pop = PopulationMean().fit(c.speed, c.curves, c.keypoints, c.joint)
     linear = LinearRegression().fit(X, y.reshape(len(y), -1))
-    jm = JointModel(net.export(), pop, linear.coef_.T, linear.intercept_, gain)
+    # what the anchor conditioning corrects along: the residuals of the speed prior, not the net's own
+    # in-sample ones (those have lost the per-person offset the net memorised: measured worse out of fold)
+    cov = fit_covariance(prior_keypoints(net, X), y)
+    jm = JointModel(net.export(), pop, linear.coef_.T, linear.intercept_, gain, cov)
     return jm, net, linear
+
+
+def prior_keypoints(net: KeypointRegressor, X: np.ndarray) -> np.ndarray:
+    """The fitted net's speed prior alone (its key points for the speed, no network residual)."""
+    prior = net._prior(X)
+    return decode_outputs(np.zeros_like(prior), prior, net.angle_scale_)
 
 
 def _concat(parts: list[dict[str, Any]]) -> dict[str, Any]:
@@ -159,7 +170,7 @@ def train(paths: list[Path], out_dir: Path, report_dir: Path | None, cfg: Config
             # loss curves: one held-out split of the chosen candidate (validation = unseen subjects)
             t0 = time.monotonic()
             jm, net, linear = fit_joint(c, params, seed, gain)
-            packed[joint] = pack_joint(jm.net, jm.population, linear, gain)
+            packed[joint] = pack_joint(jm.net, jm.population, linear, gain, jm.anchor_cov)
             losses[joint] = {"train (final fit)": net.loss_curve_}
             log("final fit", joint=joint, seconds=round(time.monotonic() - t0, 1),
                 samples=len(c) * anchors_per_cycle(len(c)))

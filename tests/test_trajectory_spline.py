@@ -1,0 +1,108 @@
+"""The fast spline basis (spline.py) against the reference KeypointSpline, the anchor conditioning,
+and the fallback's continuity repair that always succeeds (no flat hold)."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+from helpers.trajectory_fixture import synthetic_curve
+
+from services.trajectory import spline
+from services.trajectory.anchor import condition, fit_covariance
+from services.trajectory.keypoints import KeypointSpline, extract_keypoints
+from services.trajectory.safety import GRID, JointLimits, SafetyFilter, _Cycle, connect_and_compress, is_safe
+from shared.config import load_config
+
+CFG = load_config(environ={})
+LIMITS = {j: JointLimits.from_config(CFG, j) for j in ("knee_flexion", "hip_flexion", "hip_abduction")}
+
+
+def random_keypoints(rng: np.random.Generator, joint: str = "knee_flexion") -> np.ndarray:
+    curve = synthetic_curve(joint, rng.uniform(0.2, 2.0), rng.normal(0, 10)) * rng.uniform(0.3, 2.5)
+    kp = extract_keypoints(np.radians(curve), joint)  # type: ignore[arg-type]
+    kp[:-1, 1] += rng.normal(0, 0.05, 11)  # extrema patterns the data never had
+    kp[-1, 1] = kp[0, 1]
+    return kp
+
+
+def test_basis_and_curve_ops_match_the_reference_spline():
+    rng = np.random.default_rng(0)
+    kps = np.stack([random_keypoints(rng, j) for j in ("knee_flexion", "hip_flexion", "hip_abduction")
+                    for _ in range(10)])
+    t = np.linspace(0.0, 1.0, 137)
+    ref = np.stack([KeypointSpline(k)(t) for k in kps])
+    dref = np.stack([KeypointSpline(k).derivative(t) for k in kps])
+    np.testing.assert_allclose(spline.evaluate(kps, t), ref, atol=1e-12)
+    np.testing.assert_allclose(spline.evaluate(kps, t, nu=1), dref, atol=1e-9)
+    for k in kps[:5]:
+        ops = spline.CurveOps(k[:, 0], GRID)
+        pos, dpos = ops.profile(k[:, 1])
+        s = KeypointSpline(k)
+        np.testing.assert_allclose(pos, s(GRID), atol=1e-12)
+        np.testing.assert_allclose(dpos, s.derivative(GRID), atol=1e-9)
+        assert ops.row(0.437, k[:, 1]) @ k[:, 1] == pytest.approx(float(s(0.437)), abs=1e-12)
+
+
+def test_conditioning_passes_through_the_anchor_and_without_covariance_is_a_shift():
+    rng = np.random.default_rng(1)
+    kps = np.stack([random_keypoints(rng) for _ in range(20)])
+    truth = kps + np.concatenate([np.zeros((20, 12, 1)), rng.normal(0, 0.05, (20, 12, 1))], axis=2)
+    cov = fit_covariance(kps, truth)
+    phase = rng.uniform(0, 1, 20)
+    before = np.array([float(KeypointSpline(k)(p)) for k, p in zip(kps, phase, strict=True)])
+    angle = before + rng.normal(0, 0.03, 20)  # the person is off the prediction by a few degrees
+    out = condition(kps, phase, angle, cov)
+    np.testing.assert_array_equal(out[:, :, 0], kps[:, :, 0])
+    assert np.array_equal(out[:, 0, 1], out[:, -1, 1])
+    got = np.array([float(KeypointSpline(k)(p)) for k, p in zip(out, phase, strict=True)])
+    assert np.median(np.abs(got - angle)) < 1e-9  # exact unless the correction changed an extremum
+    shifted = condition(kps, phase, angle, np.ones((11, 11)), gain=0.5)
+    np.testing.assert_allclose(shifted[:, :, 1] - kps[:, :, 1], np.repeat(0.5 * (angle - before)[:, None], 12, 1),
+                               atol=1e-12)
+
+
+@pytest.mark.parametrize("joint", ["knee_flexion", "hip_flexion", "hip_abduction"])
+def test_fallback_is_always_continuous_within_limits_and_never_holds(joint):
+    """Any well-formed population curve, any period, any current position (also beyond the limits):
+    the fallback ends safe and on the target, without the flat hold."""
+    rng = np.random.default_rng(2)
+    f = SafetyFilter(LIMITS)
+    lim = LIMITS[joint]
+    for i in range(150):
+        pop = random_keypoints(rng, joint)
+        if i % 3 == 0:
+            pop[:, 1] += rng.choice([-1, 1]) * math.radians(rng.uniform(10, 80))  # far outside the limits
+        period = float(rng.uniform(0.25, 4.0))
+        angle = float(rng.uniform(lim.position_min - 0.3, lim.position_max + 0.3))
+        anchor = (float(rng.uniform(0, 1)), angle)
+        res = f.filter(joint, np.full((12, 2), np.nan), period, anchor, pop)  # the network failed
+        assert res.fallback and is_safe(res.keypoints, period, lim, anchor), (i, res.reasons)
+        assert float(KeypointSpline(res.keypoints)(anchor[0])) == pytest.approx(lim.target(angle), abs=math.radians(2))
+    assert f.counters["hold"] == 0 and f.counters["fallback"] == 150
+
+
+def test_connect_and_compress_alone_is_exact_at_the_target():
+    rng = np.random.default_rng(3)
+    lim = LIMITS["knee_flexion"]
+    for _ in range(50):
+        kp = random_keypoints(rng)
+        kp[:, 1] *= 3.0  # three times the human range: far beyond position and velocity limits
+        anchor = (float(rng.uniform(0, 1)), float(rng.choice([lim.position_min, lim.position_max])))
+        out = connect_and_compress(_Cycle(kp, 0.4, lim, anchor, None))
+        assert out is not None and is_safe(out, 0.4, lim, anchor)
+        assert float(KeypointSpline(out)(anchor[0])) == pytest.approx(lim.target(anchor[1]), abs=1e-9)
+
+
+def test_periodic_spline_equals_keypoint_spline_everywhere():
+    rng = np.random.default_rng(4)
+    t = np.linspace(-0.5, 1.5, 301)  # outside [0, 1] wraps
+    for _ in range(20):
+        kp = random_keypoints(rng, str(rng.choice(["knee_flexion", "hip_flexion", "hip_abduction"])))
+        fast, ref = spline.PeriodicSpline(kp), KeypointSpline(kp)
+        np.testing.assert_allclose(fast(t), ref(t), atol=1e-12)
+        np.testing.assert_allclose(fast.derivative(t), ref.derivative(t), atol=1e-9)
+        assert float(fast(0.3)) == pytest.approx(float(ref(0.3)), abs=1e-12)
+    with pytest.raises(ValueError):
+        spline.PeriodicSpline(np.full((12, 2), np.nan))
