@@ -1,0 +1,50 @@
+"""`exo bench --json OUT`: every benchmark in one run, with the environment recorded."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from pathlib import Path
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("bench", help="latency, inference, bridge and recorder benchmarks in one run")
+    p.add_argument("--json", type=Path, required=True, help="write the results here")
+    p.add_argument("--models", type=Path, default=None, help="model folder (default: models.dir)")
+    p.add_argument("--e2e-seconds", type=float, default=30.0, help="end-to-end latency run (default 30)")
+    p.add_argument("--bridge-seconds", type=float, default=60.0, help="bridge throughput run (default 60)")
+    p.add_argument("--recorder-seconds", type=float, default=10.0, help="recorder throughput run (default 10)")
+    p.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    from bench.bench_bridge import bench_bridge
+    from bench.bench_e2e import bench_e2e
+    from bench.bench_models import bench_models
+    from bench.bench_recorder import bench_recorder
+    from bench.env import environment
+    from exo.cli import config_from_args
+
+    config_from_args(args)  # validates the config and sets the log level
+    started = time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())
+    t0 = time.monotonic()
+    result: dict = {"env": environment(), "started": started}
+    steps = (
+        ("models", lambda: bench_models(args.models)),
+        ("latency", lambda: bench_e2e(args.e2e_seconds)),
+        ("bridge", lambda: bench_bridge(args.bridge_seconds)),
+        ("recorder", lambda: bench_recorder(args.recorder_seconds)),
+    )
+    for name, step in steps:
+        print(f"exo bench: {name} ...", flush=True)
+        out = step()
+        if name == "models":
+            result.update(out)
+        else:
+            result[name] = out
+    result["wall_s"] = round(time.monotonic() - t0, 1)
+    args.json.parent.mkdir(parents=True, exist_ok=True)
+    args.json.write_text(json.dumps(result, indent=2))
+    print(json.dumps(result, indent=2))
+    return 0
