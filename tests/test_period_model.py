@@ -30,7 +30,7 @@ def synthetic_pilots(n_subjects: int = 8, per_subject: int = 5, seed: int = 0):
 @pytest.fixture(scope="module")
 def fitted() -> PeriodRegressor:
     X, y, _ = synthetic_pilots()
-    return PeriodRegressor(kernel="matern15").fit(X, y)
+    return PeriodRegressor(kernel="matern15", pilot_length_scale_min=30.0).fit(X, y)
 
 
 def test_estimator_api_clone_and_grid_search_with_groups():
@@ -100,3 +100,15 @@ def test_artifact_round_trip_and_load_errors(tmp_path, fitted):
     save_artifact(path, ARTIFACT_KIND, ARTIFACT_VERSION, {"model": PeriodRegressor()}, {})
     with pytest.raises(ModelLoadError, match="no fitted"):
         load_period_model(path)
+
+
+def test_shipped_model_is_plausible_and_flags_standing():
+    from shared.config import load_config
+
+    cfg = load_config(environ={})
+    model, settings, header = load_period_model(cfg.model_path("period"))
+    assert header["meta"]["cv_metrics"]["n"] > 1000 and 0.01 < settings.obs_std_log < 0.1
+    typical = model.predict_period(profile_features(30, "F", 1.70, 62, 1.0))
+    assert 0.9 < typical.period_s[0] < 1.4 and not typical.extrapolated[0]
+    standing = model.predict_period(profile_features(30, "F", 1.70, 62, 0.0))
+    assert standing.extrapolated[0] and standing.period_s[0] == cfg.period.max_s

@@ -56,11 +56,19 @@ def _validated(cls: type, fields: dict) -> dict:
     return fields
 
 
+class NoRouterError(ConnectionError):
+    pass
+
+
 def publish_once(cfg, key: str, fields: dict, wait_s: float) -> bool:
     """Publish one message on `key`; True when a subscriber was matched before sending."""
     from shared.node import Node
 
-    with Node("pilot", cfg) as node:
+    try:
+        node = Node("pilot", cfg)
+    except ConnectionError as exc:
+        raise NoRouterError(f"cannot reach the Zenoh router ({exc}); is `exo up` running?") from exc
+    with node:
         pub = node.publisher(key)
         matched = pub.wait_matched(wait_s)
         if not matched:
@@ -86,7 +94,11 @@ def run_command(args: argparse.Namespace) -> int:
         fields = _validated(WalkCommand, {"mode": args.mode, "speed_m_s": float(speed)})
     except PilotInputError as exc:
         return _fail(exc)
-    matched = publish_once(cfg, keys.PILOT_COMMAND, fields, args.wait)
+    try:
+        matched = publish_once(cfg, keys.PILOT_COMMAND, fields, args.wait)
+    except NoRouterError as exc:
+        print(f"exo pilot: {exc}", file=sys.stderr)
+        return 1
     print(f"published {keys.PILOT_COMMAND}: mode={fields['mode']} speed_m_s={fields['speed_m_s']}"
           + ("" if matched else " (no subscriber was listening)"))
     return 0
@@ -106,7 +118,11 @@ def run_profile(args: argparse.Namespace) -> int:
     except PilotStateError as exc:
         return _fail(exc)
     path = write_profile(cfg, fields)
-    matched = publish_once(cfg, keys.PILOT_PROFILE, fields, args.wait)
+    try:
+        matched = publish_once(cfg, keys.PILOT_PROFILE, fields, args.wait)
+    except NoRouterError as exc:
+        print(f"exo pilot: {exc} (the profile was saved to {path})", file=sys.stderr)
+        return 1
     print(f"published {keys.PILOT_PROFILE}: " + " ".join(f"{k}={v}" for k, v in fields.items())
           + ("" if matched else " (no subscriber was listening)") + f"; saved to {path}")
     return 0

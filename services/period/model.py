@@ -77,6 +77,14 @@ def profile_features(age_years: float, sex: str, height_m: float, mass_kg: float
     return np.array([[age_years, 0.0 if sex == "F" else 1.0, height_m, mass_kg, speed_m_s]], dtype=float)
 
 
+def rescaled(pred: PeriodPrediction, factor: float, min_s: float, max_s: float) -> PeriodPrediction:
+    """The same medians with the (log-space) std multiplied by `factor`: exact for the log target."""
+    log_std = pred.log_std * factor
+    lower = np.clip(pred.period_s * np.exp(-Z95 * log_std), min_s, max_s)
+    upper = np.clip(pred.period_s * np.exp(Z95 * log_std), min_s, max_s)
+    return PeriodPrediction(pred.period_s, pred.period_s * log_std, lower, upper, log_std, pred.extrapolated)
+
+
 @dataclass(frozen=True)
 class PeriodPrediction:
     """Per row: median period, std (s), 95 % interval, and whether it left the training range."""
@@ -90,25 +98,38 @@ class PeriodPrediction:
 
 
 class PeriodRegressor(RegressorMixin, BaseEstimator):
-    """GPR gait period model with the scikit-learn estimator API (clone, GridSearchCV, GroupKFold)."""
+    """GPR gait period model with the scikit-learn estimator API (clone, GridSearchCV, GroupKFold).
+
+    `max_train_rows` fits the GP on a seeded random subset of the complete rows (speed of fit and
+    predict; see docs/period.md for its measured accuracy effect). `std_scale` multiplies the
+    predictive std: the GP's marginal likelihood sees within-subject repetitions and underestimates
+    how far a *new* person lies from the mean, so training sets it from leave-subjects-out
+    residuals (calibrated 95 % interval, see train.py).
+    """
 
     def __init__(
         self,
         kernel: str | Kernel = "matern15",
         log_target: bool = True,
+        speed_trend: bool = True,
         pilot_length_scale_min: float = 1e-2,
         min_period_s: float = 0.7,
         max_period_s: float = 5.0,
         extrapolation_std: float = 0.25,
+        std_scale: float = 1.0,
+        max_train_rows: int | None = None,
         n_restarts_optimizer: int = 0,
         random_state: int | None = 0,
     ) -> None:
         self.kernel = kernel
         self.log_target = log_target
+        self.speed_trend = speed_trend
         self.pilot_length_scale_min = pilot_length_scale_min
         self.min_period_s = min_period_s
         self.max_period_s = max_period_s
         self.extrapolation_std = extrapolation_std
+        self.std_scale = std_scale
+        self.max_train_rows = max_train_rows
         self.n_restarts_optimizer = n_restarts_optimizer
         self.random_state = random_state
 
@@ -129,6 +150,10 @@ class PeriodRegressor(RegressorMixin, BaseEstimator):
         if keep.sum() < 2:
             raise ValueError(f"need at least 2 complete rows to fit, got {int(keep.sum())}")
         X, y = X[keep], y[keep]
+        if self.max_train_rows is not None and len(y) > self.max_train_rows:
+            # a seeded subsample: GP cost is cubic, and (measured) fewer within-subject repeats overfit less
+            pick = np.sort(np.random.default_rng(self.random_state).choice(len(y), self.max_train_rows, replace=False))
+            X, y = X[pick], y[pick]
         Z = self._transform_raw(X)
         self.feature_min_ = X.min(axis=0)
         self.feature_max_ = X.max(axis=0)
@@ -141,11 +166,22 @@ class PeriodRegressor(RegressorMixin, BaseEstimator):
             kernel=kernel, normalize_y=True, alpha=1e-6, n_restarts_optimizer=self.n_restarts_optimizer,
             random_state=self.random_state,
         )
-        self.gp_.fit(self.scaler_.transform(Z), np.log(y) if self.log_target else y)
+        Zs = self.scaler_.transform(Z)
+        target = np.log(y) if self.log_target else y
+        self.trend_ = self._fit_trend(Zs[:, SPEED_COLUMN], target)
+        self.gp_.fit(Zs, target - np.polyval(self.trend_, Zs[:, SPEED_COLUMN]))
         self.kernel_ = self.gp_.kernel_
         self.n_train_ = len(y)
         self.n_features_in_ = len(FEATURES)
         return self
+
+    def _fit_trend(self, log_speed: np.ndarray, target: np.ndarray) -> np.ndarray:
+        """Least-squares line of the target on (standardised) log-speed: the GP's mean function, so
+        that far from the data the prior follows the cadence power law instead of reverting to the
+        average period (a 1.3 s stride at 0.1 m/s would be implausible)."""
+        if not self.speed_trend or np.ptp(log_speed) == 0:
+            return np.zeros(2)
+        return np.polyfit(log_speed, target, 1)
 
     @staticmethod
     def _transform_raw(X: np.ndarray) -> np.ndarray:
@@ -166,8 +202,9 @@ class PeriodRegressor(RegressorMixin, BaseEstimator):
             raise ValueError(f"non-finite input in {', '.join(names)}: the period model needs every feature")
         Z = self.scaler_.transform(self._transform_raw(X))
         mu, sd = self.gp_.predict(Z, return_std=True)
+        mu = mu + np.polyval(self.trend_, Z[:, SPEED_COLUMN])
         outside = self._outside_distance(X)
-        sd = np.sqrt(sd**2 + (self.extrapolation_std * outside) ** 2)
+        sd = self.std_scale * np.sqrt(sd**2 + (self.extrapolation_std * outside) ** 2)
         if self.log_target:
             period, lower, upper = np.exp(mu), np.exp(mu - Z95 * sd), np.exp(mu + Z95 * sd)
             log_sd = sd

@@ -38,9 +38,7 @@ def _period_vs_speed(rows, true_s, speed, path, model, title) -> Path:
         label = f"{sex}: {age:.0f} y, {height:.2f} m, {mass:.0f} kg"
         ax.plot(grid, pred.period_s, color=color, label=f"prior, median {label}")
         ax.fill_between(grid, pred.lower_s, pred.upper_s, color=color, alpha=0.15, label="95 % interval")
-        ext = pred.extrapolated
-        if ext.any():
-            ax.plot(grid[ext], pred.period_s[ext], ":", color="k", lw=2)
+        ax.plot(grid, np.where(pred.extrapolated, pred.period_s, np.nan), ":", color="k", lw=2)
     ax.plot([], [], ":", color="k", lw=2, label="extrapolated (flagged, clamped)")
     ax.set(xlabel="walking speed (m/s)", ylabel="gait period (s)", title=title or "Gait period prior vs speed")
     ax.legend(fontsize=7)

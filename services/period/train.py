@@ -4,10 +4,13 @@
    Cycles that repeat one measurement (same subject, speed and stride time: Moissenet's per-trial
    cadence gives both cycles of a trial the same value) enter the GP once.
 2. Search, as in the baseline: ConstantKernel × {RBF, Matern ν=0.5/1.5/2.5, RationalQuadratic,
-   DotProduct, ExpSineSquared} + WhiteKernel on log(period), each scored out-of-fold with GroupKFold
-   by person; then the best kernel on the linear target, to measure the log-target choice.
-3. The best configuration (lowest out-of-fold RMSE) is refitted on every row and shipped with its
-   out-of-fold metrics (prior and adapted) and the stride-to-stride noise for the Kalman filter.
+   DotProduct, ExpSineSquared} + WhiteKernel on log(period), ARD kernels also with a lower bound
+   of 30 σ on the pilot features' length scales; each scored out-of-fold (RMSE over all cycles)
+   with GroupKFold by person, each GP fitted on a seeded subsample of MAX_TRAIN_ROWS measurements;
+   then the best one on the linear target, to measure the log-target choice.
+3. The chosen configuration's std is calibrated on its out-of-fold residuals (`std_scale`); it is
+   refitted (same subsample size) and shipped with the out-of-fold metrics (prior and adapted) and
+   the stride-to-stride noise for the Kalman filter.
 """
 
 from __future__ import annotations
@@ -17,6 +20,7 @@ import os
 import sys
 import time
 import warnings
+from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
@@ -35,13 +39,22 @@ from services.period.evaluate import (
     person_groups,
     usable_rows,
 )
-from services.period.model import KERNEL_NAMES, PeriodPrediction, PeriodRegressor, feature_matrix
+from services.period.model import (
+    KERNEL_NAMES,
+    Z95,
+    PeriodPrediction,
+    PeriodRegressor,
+    feature_matrix,
+    rescaled,
+)
 from shared.artifact import save_artifact
 from shared.config import Config
 from shared.gaitdata import load_tables
 from shared.log import get_logger
 
 log = get_logger("period.train")
+MAX_TRAIN_ROWS = 450  # GP rows per fit: cubic cost, and measured more accurate than all 937 (docs/period.md)
+ARD_KERNELS = ("rbf", "matern05", "matern15", "matern25")
 
 
 def training_rows(rows: pd.DataFrame) -> pd.DataFrame:
@@ -49,12 +62,15 @@ def training_rows(rows: pd.DataFrame) -> pd.DataFrame:
     return rows.drop_duplicates(["subject_key", "speed_m_s", "stride_time_s"]).reset_index(drop=True)
 
 
-def stride_noise_log(rows: pd.DataFrame) -> float:
-    """Pooled within-condition std of log stride time (distinct measurements): the Kalman filter's r."""
-    logs = np.log(rows["stride_time_s"].to_numpy(dtype=float))
-    groups = pd.Series(logs).groupby(rows["speed_condition"].to_numpy())
+def stride_noise_log(rows: pd.DataFrame, prior: PeriodPrediction | None = None) -> float:
+    """Pooled within-condition std of log stride time, or of its offset from `prior` when given (the
+    pilot's deviation from the prior is what the Kalman filter tracks): the filter's r."""
+    values = np.log(rows["stride_time_s"].to_numpy(dtype=float))
+    if prior is not None:
+        values = values - np.log(prior.period_s)
+    groups = pd.Series(values).groupby(rows["speed_condition"].to_numpy())
     dev = groups.transform(lambda v: v - v.mean()).to_numpy()
-    dof = len(logs) - groups.ngroups
+    dof = len(values) - groups.ngroups
     return float(np.sqrt((dev**2).sum() / dof)) if dof > 0 else AdaptSettings().obs_std_log
 
 
@@ -76,6 +92,16 @@ def out_of_fold(model: PeriodRegressor, train: pd.DataFrame, rows: pd.DataFrame,
         if bar is not None:
             bar.update(1)
     return PeriodPrediction(**parts)
+
+
+def _score(entry: dict[str, Any]) -> float:
+    return float("inf") if entry["rmse_s"] is None else entry["rmse_s"]
+
+
+def calibrate_std(rows: pd.DataFrame, oof: PeriodPrediction) -> float:
+    """Factor on the log-std that puts 95 % of leave-subjects-out log residuals inside ±1.96 σ."""
+    z = np.abs(np.log(rows["stride_time_s"].to_numpy(dtype=float)) - np.log(oof.period_s)) / oof.log_std
+    return float(max(np.quantile(z, 0.95) / Z95, 1.0))
 
 
 def train(paths: list[Path], out_dir: Path, report_dir: Path | None, cfg: Config, seed: int = 0) -> dict[str, Any]:
@@ -101,37 +127,49 @@ def train(paths: list[Path], out_dir: Path, report_dir: Path | None, cfg: Config
          repeated_measurements=len(rows) - len(train_df))
 
     settings = AdaptSettings(obs_std_log=stride_noise_log(train_df), min_s=cfg.period.min_s, max_s=cfg.period.max_s)
-    note("stride noise", obs_std_log=round(settings.obs_std_log, 4))
-    base = PeriodRegressor(min_period_s=cfg.period.min_s, max_period_s=cfg.period.max_s, random_state=seed)
-    configs = [{"kernel": name, "log_target": True} for name in KERNEL_NAMES]
+    note("stride noise (search)", obs_std_log=round(settings.obs_std_log, 4))
+    base = PeriodRegressor(min_period_s=cfg.period.min_s, max_period_s=cfg.period.max_s, random_state=seed,
+                           max_train_rows=MAX_TRAIN_ROWS)
+    configs = [{"kernel": name, "log_target": True, "pilot_length_scale_min": lmin}
+               for name in KERNEL_NAMES for lmin in ((0.01, 30.0) if name in ARD_KERNELS else (0.01,))]
+    n_search = len(configs)
     search: list[dict[str, Any]] = []
-    oof: dict[int, PeriodPrediction] = {}
-    with warnings.catch_warnings(), tqdm(total=(len(configs) + 1) * n_splits, desc="period kernel search",
+    preds: list[PeriodPrediction | None] = []
+    with warnings.catch_warnings(), tqdm(total=(n_search + 1) * n_splits, desc="period kernel search",
                                          file=sys.stderr, disable=bool(os.environ.get("EXO_NO_PROGRESS"))) as bar:
         warnings.simplefilter("ignore", ConvergenceWarning)
         for i, config in enumerate(configs):  # grows by one: the linear-target run of the best kernel
             t0 = time.time()
             try:
-                oof[i] = out_of_fold(clone(base).set_params(**config), train_df, rows, n_splits, bar)
-                m = full_metrics(rows, oof[i], settings)
+                pred = out_of_fold(clone(base).set_params(**config), train_df, rows, n_splits, bar)
+                m = full_metrics(rows, pred, settings)
                 entry = {**config, **{k: m[k] for k in ("rmse_s", "mape", "coverage95", "adapted_mape")},
                          "fit_s": round(time.time() - t0, 1)}
             except (np.linalg.LinAlgError, ValueError) as exc:  # a kernel that cannot fit this data loses
-                entry = {**config, "rmse_s": float("inf"), "error": str(exc)[:200]}
+                entry, pred = {**config, "rmse_s": None, "error": str(exc)[:200]}, None
             search.append(entry)
+            preds.append(pred)
             note("candidate", **entry)
-            if i == len(KERNEL_NAMES) - 1:
-                best_kernel = min(search, key=lambda e: e["rmse_s"])["kernel"]
-                configs.append({"kernel": best_kernel, "log_target": False})
-    best = int(np.argmin([e["rmse_s"] for e in search]))
-    cv_metrics = full_metrics(rows, oof[best], settings)
-    cv_metrics.update({"protocol": f"GroupKFold({n_splits}) by person, out-of-fold over all {len(rows)} cycles",
-                       **configs[best]})
-    note("selected", **configs[best], rmse_s=cv_metrics["rmse_s"], mape=cv_metrics["mape"])
+            if i == n_search - 1:
+                best_log = min(search, key=_score)
+                configs.append({**{k: best_log[k] for k in ("kernel", "pilot_length_scale_min")}, "log_target": False})
+        best = int(np.argmin([_score(e) for e in search]))
+        chosen, oof = configs[best], preds[best]
+        note("selected", **chosen)
+    std_scale = calibrate_std(rows, oof) if chosen["log_target"] else 1.0
+    oof = rescaled(oof, std_scale, cfg.period.min_s, cfg.period.max_s)
+    settings = replace(settings, obs_std_log=stride_noise_log(rows, oof))
+    note("stride noise around the prior", obs_std_log=round(settings.obs_std_log, 4))
+    cv_metrics = full_metrics(rows, oof, settings)
+    protocol = (f"GroupKFold({n_splits}) by person, fitted on <= {MAX_TRAIN_ROWS} of {len(train_df)} measurements,"
+                f" scored out-of-fold over all {len(rows)} cycles")
+    cv_metrics.update({"protocol": protocol, **chosen, "std_scale": std_scale})
+    note("leave-subjects-out", std_scale=round(std_scale, 3),
+         **{k: cv_metrics[k] for k in ("rmse_s", "mape", "coverage95", "adapted_mape")})
 
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", ConvergenceWarning)
-        final = clone(base).set_params(**configs[best]).fit(feature_matrix(train_df),
+        final = clone(base).set_params(**chosen, std_scale=std_scale).fit(feature_matrix(train_df),
                                                             train_df["stride_time_s"].to_numpy(dtype=float))
     note("final fit", kernel=str(final.kernel_), n_train=final.n_train_)
 
@@ -153,7 +191,7 @@ def train(paths: list[Path], out_dir: Path, report_dir: Path | None, cfg: Config
 
     from services.period.plots import plot_period_report
 
-    plots = plot_period_report(rows, oof[best], report_dir, final, title="")
+    plots = plot_period_report(rows, oof, report_dir, final)
     summary = {"artifact": str(artifact), "kernel": str(final.kernel_), "log_target": final.log_target,
                "cv": {k: cv_metrics[k] for k in ("n", "rmse_s", "mape", "coverage95", "adapted_mape")},
                "kernel_search": search, "report": str(report_dir), "elapsed_s": round(time.time() - started, 1)}
