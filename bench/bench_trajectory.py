@@ -1,9 +1,9 @@
 """Trajectory generation cost on one core: the 6-joint update and the 200 Hz tick.
 
-    .venv/bin/python bench/bench_trajectory.py [--models DIR] [--repeats 300]
+    taskset -c 0 .venv/bin/python bench/bench_trajectory.py [--models DIR] [--repeats 300]
 
 `update_6_joints`: what the service does when a trajectory must change, for all six joints (key-point
-network, anchor shift, safety filter, spline build) — issue 4 target <= 2 ms. `tick`: one 200 Hz tick
+network, anchor conditioning, safety filter, spline build) — issue 4 target <= 2 ms. `tick`: one 200 Hz tick
 of a walking TrajectoryCore (six spline evaluations and clamps). Single-threaded numpy (BLAS threads
 pinned to 1). The machine's load average is reported with the numbers: on a shared CPU they vary.
 """
