@@ -24,7 +24,7 @@ from bridge_can.timer import PeriodicTimer
 from shared import keys
 from shared.config import Config, JointLimits
 from shared.keys import JointName, Leg
-from shared.messages import STATUS_FAULT_MASK, JointSetpoint, WalkCommand, now_ns
+from shared.messages import STATUS_FAULT_MASK, JointSetpoint, RawCanFrame, WalkCommand, now_ns
 from shared.node import Node
 
 WATCHDOG_HZ = 100.0
@@ -58,6 +58,34 @@ class JointChannel:
     heartbeat_fault: bool = False
     conditions: dict[str, int] = field(default_factory=dict)  # code → ns of its last occurrence
     setpoint_faults: set[str] = field(default_factory=set)
+
+
+class FrameBatch:
+    """Raw frames of one direction, published as one `CanFrames` message per watchdog cycle."""
+
+    MAX_FRAMES = 4096  # 40 ms of a saturated 1 Mbit/s bus; beyond it frames are counted, not kept
+
+    def __init__(self, pub: Any) -> None:
+        self.pub = pub
+        self._frames: list[RawCanFrame] = []
+        self._dropped = 0
+        self._lock = threading.Lock()
+
+    def add(self, msg: can.Message, name: str | None, t_ns: int) -> None:
+        frame = RawCanFrame(t_ns=t_ns, arbitration_id=msg.arbitration_id, data_hex=bytes(msg.data).hex(),
+                            dlc=msg.dlc, is_extended=msg.is_extended_id, is_error=msg.is_error_frame, name=name)
+        with self._lock:
+            if len(self._frames) < self.MAX_FRAMES:
+                self._frames.append(frame)
+            else:
+                self._dropped += 1
+
+    def flush(self) -> None:
+        with self._lock:
+            frames, dropped = self._frames, self._dropped
+            self._frames, self._dropped = [], 0
+        if frames or dropped:
+            self.pub.put(frames=frames, dropped=dropped)
 
 
 class BridgeListener(can.Listener):
@@ -101,8 +129,8 @@ class Bridge:
         self._closing = threading.Event()
         self._reconnect_thread = threading.Thread(target=self._reconnect_loop, name="bridge-reconnect", daemon=True)
         self._state_pubs = {lj: node.publisher(keys.joint_state(*lj)) for lj in keys.ALL_JOINTS}
-        self._rx_pub = node.publisher(keys.CAN_RX)
-        self._tx_pub = node.publisher(keys.CAN_TX)
+        self._frame_batches = {keys.CAN_RX: FrameBatch(node.publisher(keys.CAN_RX)),
+                               keys.CAN_TX: FrameBatch(node.publisher(keys.CAN_TX))}
         self._latency_ns: collections.deque[int] = collections.deque(maxlen=2000)
         # CAN state frame arrival → the setpoint computed from it sent (via phase and trajectory).
         self._e2e_ns: collections.deque[int] = collections.deque(maxlen=2000)
@@ -136,6 +164,8 @@ class Bridge:
                     self._send_hold(ch)
         self._closing.set()
         self._watchdog.stop()
+        for batch in self._frame_batches.values():
+            batch.flush()
         self._bus_down.set()  # wakes the reconnect thread, which exits
         self._reconnect_thread.join(2.0)
         self._close_bus()
@@ -208,7 +238,7 @@ class Bridge:
             self._on_state(ch, frame.signals, t0)
         else:
             self._on_heartbeat(ch, frame.signals, t0)
-        self._publish_frame(self._rx_pub, msg, frame.name)
+        self._frame_batches[keys.CAN_RX].add(msg, frame.name, t0)
 
     def _on_state(self, ch: JointChannel, s: dict[str, float], t0: int) -> None:
         counter, status = int(s["counter"]), int(s["status"])
@@ -241,11 +271,7 @@ class Bridge:
         if ch is not None:
             with self._lock:
                 self._raise(ch, FRAME_ERROR, t0, str(exc))
-        self._publish_frame(self._rx_pub, msg, None)
-
-    def _publish_frame(self, pub: Any, msg: can.Message, name: str | None) -> None:
-        pub.put(arbitration_id=msg.arbitration_id, data_hex=bytes(msg.data).hex(), dlc=msg.dlc,
-                is_extended=msg.is_extended_id, is_error=msg.is_error_frame, bus_time_s=msg.timestamp, name=name)
+        self._frame_batches[keys.CAN_RX].add(msg, None, t0)
 
     # -- leg conditions --------------------------------------------------------------------------
     def _raise(self, ch: JointChannel, code: str, t: int, detail: str) -> None:
@@ -361,7 +387,7 @@ class Bridge:
             self.on_bus_error(exc)
             return False
         self.node.count("frames_out")
-        self._publish_frame(self._tx_pub, msg, protocol.frame_name(msg.arbitration_id))
+        self._frame_batches[keys.CAN_TX].add(msg, protocol.frame_name(msg.arbitration_id), now_ns())
         return True
 
     def _send_setpoint(self, ch: JointChannel, position: float, velocity: float, mode: str) -> bool:
@@ -394,6 +420,11 @@ class Bridge:
 
     # -- watchdog (timer thread) -------------------------------------------------------------------
     def watchdog_tick(self) -> None:
+        self._check_watchdogs()
+        for batch in self._frame_batches.values():
+            batch.flush()
+
+    def _check_watchdogs(self) -> None:
         t = now_ns()
         timeout_ns = self.cfg.bridge.setpoint_timeout_ms * 1e6
         silent_ns = self.cfg.bridge.heartbeat_timeout_ms * 1e6

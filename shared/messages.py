@@ -145,14 +145,26 @@ class Fault(Message):
     joint: JointName | None = None
 
 
-class CanFrame(Message):
+class RawCanFrame(msgspec.Struct, kw_only=True, forbid_unknown_fields=True):
+    """One frame as it was on the bus (inside a `CanFrames` batch)."""
+
+    t_ns: Annotated[int, msgspec.Meta(ge=0, description="CLOCK_MONOTONIC when the bridge saw it")]
     arbitration_id: Annotated[int, msgspec.Meta(ge=0, le=0x1FFFFFFF)]
     data_hex: Annotated[str, msgspec.Meta(max_length=128, pattern="^[0-9a-f]*$")]
     dlc: Annotated[int, msgspec.Meta(ge=0, le=64)]
     is_extended: bool = False
     is_error: bool = False
-    bus_time_s: float | None = None
     name: str | None = None
+
+
+class CanFrames(Message):
+    """Every raw frame of one direction, batched per bridge watchdog cycle (10 ms).
+
+    Batching keeps all frames in the recording at ~100 messages/s instead of ~4000: one message
+    per frame would cost the router, the recorder and the bridge more CPU than the control loop."""
+
+    frames: list[RawCanFrame]
+    dropped: Annotated[int, msgspec.Meta(ge=0, description="frames left out since the last batch")] = 0
 
 
 # (key pattern, type). Order matters only for documentation; patterns do not overlap.
@@ -165,8 +177,8 @@ _KEY_TYPES: tuple[tuple[str, type[Message]], ...] = (
     (keys.ALL_TRAJECTORIES, Trajectory),
     (keys.PILOT_PROFILE, PilotProfile),
     (keys.PILOT_COMMAND, WalkCommand),
-    (keys.CAN_RX, CanFrame),
-    (keys.CAN_TX, CanFrame),
+    (keys.CAN_RX, CanFrames),
+    (keys.CAN_TX, CanFrames),
     (keys.ALL_HEALTH, Health),
     (keys.FAULT, Fault),
 )

@@ -24,7 +24,7 @@ from shared import keys, sdnotify
 from shared.config import Config
 from shared.log import get_logger
 from shared.messages import (
-    CanFrame,
+    CanFrames,
     Fault,
     GaitPhase,
     Health,
@@ -63,7 +63,7 @@ class RateMeter:
 # Streams where a newer sample supersedes an older one: under congestion drop rather than stall the
 # publisher (a control loop must never block on the network). Everything else is an event that
 # must arrive (faults, pilot commands, periods, trajectories): block the publisher until it is sent.
-_STREAM_TYPES = (JointState, JointSetpoint, GaitPhase, CanFrame)
+_STREAM_TYPES = (JointState, JointSetpoint, GaitPhase, CanFrames)
 
 
 def delivery(cls: type[Message]) -> dict[str, Any]:

@@ -68,8 +68,8 @@ def modes(seen):
 def test_states_and_raw_frames_reach_zenoh(make_rig):
     rig = make_rig("replay")
     rx, tx, phases = [], [], []
-    rig.tester.subscribe(keys.CAN_RX, lambda m, k: rx.append(m))
-    rig.tester.subscribe(keys.CAN_TX, lambda m, k: tx.append(m))
+    rig.tester.subscribe(keys.CAN_RX, lambda m, k: rx.extend(m.frames))
+    rig.tester.subscribe(keys.CAN_TX, lambda m, k: tx.extend(m.frames))
     rig.tester.subscribe(keys.ALL_SIM_PHASES, lambda m, k: phases.append(m))
     counts = {lj: 0 for lj in keys.ALL_JOINTS}
 

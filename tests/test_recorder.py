@@ -73,7 +73,7 @@ def test_recorded_run_matches_publisher_counters_and_every_message_its_schema(ro
             assert {c.compression for c in summary.chunk_indexes} == {"zstd"}
             total_messages += summary.statistics.message_count
             meta = {m.name: m.metadata for m in reader.iter_metadata()}
-            assert {s.name for s in summary.schemas.values()} >= {"exo.JointState", "exo.CanFrame", "exo.Health"}
+            assert {s.name for s in summary.schemas.values()} >= {"exo.JointState", "exo.CanFrames", "exo.Health"}
             assert meta["software"]["version"] and len(meta["software"]["git_commit"]) >= 7
             assert json.loads(meta["config"]["json"])["record"]["chunk_size_kb"] == 16
             assert set(meta["models"]) == {"phase", "period", "trajectory"}

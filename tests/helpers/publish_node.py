@@ -16,6 +16,7 @@ import zenoh
 
 from shared import keys
 from shared.config import load_config
+from shared.messages import RawCanFrame, now_ns
 from shared.node import Node
 
 endpoint, name, seconds, rate_hz = sys.argv[1], sys.argv[2], float(sys.argv[3]), float(sys.argv[4])
@@ -46,7 +47,8 @@ with Node(name, cfg) as node:
             pub.put(leg=leg, joint=joint, position_rad=angle, velocity_rad_s=0.3 * 2 * math.pi / 1.1, counter=i % 16)
         for leg, pub in phases.items():
             pub.put(leg=leg, phase=phase if leg == "left" else (phase + 0.5) % 1.0, uncertainty=0.02, valid=True)
-        can_rx.put(arbitration_id=0x101, data_hex=f"{i % 256:02x}00ff", dlc=3, name="joint_state")
+        can_rx.put(frames=[RawCanFrame(t_ns=now_ns(), arbitration_id=0x101, data_hex=f"{i % 256:02x}00ff", dlc=3,
+                                       name="joint_state")])
         if i % 10 == 0:
             traj.put(leg="left", joint="knee_flexion", knot_phase=grid[:12], knot_angle_rad=[0.1] * 12, phase=grid,
                      position_rad=[0.5 * math.sin(2 * math.pi * p) for p in grid], velocity_rad_s=[0.0] * 21,
