@@ -76,11 +76,14 @@ class Rig:
             p = self.phase[leg] + dt_ms / 1000 / PERIOD
             self.cycle[leg] += p >= 1.0
             self.phase[leg] = p % 1.0
-        self.feed(**feed)
-        out = self.core.tick(self.t)
-        for k, f in out:
-            JointSetpoint(**header(self.t), **f)  # every output is a valid message
+        first = len(self.outputs)
+        self.feed(**feed)  # setpoints go out on the first phase sample past each deadline ...
+        for k, f in self.core.tick(self.t):  # ... or from the timer when none met it
             self.outputs.append((self.t, k, f))
+        out = [(k, f) for _t, k, f in self.outputs[first:]]
+        for k, f in out:
+            if k.endswith("/setpoint"):
+                JointSetpoint(**header(self.t), **f)  # every output is a valid message
         return out
 
 
@@ -172,11 +175,11 @@ def test_setpoint_is_the_trajectory_at_extrapolated_phase_plus_lookahead(model_d
     traj = [f for _, k, f in rig.outputs if k == key][-1]
     spline = KeypointSpline(np.column_stack([traj["knot_phase"], traj["knot_angle_rad"]]))
     phase_msg_t, phase_msg = rig.t, rig.phase["right"]
-    rig.t += 7 * MS  # no new phase: the core extrapolates with the period
+    rig.t += 8 * MS  # no new phase: past the deadline + half a period the timer extrapolates with the period
     out = setpoints(core.tick(rig.t))
-    expected = (phase_msg + 0.007 / PERIOD + cfg.trajectory.lookahead_s / PERIOD) % 1.0
+    expected = (phase_msg + 0.008 / PERIOD + cfg.trajectory.lookahead_s / PERIOD) % 1.0
     f = out[keys.joint_setpoint("right", "hip_flexion")]
-    assert rig.t - phase_msg_t == 7 * MS
+    assert rig.t - phase_msg_t == 8 * MS
     assert f["position_rad"] == pytest.approx(float(spline(expected)), abs=1e-9)
     assert f["velocity_rad_s"] == pytest.approx(float(spline.derivative(expected)) / PERIOD, abs=1e-9)
 

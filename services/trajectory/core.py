@@ -101,6 +101,7 @@ class LegPhase:
     msg: GaitPhase | None = None
     t_ns: int = 0
     dirty: bool = True  # regenerate at the next phase sample
+    next_due_ns: int = 0  # when this leg's next setpoints are due (the control-rate grid)
 
 
 class TrajectoryCore:
@@ -115,7 +116,11 @@ class TrajectoryCore:
             raise ModelLoadError(f"{path}: the trajectory model lacks {missing} — retrain with `exo train trajectory`"
                                  " on tables that hold every joint")
         self.cfg = cfg
-        self.tick_hz = cfg.rates.control_hz
+        # Setpoints go out on the first phase sample past each control-rate deadline, so a fresh
+        # phase reaches the bus without waiting for a timer; the timer (at twice the rate) covers
+        # the deadlines no phase sample met (standing, holding, stale inputs).
+        self.control_ns = int(1e9 / cfg.rates.control_hz)
+        self.tick_hz = 2 * cfg.rates.control_hz
         self.stale_ns = int(cfg.trajectory.stale_after_ms * 1e6)
         self.limits = {j: JointLimits.from_config(cfg, j) for j in JOINTS}
         p = cfg.pilot
@@ -164,12 +169,13 @@ class TrajectoryCore:
         new_cycle = prev is not None and (msg.cycle > prev.cycle or prev.phase - msg.phase > 0.5)
         if self.mode != "walk" or not msg.valid or self.period is None:
             return []
-        if not (leg.dirty or new_cycle or any(self.tracks[(msg.leg, j)].reference is None for j in JOINTS)):
-            return []
         out = []
-        for joint in JOINTS:
-            out += self._generate(msg.leg, joint, t_ns)
-        leg.dirty = not all(self.tracks[(msg.leg, j)].reference is not None for j in JOINTS)
+        if leg.dirty or new_cycle or any(self.tracks[(msg.leg, j)].reference is None for j in JOINTS):
+            for joint in JOINTS:
+                out += self._generate(msg.leg, joint, t_ns)
+            leg.dirty = not all(self.tracks[(msg.leg, j)].reference is not None for j in JOINTS)
+        if t_ns >= leg.next_due_ns:
+            out += self._leg_setpoints(msg.leg, t_ns)
         return out
 
     # --- generation (cycle boundaries and changes only) -----------------------------------------
@@ -225,8 +231,19 @@ class TrajectoryCore:
                 track.reference, track.hold_rad = None, None
             return []
         out = []
-        for (leg, joint), track in self.tracks.items():
-            sp = self._setpoint(leg, joint, track, t_ns)
+        for leg, lp in self.legs.items():
+            if t_ns >= lp.next_due_ns + self.control_ns // 2:  # no phase sample met this deadline
+                out += self._leg_setpoints(leg, t_ns)
+        return out
+
+    def _leg_setpoints(self, leg: Leg, t_ns: int) -> list[Output]:
+        lp = self.legs[leg]
+        lp.next_due_ns += self.control_ns
+        if lp.next_due_ns <= t_ns:  # fell behind (or first call): restart the grid, no burst
+            lp.next_due_ns = t_ns + self.control_ns
+        out = []
+        for joint in JOINTS:
+            sp = self._setpoint(leg, joint, self.tracks[(leg, joint)], t_ns)
             if sp is not None:
                 out.append((keys.joint_setpoint(leg, joint), sp))
         self.counters["setpoints"] += len(out)
@@ -246,7 +263,9 @@ class TrajectoryCore:
         ahead = (phase + self.cfg.trajectory.lookahead_s / self.period.period_s) % 1.0
         pos, vel = track.reference.at(ahead, t_ns)
         track.reference = track.reference.settled(t_ns)
-        return self._fields(leg, joint, pos, vel, "track")
+        fields = self._fields(leg, joint, pos, vel, "track")
+        fields["input_stamp_ns"] = self.legs[leg].msg.input_stamp_ns  # type: ignore[union-attr]
+        return fields
 
     def _hold(self, leg: Leg, joint: JointName, track: JointTrack) -> dict:
         if track.reference is not None:
