@@ -35,10 +35,16 @@ STOP_TIMEOUT_S = 5.0
 _PR_SET_PDEATHSIG = 1
 
 
-def _die_with_parent() -> None:
-    """Children get SIGTERM if the supervisor dies, even by SIGKILL: no orphans left behind."""
-    with contextlib.suppress(OSError):
-        ctypes.CDLL("libc.so.6", use_errno=True).prctl(_PR_SET_PDEATHSIG, signal.SIGTERM)
+def _child_setup(nice: int):
+    def setup() -> None:
+        """Children get SIGTERM if the supervisor dies, even by SIGKILL: no orphans left behind."""
+        with contextlib.suppress(OSError):
+            ctypes.CDLL("libc.so.6", use_errno=True).prctl(_PR_SET_PDEATHSIG, signal.SIGTERM)
+        if nice:
+            with contextlib.suppress(OSError):  # raising priority needs privileges: default then
+                os.nice(nice)
+
+    return setup
 
 
 @dataclass
@@ -46,6 +52,7 @@ class ProcessSpec:
     name: str  # also the liveliness name the process announces
     argv: list[str]  # after `exo [global options]`
     module: str  # the module that implements it; a spec whose module is absent is skipped
+    nice: int = 0  # scheduling priority; where the CPU is short the control path is served first
 
 
 @dataclass
@@ -64,14 +71,14 @@ def process_specs(cfg: Config, sim: bool, record: str | None, sim_args: list[str
     if cfg.zenoh.embedded_router:
         specs.append(ProcessSpec("router", ["router"], "exo.commands.router"))
     if record is not None:
-        specs.append(ProcessSpec("recorder", ["record", "--out", record], "recorder.recorder"))
+        specs.append(ProcessSpec("recorder", ["record", "--out", record], "recorder.recorder", nice=5))
     if sim:
-        specs.append(ProcessSpec("sim", ["sim", "pcb", *(sim_args or [])], "bridge_can.sim"))
+        specs.append(ProcessSpec("sim", ["sim", "pcb", *(sim_args or [])], "bridge_can.sim", nice=-5))
     specs += [
-        ProcessSpec("bridge", ["bridge"], "bridge_can.bridge"),
-        ProcessSpec("period", ["service", "period"], "services.period.service"),
-        ProcessSpec("phase", ["service", "phase"], "services.phase.service"),
-        ProcessSpec("trajectory", ["service", "trajectory"], "services.trajectory.service"),
+        ProcessSpec("bridge", ["bridge"], "bridge_can.bridge", nice=-10),
+        ProcessSpec("period", ["service", "period"], "services.period.service", nice=5),
+        ProcessSpec("phase", ["service", "phase"], "services.phase.service", nice=-5),
+        ProcessSpec("trajectory", ["service", "trajectory"], "services.trajectory.service", nice=-5),
     ]
     return [s for s in specs if importlib.util.find_spec(s.module) is not None]
 
@@ -92,7 +99,7 @@ class Supervisor:
     def _spawn(self, m: Managed) -> None:
         cmd = [sys.executable, "-m", "exo", *self.global_argv, *m.spec.argv]
         env = dict(os.environ, PYTHONUNBUFFERED="1")
-        m.proc = subprocess.Popen(cmd, env=env, start_new_session=True, preexec_fn=_die_with_parent)
+        m.proc = subprocess.Popen(cmd, env=env, start_new_session=True, preexec_fn=_child_setup(m.spec.nice))
         m.started_at = time.monotonic()
         self.log.info("process started", process=m.spec.name, pid=m.proc.pid, argv=" ".join(m.spec.argv))
 

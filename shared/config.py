@@ -81,6 +81,7 @@ class BridgeConfig(_Section):
     heartbeat_timeout_ms: float
     max_step_deg: float
     reconnect_backoff_s: list[float]
+    state_publish_hz: float = 200.0
 
 
 class CanConfig(_Section):

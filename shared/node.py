@@ -66,24 +66,30 @@ class RateMeter:
 _STREAM_TYPES = (JointState, JointSetpoint, GaitPhase, CanFrames)
 
 
+# The latency-critical chain (state → phase → setpoint) goes out at once (`express`); the rest is
+# batched by Zenoh, which costs the router and the receivers markedly less CPU.
+_EXPRESS_TYPES = (JointState, JointSetpoint, GaitPhase, Fault, WalkCommand)
+
+
 def delivery(cls: type[Message]) -> dict[str, Any]:
+    express = cls in _EXPRESS_TYPES
     if cls in _STREAM_TYPES:
         priority = zenoh.Priority.REAL_TIME if cls is JointSetpoint else zenoh.Priority.INTERACTIVE_HIGH
-        return {"congestion_control": zenoh.CongestionControl.DROP, "priority": priority}
+        return {"congestion_control": zenoh.CongestionControl.DROP, "priority": priority, "express": express}
     priority = zenoh.Priority.REAL_TIME if cls in (Fault, WalkCommand) else zenoh.Priority.DATA
     return {"congestion_control": zenoh.CongestionControl.BLOCK, "priority": priority,
-            "reliability": zenoh.Reliability.RELIABLE}
+            "reliability": zenoh.Reliability.RELIABLE, "express": express}
 
 
 class TypedPublisher:
     """Publishes one message type on one key; fills the header and counts what it sent."""
 
-    def __init__(self, node: Node, key: str, express: bool = True) -> None:
+    def __init__(self, node: Node, key: str) -> None:
         cls = message_type(key)
         if cls is None or any(c in key for c in "*$"):
             raise ValueError(f"{key!r} is not a concrete key of the contract")
         self.key, self.cls, self.node = key, cls, node
-        self._pub = node.session.declare_publisher(key, express=express, **delivery(cls))
+        self._pub = node.session.declare_publisher(key, **delivery(cls))
         self._seq = 0
         self._lock = threading.Lock()
         self.rate = RateMeter()
