@@ -47,7 +47,7 @@ class JointChannel:
     limits: JointLimits
     measured_rad: float | None = None
     last_state_ns: int = 0
-    last_published_ns: int = 0  # last joint state forwarded to Zenoh
+    next_publish_ns: int = 0  # the next state-publication deadline (a grid at state_publish_hz)
     published_status: int = 0
     last_heartbeat_ns: int = 0
     rx_counter: int | None = None
@@ -134,9 +134,8 @@ class Bridge:
         self._frame_batches = {keys.CAN_RX: FrameBatch(node.publisher(keys.CAN_RX)),
                                keys.CAN_TX: FrameBatch(node.publisher(keys.CAN_TX))}
         self._latency_ns: collections.deque[int] = collections.deque(maxlen=2000)
-        # 10 % tolerance: a frame arriving slightly early must not halve the published rate.
         hz = cfg.bridge.state_publish_hz
-        self._publish_interval_ns = int(0.9e9 / hz) if hz > 0 else 0
+        self._publish_interval_ns = int(1e9 / hz) if hz > 0 else 0
         # CAN state frame arrival → the setpoint computed from it sent (via phase and trajectory).
         self._e2e_ns: collections.deque[int] = collections.deque(maxlen=2000)
         started = now_ns()  # a PCB gets one heartbeat timeout to appear before it counts as silent
@@ -254,10 +253,15 @@ class Bridge:
             ch.rx_counter = counter
             ch.measured_rad, ch.last_state_ns, ch.status = s["position"], t0, status
             self._set_status_condition(ch, t0)
-        if t0 - ch.last_published_ns < self._publish_interval_ns and status == ch.published_status:
+        if t0 < ch.next_publish_ns and status == ch.published_status:
             self.node.count("states_decimated")
             return
-        ch.last_published_ns, ch.published_status = t0, status
+        # The first frame at or after each deadline goes out at once: exactly the configured rate on
+        # average, and no frame waits.
+        ch.next_publish_ns += self._publish_interval_ns
+        if ch.next_publish_ns <= t0:
+            ch.next_publish_ns = t0 + self._publish_interval_ns
+        ch.published_status = status
         self._state_pubs[(ch.leg, ch.joint)].put(
             stamp_ns=t0, leg=ch.leg, joint=ch.joint, position_rad=s["position"], velocity_rad_s=s["velocity"],
             status=status, counter=counter,

@@ -25,6 +25,9 @@ HEARTBEAT_HZ = 20.0
 PHASE_HZ = 100.0
 
 
+MAX_ACTUATOR_STEP_S = 0.01  # the actuator model's largest stable integration step
+
+
 @dataclass
 class SimJoint:
     leg: Leg
@@ -74,6 +77,7 @@ class PcbSimulator:
         self.stopped = False
         self.dt_s = 1.0 / cfg.rates.sim_joint_hz
         self.t_s = 0.0  # simulated time: pauses while stopped
+        self._last_tick_s: float | None = None
         self._start = time.monotonic()
         self._lock = threading.Lock()
         self._ticks = 0
@@ -144,10 +148,14 @@ class PcbSimulator:
     def tick(self) -> None:
         now = self.elapsed_s
         with self._lock:
+            # Simulated time follows the wall clock: a tick the OS ran late samples the gait where it
+            # is now, so a loaded machine gives missing samples, never a slower walk.
+            dt = self.dt_s if self._last_tick_s is None else max(0.0, now - self._last_tick_s)
+            self._last_tick_s = now
             if not self.stopped:
-                self.t_s += self.dt_s
+                self.t_s += dt
                 for j in self.joints:
-                    j.actuator.step(self.dt_s)
+                    j.actuator.step(min(dt, MAX_ACTUATOR_STEP_S))
             frames = [(j, self._state_frame(j, now)) for j in self.joints]
         heartbeat = self._ticks % self._heartbeat_every == 0
         for j, msg in frames:

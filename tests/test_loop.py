@@ -1,0 +1,183 @@
+"""The whole control loop as users run it: `exo up --sim --duration 20 --record run.mcap`, real
+processes, then the recording read back (issue 7's end-to-end checks)."""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import signal
+import socket
+import subprocess
+import time
+
+import can
+import numpy as np
+import pytest
+from conftest import SCHREIBER, exo_cmd, set_args
+
+from bridge_can import protocol
+from recorder.reader import read_all
+from shared import keys
+from shared.config import load_config
+
+pytestmark = pytest.mark.slow
+
+
+def udp_port() -> int:
+    with socket.socket(socket.AF_INET6, socket.SOCK_DGRAM) as s:
+        s.bind(("::", 0))
+        return s.getsockname()[1]
+
+
+@pytest.fixture
+def loop_overrides(overrides):
+    return {**overrides, "can.udp_port": udp_port()}
+
+
+def by_key(messages) -> dict[str, list[dict]]:
+    out: dict[str, list[dict]] = {}
+    for m in messages:
+        out.setdefault(m.key, []).append(json.loads(m.data))
+    return out
+
+
+def setpoint_frames(recorded: dict[str, list[dict]]) -> list[tuple[int, str, str, float, str]]:
+    """(t_ns, leg, joint, position, mode) of every setpoint frame the bridge put on the bus."""
+    node_joint = {}
+    cfg = load_config(environ={})
+    for leg, joint in keys.ALL_JOINTS:
+        node_joint[cfg.limits(joint).node_id(leg)] = (leg, joint)
+    out = []
+    for batch in recorded.get(keys.CAN_TX, []):
+        for f in batch["frames"]:
+            msg = can.Message(arbitration_id=f["arbitration_id"], data=bytes.fromhex(f["data_hex"]),
+                              is_extended_id=False)
+            frame = protocol.decode(msg)
+            if frame.kind is protocol.FrameKind.SETPOINT:
+                leg, joint = node_joint[frame.node]
+                out.append((f["t_ns"], leg, joint, frame.signals["position"],
+                            protocol.MODE_NAMES[frame.signals["mode"]]))
+    return out
+
+
+def assert_no_setpoint_outside_limits(frames, cfg) -> None:
+    for _t, _leg, joint, position, _mode in frames:
+        lim = cfg.limits(joint)
+        assert lim.position_min_rad - 1e-4 <= position <= lim.position_max_rad + 1e-4, (joint, position)
+
+
+def circular(a: np.ndarray) -> np.ndarray:
+    return (a + 0.5) % 1.0 - 0.5
+
+
+def online_phase_rmse_pct(recorded, leg: str, period_s: float, skip_s: float = 4.0) -> tuple[float, int]:
+    truth = recorded[keys.sim_phase(leg)]
+    t_truth = np.array([m["stamp_ns"] for m in truth], dtype=float)
+    p_truth = np.array([m["phase"] for m in truth])
+    est = [m for m in recorded[keys.gait_phase(leg)] if m["valid"] and m["input_stamp_ns"]]
+    t_est = np.array([m["input_stamp_ns"] for m in est], dtype=float)
+    p_est = np.array([m["phase"] for m in est])
+    t_est, p_est = t_est[t_est > t_est[0] + skip_s * 1e9], p_est[t_est > t_est[0] + skip_s * 1e9]
+    i = np.clip(np.searchsorted(t_truth, t_est) - 1, 0, len(t_truth) - 1)
+    truth_at = (p_truth[i] + (t_est - t_truth[i]) / 1e9 / period_s) % 1.0
+    err = circular(p_est - truth_at)
+    return float(100 * np.sqrt(np.mean(err**2))), len(err)
+
+
+def test_up_sim_records_the_whole_loop_walking(loop_overrides, tmp_path):
+    rec = tmp_path / "run.mcap"
+    duration = 20.0
+    proc = subprocess.run(exo_cmd(*set_args(loop_overrides), "up", "--sim", "--duration", str(duration),
+                                  "--record", str(rec)), capture_output=True, text=True, timeout=240)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    messages, scan = read_all(rec)
+    assert scan.complete
+    recorded = by_key(messages)
+    cfg = load_config(overrides=loop_overrides, environ={})
+
+    def rate(key: str) -> float:
+        stamps = [m["stamp_ns"] for m in recorded.get(key, [])]
+        return (len(stamps) - 1) / ((stamps[-1] - stamps[0]) / 1e9) if len(stamps) > 1 else 0.0
+
+    for leg, joint in keys.ALL_JOINTS:
+        assert rate(keys.joint_state(leg, joint)) > 0.7 * cfg.bridge.state_publish_hz, (leg, joint)
+        assert len(recorded.get(keys.trajectory(leg, joint), [])) >= 2, (leg, joint)
+        setpoints = recorded.get(keys.joint_setpoint(leg, joint), [])
+        tracking = [m for m in setpoints if m["mode"] == "track"]
+        assert len(tracking) > 0.3 * len(setpoints), (leg, joint)  # it walks, not only holds
+        span_s = (setpoints[-1]["stamp_ns"] - setpoints[0]["stamp_ns"]) / 1e9
+        assert len(setpoints) / span_s > 0.7 * cfg.rates.control_hz, (leg, joint)
+    for leg in keys.LEGS:
+        assert rate(keys.gait_phase(leg)) > 0.5 * cfg.bridge.state_publish_hz
+    assert len(recorded.get(keys.GAIT_PERIOD, [])) >= duration * cfg.rates.period_publish_hz * 0.5
+    assert {keys.PILOT_PROFILE, keys.PILOT_COMMAND, keys.CAN_RX} <= set(recorded)
+
+    frames = setpoint_frames(recorded)
+    assert len(frames) > 1000
+    assert_no_setpoint_outside_limits(frames, cfg)
+    for msg in (m for k, v in recorded.items() if k.endswith("/setpoint") for m in v):
+        lim = cfg.limits(msg["joint"])
+        assert lim.position_min_rad <= msg["position_rad"] <= lim.position_max_rad
+
+    if not SCHREIBER.exists():
+        pytest.skip(f"online vs offline phase error needs the real stride table ({SCHREIBER})")
+    online_vs_offline_phase(recorded, cfg)
+
+
+def online_vs_offline_phase(recorded, cfg) -> None:
+    from bridge_can.sim.motion import load_replay_table, select_cycle
+    from services.phase.evaluate import evaluate
+
+    df, _synthetic = load_replay_table(cfg)
+    cycle = select_cycle(df, cfg.sim.subject, cfg.sim.speed_m_s)
+    rows = df[df["subject_key"] == cycle.subject_key]
+    trial_speed = rows.groupby("trial_id")["speed_m_s"].transform("mean")
+    rows = rows[np.isclose(trial_speed, cycle.speed_m_s)].reset_index(drop=True)
+    offline = evaluate(rows, cfg.resolve(cfg.models.dir), cfg, None)["rmse_pct"]
+    online = [online_phase_rmse_pct(recorded, leg, cycle.stride_time_s) for leg in keys.LEGS]
+    err = math.sqrt(sum(r**2 * n for r, n in online) / sum(n for _r, n in online))
+    print(f"phase circular RMSE online {err:.2f} % vs offline {offline:.2f} % (cycle {cycle.subject_key})")
+    assert abs(err - offline) <= 1.0, (err, offline, online)
+
+
+def test_killed_service_is_held_restarted_and_walking_resumes(loop_overrides, tmp_path):
+    rec = tmp_path / "kill.mcap"
+    up = subprocess.Popen(exo_cmd(*set_args(loop_overrides), "up", "--sim", "--record", str(rec)),
+                          stderr=subprocess.PIPE, text=True)
+    log = ""
+    try:
+        deadline = time.monotonic() + 150
+        while "all processes alive" not in log and time.monotonic() < deadline:
+            line = up.stderr.readline()
+            assert line, log[-3000:]
+            log += line
+        time.sleep(6.0)  # walking
+        pid = int(log.split("process=trajectory pid=")[1].split()[0])
+        os.kill(pid, signal.SIGKILL)
+        killed_ns = time.monotonic_ns()
+        time.sleep(15.0)  # restart (backoff 0.5 s + model loading) and walking again
+    finally:
+        up.send_signal(signal.SIGINT)
+        _out, err = up.communicate(timeout=90)
+        log += err
+    assert up.returncode == 0, log[-3000:]
+    assert "process exited, restarting\" process=trajectory" in log
+    recorded = by_key(read_all(rec)[0])
+    cfg = load_config(overrides=loop_overrides, environ={})
+    frames = setpoint_frames(recorded)
+    assert_no_setpoint_outside_limits(frames, cfg)
+    for leg, joint in keys.ALL_JOINTS:
+        mine = [(t, mode) for t, lg, jt, _p, mode in frames if (lg, jt) == (leg, joint)]
+        last_track = max(t for t, mode in mine if mode == "track" and t < killed_ns)
+        holds = [t for t, mode in mine if mode == "hold" and t > last_track]
+        assert holds, (leg, joint)
+        # the watchdog (50 ms) holds the joint; the margin covers scheduling on two shared cores
+        assert (holds[0] - last_track) / 1e6 < cfg.bridge.setpoint_timeout_ms + 150, (leg, joint)
+        resumed = [t for t, mode in mine if mode == "track" and t > holds[0]]
+        assert resumed, f"{leg} {joint} never walked again"
+    faults = recorded.get(keys.FAULT, [])
+    assert any(f["code"] == "setpoint_timeout" for f in faults)
+    assert any(f["code"] == "process_restart" for f in faults)
+    trajectory_pids = log.count("process=trajectory pid=")
+    assert trajectory_pids == 2, log[-2000:]  # started, restarted once
