@@ -21,12 +21,12 @@ from services.period.adapt import AdaptSettings, adapted_estimate
 from services.period.model import PeriodPrediction, PeriodRegressor, feature_matrix
 from shared.artifact import load_artifact
 from shared.config import Config
+from shared.gaitdata import person_groups
 
 ARTIFACT_KIND = "period"
 ARTIFACT_VERSION = 1
 ADAPT_OBSERVATIONS = 3
 CONDITION_SPEED_JUMP = 0.15  # |Δ log speed| between consecutive cycles that starts a new speed condition
-SAME_COHORT = ("schreiber2019", "moissenet2019")  # one Rehazenter cohort: the same subject ids are one person
 
 
 def load_period_model(path: Path) -> tuple[PeriodRegressor, AdaptSettings, dict[str, Any]]:
@@ -39,12 +39,6 @@ def load_period_model(path: Path) -> tuple[PeriodRegressor, AdaptSettings, dict[
         raise ModelLoadError(f"{path}: the period artifact holds no fitted PeriodRegressor — retrain with "
                              "`exo train period`")
     return model, AdaptSettings(**payload.get("adapt", {})), header
-
-
-def person_groups(df: pd.DataFrame) -> np.ndarray:
-    """Leave-subjects-out groups: `subject_key`, except that the datasets of one cohort share ids."""
-    same = df["dataset"].isin(SAME_COHORT)
-    return np.where(same, "rehazenter/" + df["subject_id"].astype(str), df["subject_key"]).astype(str)
 
 
 def usable_rows(df: pd.DataFrame) -> tuple[pd.DataFrame, dict[str, int]]:

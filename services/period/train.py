@@ -36,7 +36,6 @@ from services.period.evaluate import (
     ARTIFACT_KIND,
     ARTIFACT_VERSION,
     full_metrics,
-    person_groups,
     usable_rows,
 )
 from services.period.model import (
@@ -49,7 +48,7 @@ from services.period.model import (
 )
 from shared.artifact import save_artifact
 from shared.config import Config
-from shared.gaitdata import load_tables
+from shared.gaitdata import load_tables, person_groups
 from shared.log import get_logger
 
 log = get_logger("period.train")

@@ -38,19 +38,12 @@ from services.phase.model import (
 from services.phase.playback import cycle_splines
 from services.phase.samples import Augment, training_samples
 from shared.config import Config
-from shared.gaitdata import load_tables
+from shared.gaitdata import load_tables, person_groups
 from shared.keys import JointName
 
-SAME_COHORT = ("schreiber2019", "moissenet2019")
 HYPERPARAMS = {"hidden": (64, 64), "epochs": 20, "lr": 3e-3, "batch_size": 512, "weight_decay": 1e-5}
 SAMPLES_PER_CYCLE = {KNEE_ONLY: 100, HIP_KNEE: 400}  # ~190k and ~29k samples
 N_SPLITS = 5
-
-
-def person_groups(df: pd.DataFrame) -> np.ndarray:
-    """CV group per row: one person = one group, across tables of the same cohort."""
-    cohort = df["dataset"].isin(SAME_COHORT).to_numpy()
-    return np.where(cohort, "rehazenter/" + df["subject_id"].astype(str), df["subject_key"].astype(str))
 
 
 def fit_sets(df: pd.DataFrame, rows: np.ndarray, seed: int) -> tuple[dict, dict]:

@@ -19,7 +19,7 @@ import pandas as pd
 
 from services.trajectory.keypoints import extract_batch
 from services.trajectory.model import FEATURES
-from shared.gaitdata import joint_curves
+from shared.gaitdata import joint_curves, person_groups
 from shared.keys import JointName
 
 PILOT_COLUMNS = ("age_years", "sex_male", "height_m", "mass_kg", "speed_m_s")
@@ -67,15 +67,6 @@ def impute_anthropometrics(df: pd.DataFrame) -> tuple[pd.DataFrame, int]:
     return df, int(filled.sum())
 
 
-def person_keys(df: pd.DataFrame) -> np.ndarray:
-    """The unit of leave-subjects-out splits: one person, across tables. schreiber2019 and
-    moissenet2019 are the same Rehazenter cohort with the same participant ids (12 of 13 schreiber ids
-    recur with the same sex; ages may differ by a year between sessions), so `subject_key`
-    ("dataset/id") would put one person on both sides of a split. A person = (subject_id, sex): when
-    unsure, merging two people into one group only makes the split stricter, never leaky."""
-    return (df["subject_id"].astype(str) + "|" + df["sex"].astype(str)).to_numpy()
-
-
 def pilot_inputs(df: pd.DataFrame) -> np.ndarray:
     sex = (df["sex"].astype(str) == "M").astype(float).to_numpy()
     return np.column_stack([df["age_years"].to_numpy(float), sex, df["height_m"].to_numpy(float),
@@ -96,7 +87,7 @@ def cycles(df: pd.DataFrame, joint: JointName) -> Cycles:
     counts = {"rows": len(df), "with_joint": int(present.sum()), "imputed_height_mass": imputed,
               "dropped_inputs": int((present & ~inputs_ok).sum()), "dropped_keypoints": int((~kept).sum()),
               "used": len(rows)}
-    return Cycles(joint, pilot[rows], curves[rows], kp, person_keys(df)[rows],
+    return Cycles(joint, pilot[rows], curves[rows], kp, person_groups(df)[rows],
                   df["stride_time_s"].to_numpy(float)[rows], rows, counts)
 
 

@@ -114,3 +114,18 @@ def summarize_table(df: pd.DataFrame) -> dict:
         "stride_time_known": int(pd.to_numeric(df["stride_time_s"], errors="coerce").notna().sum()),
         "synthetic": bool((df["dataset"] == "synthetic").any()),
     }
+
+
+# schreiber2019 and moissenet2019 are one Rehazenter cohort: the same participant id is the same person
+# in both tables (12 of 13 schreiber ids recur with the same sex; ages may differ by a session's year).
+SAME_COHORT = ("schreiber2019", "moissenet2019")
+
+
+def person_groups(df: pd.DataFrame) -> np.ndarray:
+    """The unit of every leave-subjects-out split: one person, across the tables of one cohort.
+
+    `subject_key` ("dataset/id") would put one person on both sides of a split. Ids are merged
+    regardless of the recorded sex: when unsure, merging two people into one group only makes the
+    split stricter, never leaky."""
+    cohort = df["dataset"].isin(SAME_COHORT).to_numpy()
+    return np.where(cohort, "rehazenter/" + df["subject_id"].astype(str), df["subject_key"].astype(str)).astype(str)
