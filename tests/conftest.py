@@ -6,6 +6,7 @@ import os
 import socket
 import subprocess
 import sys
+import time
 from collections.abc import Iterator
 from pathlib import Path
 
@@ -17,6 +18,16 @@ DATA_DIR = Path(os.environ.get("EXO_DATA_DIR", PROJECT_ROOT.parent / "shared" / 
 SCHREIBER = DATA_DIR / "schreiber2019_strides.parquet"
 MOISSENET = DATA_DIR / "moissenet2019_knee_cycles.parquet"
 BOVI = DATA_DIR / "bovi2011_group_means.parquet"
+
+
+def wait_for(predicate, timeout: float = 15.0, step: float = 0.02) -> bool:
+    """Poll `predicate` until it holds or `timeout` passes; whether it held."""
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        if predicate():
+            return True
+        time.sleep(step)
+    return False
 
 
 def free_port() -> int:

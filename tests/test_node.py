@@ -6,6 +6,8 @@ import threading
 import time
 from pathlib import Path
 
+from conftest import wait_for
+
 from shared import keys
 from shared.messages import GaitPeriod, Health
 from shared.node import Node
@@ -13,13 +15,6 @@ from shared.node import Node
 ECHO = Path(__file__).parent / "helpers" / "echo_node.py"
 
 
-def wait_for(predicate, timeout=10.0):
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        if predicate():
-            return True
-        time.sleep(0.02)
-    return False
 
 
 def test_typed_messages_between_processes_and_malformed_payloads_dropped(router, cfg):

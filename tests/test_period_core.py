@@ -9,7 +9,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from conftest import exo_cmd, run_exo, set_args
+from conftest import exo_cmd, run_exo, set_args, wait_for
 
 from services.period.core import PeriodCore
 from services.period.evaluate import ARTIFACT_KIND, ARTIFACT_VERSION
@@ -115,13 +115,6 @@ def test_missing_or_corrupt_artifact_refuses_to_start(cfg, tmp_path, capsys):
     assert run_period_service(bad, duration_s=0.1) == 2
 
 
-def wait_for(predicate, timeout: float = 15.0) -> bool:
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        if predicate():
-            return True
-        time.sleep(0.05)
-    return False
 
 
 def test_period_service_process_and_pilot_cli(router, period_cfg, period_overrides):

@@ -17,6 +17,7 @@ from dataclasses import dataclass, field
 
 import can
 import pytest
+from conftest import wait_for
 
 from bridge_can import protocol
 from bridge_can.protocol import FrameError, FrameKind
@@ -28,13 +29,6 @@ from shared.node import Node
 INTERFACES = ["virtual", "udp_multicast", pytest.param("socketcan", marks=pytest.mark.vcan)]
 
 
-def wait_for(predicate, timeout=10.0, step=0.01):
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        if predicate():
-            return True
-        time.sleep(step)
-    return False
 
 
 def free_udp_port() -> int:

@@ -7,10 +7,9 @@ import json
 import subprocess
 import sys
 import threading
-import time
 from pathlib import Path
 
-from conftest import exo_cmd, set_args
+from conftest import exo_cmd, set_args, wait_for
 
 from recorder.reader import scan
 from shared import keys
@@ -18,13 +17,6 @@ from shared import keys
 PUBLISHER = Path(__file__).parent / "publish_node.py"
 
 
-def wait_for(predicate, timeout: float = 15.0) -> bool:
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        if predicate():
-            return True
-        time.sleep(0.02)
-    return False
 
 
 class Alive:
