@@ -85,7 +85,8 @@ class Recorder:
 
     def __init__(self, node: Node, cfg: Config, out_path: Path) -> None:
         self.node, self.cfg = node, cfg
-        self.writer = RecordingWriter(Path(out_path), cfg.record, recording_metadata(cfg), config_attachments(cfg))
+        self.writer = RecordingWriter(Path(out_path), cfg.record, recording_metadata(cfg), config_attachments(cfg),
+                                      keep_existing=True)
         self._queue: collections.deque[tuple[int, Any]] = collections.deque()
         self._maxsize = cfg.record.queue_size
         self._accepting = False

@@ -134,8 +134,12 @@ class RecordingWriter:
         metadata: dict[str, dict[str, str]],
         attachments: list[tuple[str, str, bytes]],
         clock: Callable[[], tuple[int, int]] = lambda: (time.time_ns(), time.monotonic_ns()),
+        keep_existing: bool = False,
     ) -> None:
         self.first_path = Path(first_path)
+        # The recorder process never overwrites: restarted after a crash (same --out), it goes on
+        # with the next free file of the series instead of truncating what its predecessor wrote.
+        self.keep_existing = keep_existing
         self.cfg = cfg
         self.metadata, self.attachments, self._clock = metadata, attachments, clock
         self.paths: list[Path] = []  # every file started, in order
@@ -167,6 +171,9 @@ class RecordingWriter:
         """Start the next file of the series (the first one on the first call)."""
         path = rotated_path(self.first_path, self._next_index)
         self._next_index += 1
+        while self.keep_existing and path.exists():
+            path = rotated_path(self.first_path, self._next_index)
+            self._next_index += 1
         if path.parent.exists() and not path.parent.is_dir():
             raise NotADirectoryError(errno.ENOTDIR, os.strerror(errno.ENOTDIR), str(path.parent))
         path.parent.mkdir(parents=True, exist_ok=True)
