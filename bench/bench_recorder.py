@@ -164,7 +164,8 @@ def _synthetic_walk(path: Path, cfg: Any, seconds: float) -> int:
     from recorder.writer import RecordingWriter
     from shared.messages import PilotProfile, WalkCommand
 
-    hz = cfg.rates.sim_joint_hz
+    # What a live recording holds: joint states at the rate the bridge forwards them.
+    hz = cfg.bridge.state_publish_hz or cfg.rates.sim_joint_hz
     mono0 = now_ns()
     offset = time.time_ns() - mono0
     writer = RecordingWriter(path, cfg.record, {}, [], clock=lambda: (mono0 + offset, mono0))
