@@ -66,6 +66,9 @@ pytestmark = [pytest.mark.slow, pytest.mark.timeout(420)]
 # Watchdog (bridge.setpoint_timeout_ms, trajectory.stale_after_ms: 50 ms) + one 10 ms watchdog tick +
 # ~90 ms of scheduling slack on 2 shared, loaded cores. Measured gaps are in docs/reliability.md.
 HOLD_BOUND_S = 0.150
+# From the injection to the hold: detection (setpoint timeout or stale phase 50 ms, PCB heartbeat
+# timeout 100 ms) + the same slack.
+REACT_BOUND_S = 0.100 + HOLD_BOUND_S
 RECOVER_TIMEOUT_S = 60.0
 FREEZE_S = 0.5
 CAN_FAULT_S = 1.0
@@ -202,6 +205,8 @@ class Walk:
         return any(f.code == code and f.active == active and f.stamp_ns >= since_ns for f in list(self.faults))
 
     def begin(self, drill: Drill) -> Drill:
+        # Inject into a steady walk: every joint tracked in the last 50 ms (load can hold a leg briefly).
+        drill.notes["steady"] = wait_for(lambda: self.tap.tracking(now_ns() - 50_000_000) == ALL_NODES, 10)
         drill.t_start_ns = now_ns()
         self.drills.append(drill)
         return drill
@@ -384,11 +389,11 @@ def read_recording(first: Path) -> Recorded:
 
 
 def hold_after(frames: list[tuple[int, str, float, float]], t_ns: int) -> tuple[float, float] | None:
-    """(s from the last track frame to the first hold frame at or after `t_ns`, s from `t_ns` to it)."""
+    """For the first hold frame at or after `t_ns`: (s since the frame before it — the last track frame,
+    or a hold where the joint was already held —, s since `t_ns`)."""
     for i, (t, mode, _p, _v) in enumerate(frames):
         if t >= t_ns and mode == "hold":
-            last_track = next((ft for ft, m, _p2, _v2 in reversed(frames[:i]) if m == "track"), None)
-            return ((t - last_track) / 1e9 if last_track is not None else float("nan")), (t - t_ns) / 1e9
+            return ((t - frames[i - 1][0]) / 1e9 if i else float("nan")), (t - t_ns) / 1e9
     return None
 
 
@@ -417,6 +422,7 @@ def walk(tmp_path_factory):
     finally:
         w.exit_code = w.stop()
         w.sim_counts = dict(w.sim.counts) if w.sim is not None else {}
+        w.sim_overruns = w.sim._timer.overruns if w.sim is not None else None
     w.recorded = read_recording(w.record)
     print_table(w)
     return w
@@ -452,6 +458,7 @@ def print_table(w: Walk) -> None:
     print(json.dumps({"files": [p.name for p in w.recorded.files], "messages": w.recorded.n_messages,
                       "invalid": len(w.recorded.invalid), "not_json": len(w.recorded.not_json),
                       "not_json_examples": w.recorded.not_json[:3], "sim": w.sim_counts,
+                      "sim_timer_overruns": w.sim_overruns,
                       "tap_setpoint_frames": len(w.tap.frames)}))
 
 
@@ -489,9 +496,11 @@ def test_affected_joints_are_held_within_the_watchdog_period(walk, prefix):
     for node in sorted(drill.nodes):
         found = hold_after(walk.recorded.frames.get(node, []), drill.t_start_ns)
         assert found is not None, f"{drill.name}: {node_name(walk.cfg, node)} never held"
-        gap_s, _react_s = found
+        gap_s, react_s = found
         assert gap_s <= HOLD_BOUND_S, f"{drill.name}: {node_name(walk.cfg, node)} held {gap_s * 1e3:.0f} ms " \
                                       "after its last track setpoint"
+        assert react_s <= REACT_BOUND_S, f"{drill.name}: {node_name(walk.cfg, node)} held {react_s * 1e3:.0f} ms " \
+                                         "after the injection"
 
 
 @pytest.mark.parametrize("prefix", ["kill -9", "SIGSTOP", "CAN", "NaN", "recording disk full"])
