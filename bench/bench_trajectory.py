@@ -61,11 +61,18 @@ def bench_trajectory(model_dir: Path | None = None, repeats: int = 300) -> dict:
         core.handle(keys.gait_phase(leg), GaitPhase(**h, leg=leg, phase=0.1, uncertainty=0.0, valid=True), t)
     ticks = []
     for i in range(repeats * 10):
-        now = t + (i % 8) * 5_000_000  # inside the freshness window
+        now = t + (i + 1) * 5_000_000  # one control period per step
+        for leg, joint in ALL_JOINTS:  # fresh states, as the bridge forwards them
+            core.handle(keys.joint_state(leg, joint), JointState(**{**h, "stamp_ns": now}, leg=leg, joint=joint,
+                                                                 position_rad=0.2, velocity_rad_s=0.0), now)
         t0 = time.perf_counter()
-        out = core.tick(now)
+        out = []
+        for leg in LEGS:  # the phase sample that meets the control deadline emits the leg's setpoints
+            phase = (0.1 + (i + 1) * 0.005 / 1.2) % 1.0
+            out += core.handle(keys.gait_phase(leg), GaitPhase(**{**h, "stamp_ns": now}, leg=leg, phase=phase,
+                                                               uncertainty=0.0, valid=True), now)
         ticks.append(time.perf_counter() - t0)
-    assert len(out) == 6
+    assert sum(k.endswith("/setpoint") for k, _f in out) == 6
     return {"update_6_joints": _stats(update), "tick": _stats(ticks), "target_update_us": 2000,
             "repeats": repeats, "loadavg_1min": os.getloadavg()[0], "env": environment()}
 
