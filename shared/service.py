@@ -27,6 +27,9 @@ class ServiceCore(Protocol):
     name: str
     inputs: tuple[str, ...]  # key expressions (wildcards allowed) to subscribe to
     tick_hz: float | None  # call `tick` at this rate; None: never
+    # Optional `latest_only: tuple[str, ...]`: input patterns of which only each key's newest
+    # message matters (a measured position). They are coalesced instead of queued, so a burst of
+    # them never delays the messages behind them (a phase sample on its way to a setpoint).
 
     def handle(self, key: str, msg: Message, t_ns: int) -> list[Output]: ...
 
@@ -75,8 +78,29 @@ def run_service(core: ServiceCore, cfg: Config, duration_s: float | None = None)
             if outputs:
                 latency.add((now_ns() - msg.stamp_ns) / 1e3)
 
+        latest_only = tuple(getattr(core, "latest_only", ()))
+        pending: dict[str, Message] = {}  # newest unprocessed message per latest-only key
+        pending_lock = threading.Lock()
+
+        def apply_pending() -> None:
+            with pending_lock:
+                batch = list(pending.items())
+                pending.clear()
+            for key, msg in batch:
+                process(key, msg)
+
+        def on_latest(msg: Message, key: str) -> None:
+            with pending_lock:
+                first = not pending
+                pending[key] = msg
+            if first:
+                worker.submit(apply_pending)
+
+        def on_queued(msg: Message, key: str) -> None:
+            worker.submit(process, key, msg)
+
         for pattern in core.inputs:
-            node.subscribe(pattern, lambda msg, key: worker.submit(process, key, msg))
+            node.subscribe(pattern, on_latest if pattern in latest_only else on_queued)
 
         def health() -> dict[str, Any]:
             node.latency_us.update(latency.summary("input_to_output"))

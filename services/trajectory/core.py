@@ -107,6 +107,7 @@ class LegPhase:
 class TrajectoryCore:
     name = "trajectory"
     inputs = (keys.PILOT_PROFILE, keys.PILOT_COMMAND, keys.GAIT_PERIOD, keys.ALL_GAIT_PHASES, keys.ALL_JOINT_STATES)
+    latest_only = (keys.ALL_JOINT_STATES,)  # only where each joint is now matters here
 
     def __init__(self, cfg: Config, model_dir: Path | None = None) -> None:
         path = Path(model_dir) / cfg.models.trajectory if model_dir is not None else cfg.model_path("trajectory")
