@@ -175,7 +175,8 @@ def test_killed_service_is_held_restarted_and_walking_resumes(loop_overrides, tm
         # the watchdog (50 ms) holds the joint; the margin covers scheduling on two shared cores
         assert (holds[0] - last_track) / 1e6 < cfg.bridge.setpoint_timeout_ms + 150, (leg, joint)
         resumed = [t for t, mode in mine if mode == "track" and t > holds[0]]
-        assert resumed, f"{leg} {joint} never walked again"
+        assert resumed, f"{leg} {joint} never walked again:\n" + "\n".join(
+            ln for ln in log.splitlines() if "trajectory" in ln and "fault" not in ln)[-3000:]
     faults = recorded.get(keys.FAULT, [])
     assert any(f["code"] == "setpoint_timeout" for f in faults)
     assert any(f["code"] == "process_restart" for f in faults)
