@@ -88,6 +88,18 @@ def profile(spline: KeypointSpline, period_s: float) -> Profile:
     return Profile(pos, dpos / period_s, ddpos / period_s**2)
 
 
+def limit_violations(prof: Profile, limits: JointLimits, eps: float = 1e-9) -> list[str]:
+    """The joint limits a sampled cycle breaks: the one place these rules are written."""
+    found = []
+    if prof.position.min() < limits.position_min - eps or prof.position.max() > limits.position_max + eps:
+        found.append("position")
+    if np.abs(prof.velocity).max() > limits.velocity_max + eps:
+        found.append("velocity")
+    if np.abs(prof.acceleration).max() > limits.acceleration_max + eps:
+        found.append("accel")
+    return found
+
+
 def violations(keypoints: np.ndarray, period_s: float, limits: JointLimits,
                anchor: tuple[float, float] | None = None) -> list[str]:
     """The rules `keypoints` break (empty list: safe). `anchor` = (current phase, current angle)."""
@@ -100,15 +112,7 @@ def violations(keypoints: np.ndarray, period_s: float, limits: JointLimits,
         spline = KeypointSpline(kp)
     except KeypointError:
         return ["structure"]
-    prof = profile(spline, period_s)
-    eps = 1e-9
-    found = []
-    if prof.position.min() < limits.position_min - eps or prof.position.max() > limits.position_max + eps:
-        found.append("position")
-    if np.abs(prof.velocity).max() > limits.velocity_max + eps:
-        found.append("velocity")
-    if np.abs(prof.acceleration).max() > limits.acceleration_max + eps:
-        found.append("accel")
+    found = limit_violations(profile(spline, period_s), limits)
     if anchor is not None:
         phase, angle = anchor
         if abs(float(spline(phase)) - limits.target(angle)) > CONTINUITY_TOL:
@@ -196,14 +200,7 @@ class _Cycle:
         return self.target - float(self.ops.row(self.phase, self.y) @ self.y)
 
     def violations(self) -> list[str]:
-        prof, lim, eps = self.profile(), self.limits, 1e-9
-        found = []
-        if prof.position.min() < lim.position_min - eps or prof.position.max() > lim.position_max + eps:
-            found.append("position")
-        if np.abs(prof.velocity).max() > lim.velocity_max + eps:
-            found.append("velocity")
-        if np.abs(prof.acceleration).max() > lim.acceleration_max + eps:
-            found.append("accel")
+        found = limit_violations(self.profile(), self.limits)
         if abs(self.continuity_error()) > CONTINUITY_TOL:
             found.append("continuity")
         return found
