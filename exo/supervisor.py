@@ -24,7 +24,6 @@ from pathlib import Path
 from shared import keys
 from shared.config import Config
 from shared.log import get_logger
-from shared.messages import Fault, decode
 from shared.node import Node
 
 BACKOFF_S = (0.5, 1.0, 2.0, 4.0, 8.0)
@@ -92,7 +91,6 @@ class Supervisor:
         self.node: Node | None = None
         self.alive: set[str] = set()
         self._alive_lock = threading.Lock()
-        self.last_fault: bytes | None = None
         self.exit_code = 0
 
     # -- processes -----------------------------------------------------------------------------
@@ -127,22 +125,10 @@ class Supervisor:
             else:
                 self.alive.discard(name)
 
-    def _on_fault(self, fault: Fault, _key: str) -> None:
-        from shared.messages import encode
-
-        self.last_fault = encode(fault)
-
     def _open_observer(self) -> None:
-        """After the router is up: watch liveliness and faults, answer `exo status` queries."""
+        """After the router is up: watch liveliness (the supervisor's own faults go out through it)."""
         self.node = Node("supervisor", self.cfg)
         self.node.session.liveliness().declare_subscriber(keys.ALL_ALIVE, self._on_liveliness, history=True)
-        self.node.subscribe(keys.FAULT, self._on_fault)
-
-        def answer(query) -> None:  # zenoh.Query
-            if self.last_fault is not None:
-                query.reply(keys.FAULT, self.last_fault)
-
-        self._queryable = self.node.session.declare_queryable(keys.FAULT, answer)
         self.node.start_health()
 
     def start_all(self) -> bool:
@@ -238,6 +224,3 @@ def default_recording_path(cfg: Config) -> str:
     stamp = time.strftime("%Y%m%d-%H%M%S")
     return str(Path(cfg.resolve(cfg.record.dir)) / f"exo-{stamp}.mcap")
 
-
-def last_fault(payload: bytes | None) -> Fault | None:
-    return None if payload is None else decode(Fault, payload)
