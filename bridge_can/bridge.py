@@ -62,6 +62,23 @@ class JointChannel:
     setpoint_faults: set[str] = field(default_factory=set)
 
 
+# Kernel receive stamps (socketcan, udp_multicast) are wall-clock seconds. Within this age they are
+# trusted; outside it the interface uses another time base (some adapters count from power-on).
+KERNEL_STAMP_WINDOW_S = (-1.0, 60.0)
+
+
+def arrival_ns(msg: can.Message) -> int:
+    """When the frame reached this host, on the monotonic clock of the message contract.
+
+    A frame read late (the bridge descheduled, a backlog in the socket) keeps the time it arrived, so
+    its joint state ages honestly: the services see it as old, and latency figures include the wait."""
+    now = now_ns()
+    age_s = time.time() - msg.timestamp
+    if KERNEL_STAMP_WINDOW_S[0] < age_s < KERNEL_STAMP_WINDOW_S[1]:
+        return now - max(0, int(age_s * 1e9))
+    return now
+
+
 class FrameBatch:
     """Raw frames of one direction, published as one `CanFrames` message per watchdog cycle."""
 
@@ -226,13 +243,14 @@ class Bridge:
 
     # -- CAN → Zenoh (Notifier thread) -------------------------------------------------------------
     def on_frame(self, msg: can.Message) -> None:
-        t0 = now_ns()
+        t0 = arrival_ns(msg)
+        found = protocol.classify(msg.arbitration_id)
+        if found is not None and found[0] in _OWN_KINDS and not msg.is_error_frame:
+            return  # our own frame, echoed (sent frames are recorded when sent)
         try:
             frame = protocol.decode(msg)
         except FrameError as exc:
             self._on_bad_frame(msg, exc, t0)
-            return
-        if frame.kind in _OWN_KINDS:
             return
         self.node.count("frames_in")
         ch = self.by_node.get(frame.node)

@@ -76,7 +76,12 @@ def database() -> cantools.database.can.Database:
 
 @cache
 def _message(kind: FrameKind) -> Any:
-    return database().get_message_by_name(kind.value)
+    message = database().get_message_by_name(kind.value)
+    crc = message.get_signal_by_name("crc")
+    if (crc.start, crc.length, crc.byte_order, crc.scale, crc.offset) != (8 * (message.length - 1), 8,
+                                                                         "little_endian", 1, 0):
+        raise ValueError(f"{DBC_FILE}: {kind.value}.crc must be the whole last byte (the CRC code relies on it)")
+    return message
 
 
 def frame_id(kind: FrameKind, node: int = 0) -> int:
@@ -98,33 +103,49 @@ def classify(arbitration_id: int) -> tuple[FrameKind, int] | None:
     return None
 
 
+def receive_filters(*kinds: FrameKind) -> list[dict[str, Any]]:
+    """python-can `can_filters` passing only `kinds` (in the kernel on socketcan)."""
+    node_mask = 0x7FF & ~MAX_NODE_ID
+    return [{"can_id": BASE_ID[kind], "can_mask": 0x7FF if kind is FrameKind.STOP else node_mask, "extended": False}
+            for kind in kinds]
+
+
 def frame_name(arbitration_id: int) -> str | None:
     found = classify(arbitration_id)
     return None if found is None else found[0].value
+
+
+def _crc8_table() -> tuple[int, ...]:
+    table = []
+    for value in range(256):
+        crc = value
+        for _ in range(8):
+            crc = ((crc << 1) ^ 0x1D) & 0xFF if crc & 0x80 else (crc << 1) & 0xFF
+        table.append(crc)
+    return tuple(table)
+
+
+_CRC8_TABLE = _crc8_table()  # one lookup per byte: the bridge checks ~5000 frames/s
 
 
 def crc8(data: bytes) -> int:
     """CRC-8, polynomial 0x1D (SAE J1850), init 0xFF, final xor 0xFF."""
     crc = 0xFF
     for byte in data:
-        crc ^= byte
-        for _ in range(8):
-            crc = ((crc << 1) ^ 0x1D) & 0xFF if crc & 0x80 else (crc << 1) & 0xFF
+        crc = _CRC8_TABLE[crc ^ byte]
     return crc ^ 0xFF
 
 
 def _crc_of(arbitration_id: int, data: bytes) -> int:
-    # The crc signal sits in the last byte of every layout.
+    # The crc signal sits in the last byte of every layout (checked against the DBC in _message).
     return crc8(arbitration_id.to_bytes(2, "big") + data[:-1])
 
 
 def _encode(kind: FrameKind, node: int, signals: dict[str, float]) -> can.Message:
     message = _message(kind)
     arbitration_id = frame_id(kind, node)
-    signals = {**signals, "crc": 0}
-    data = message.encode(signals, strict=True)
-    signals["crc"] = _crc_of(arbitration_id, data)
-    data = message.encode(signals, strict=True)
+    data = bytearray(message.encode({**signals, "crc": 0}, strict=True))
+    data[-1] = _crc_of(arbitration_id, data)  # the crc signal is the whole last byte: no second encode
     return can.Message(arbitration_id=arbitration_id, data=data, is_extended_id=False)
 
 
@@ -186,9 +207,9 @@ def decode(msg: can.Message) -> Frame:
     if len(data) != message.length:
         detail = f"{kind.value} id 0x{msg.arbitration_id:x}: {len(data)} bytes, {message.length} expected"
         raise FrameError("length", detail)
-    signals = message.decode(data, decode_choices=False)
-    if signals["crc"] != _crc_of(msg.arbitration_id, data):
+    if data[-1] != _crc_of(msg.arbitration_id, data):
         raise FrameError("crc", f"{kind.value} id 0x{msg.arbitration_id:x}: {data.hex()}")
+    signals = message.decode(data, decode_choices=False)
     allowed = _ENUM_SIGNALS.get(kind)
     if allowed is not None and signals[allowed[0]] not in allowed[1]:
         raise FrameError("value", f"{kind.value} id 0x{msg.arbitration_id:x}: {allowed[0]}={signals[allowed[0]]}")

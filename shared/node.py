@@ -68,7 +68,7 @@ _STREAM_TYPES = (JointState, JointSetpoint, GaitPhase, CanFrames)
 
 # The latency-critical chain (state → phase → setpoint) goes out at once (`express`); the rest is
 # batched by Zenoh, which costs the router and the receivers markedly less CPU.
-_EXPRESS_TYPES = (JointState, JointSetpoint, GaitPhase, Fault, WalkCommand)
+_EXPRESS_TYPES = (Fault, WalkCommand)
 
 
 def delivery(cls: type[Message]) -> dict[str, Any]:

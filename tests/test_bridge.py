@@ -314,3 +314,14 @@ def test_bridge_process_survives_a_missing_bus(router, cfg, overrides):
 def test_exo_sim_rejects_bad_fault_spec():
     result = run_exo("sim", "pcb", "--fault", "explode:node=1", "--duration", "0.1", timeout=60)
     assert result.returncode == 2 and "unknown fault" in result.stderr
+
+
+def test_joint_state_stamp_is_the_frames_arrival_not_when_it_was_read():
+    from bridge_can.bridge import arrival_ns
+
+    msg = protocol.encode_state(1, 0.0, 0.0, 0, 0)
+    msg.timestamp = time.time() - 0.030  # read 30 ms after the kernel received it
+    age_ms = (now_ns() - arrival_ns(msg)) / 1e6
+    assert 29.0 < age_ms < 40.0
+    msg.timestamp = 12.5  # an adapter counting from its power-on: not a wall-clock stamp
+    assert abs(now_ns() - arrival_ns(msg)) < 5e6

@@ -105,3 +105,39 @@ def test_ids_classify_and_crc_known_value():
     assert protocol.classify(0x706) == (FrameKind.HEARTBEAT, 6)
     assert protocol.classify(0x300) is None
     assert protocol.crc8(b"123456789") == 0x4B  # CRC-8/SAE-J1850 check value
+
+
+def test_crc_is_the_last_byte_of_every_layout_and_checked_before_decoding():
+    for kind in FrameKind:
+        msg = protocol.encode_stop("stop", 3) if kind is FrameKind.STOP else {
+            FrameKind.STATE: lambda: protocol.encode_state(2, 0.1, -0.2, 0, 7),
+            FrameKind.HEARTBEAT: lambda: protocol.encode_heartbeat(2, "operational", 7),
+            FrameKind.SETPOINT: lambda: protocol.encode_setpoint(2, 0.1, 0.0, "hold", 7, CFG.limits("hip_abduction")),
+        }[kind]()
+        data = bytes(msg.data)
+        assert data[-1] == protocol.crc8(msg.arbitration_id.to_bytes(2, "big") + data[:-1])
+        assert protocol.decode(msg).kind is kind
+        flipped = can.Message(arbitration_id=msg.arbitration_id, data=data[:-1] + bytes([data[-1] ^ 0x01]),
+                              is_extended_id=False)
+        with pytest.raises(FrameError) as err:
+            protocol.decode(flipped)
+        assert err.value.reason == "crc"
+
+
+def test_receive_filters_pass_only_the_given_kinds():
+    bus = can.Bus(interface="virtual", channel="filters", receive_own_messages=False)
+    listener = can.Bus(interface="virtual", channel="filters",
+                       can_filters=protocol.receive_filters(FrameKind.SETPOINT, FrameKind.STOP))
+    try:
+        sent = [protocol.encode_state(1, 0.0, 0.0, 0, 0), protocol.encode_heartbeat(1, "operational", 0),
+                protocol.encode_setpoint(1, 0.1, 0.0, "track", 0, CFG.limits("hip_flexion")),
+                protocol.encode_stop("stop", 0), can.Message(arbitration_id=0x300, data=b"\x00", is_extended_id=False)]
+        for m in sent:
+            bus.send(m)
+        got = []
+        while (m := listener.recv(timeout=0.2)) is not None:
+            got.append(protocol.classify(m.arbitration_id)[0])
+        assert got == [FrameKind.SETPOINT, FrameKind.STOP]
+    finally:
+        bus.shutdown()
+        listener.shutdown()

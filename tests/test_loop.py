@@ -9,6 +9,7 @@ import os
 import signal
 import socket
 import subprocess
+import threading
 import time
 
 import can
@@ -146,44 +147,77 @@ def online_vs_offline_phase(recorded, cfg) -> None:
     assert abs(err - offline) <= PHASE_GAP_PP, (err, offline, online)
 
 
+class StderrLog:
+    """The supervisor's log, read on a thread (a full pipe would stall it); waits for lines."""
+
+    def __init__(self, proc: subprocess.Popen) -> None:
+        self.text = ""
+        self._cond = threading.Condition()
+        self._thread = threading.Thread(target=self._read, args=(proc,), daemon=True)
+        self._thread.start()
+
+    def _read(self, proc: subprocess.Popen) -> None:
+        for line in proc.stderr:  # type: ignore[union-attr]
+            with self._cond:
+                self.text += line
+                self._cond.notify_all()
+
+    def wait_for(self, needle: str, count: int = 1, timeout_s: float = 150.0) -> None:
+        with self._cond:
+            ok = self._cond.wait_for(lambda: self.text.count(needle) >= count, timeout_s)
+        assert ok, f"no {needle!r} (x{count}) within {timeout_s} s:\n{self.text[-3000:]}"
+
+    def finish(self) -> str:
+        self._thread.join(30)
+        return self.text
+
+
+def timeline(mine: list[tuple[int, str]], around_ns: int, span_ms: float = 400.0) -> str:
+    """The setpoint frames of one joint around `around_ns`, for a failure message."""
+    near = [(round((t - around_ns) / 1e6, 1), mode) for t, mode in mine if abs(t - around_ns) < span_ms * 1e6]
+    return ", ".join(f"{dt:+}ms {mode}" for dt, mode in near[:: max(1, len(near) // 40)])
+
+
 def test_killed_service_is_held_restarted_and_walking_resumes(loop_overrides, tmp_path):
     rec = tmp_path / "kill.mcap"
     up = subprocess.Popen(exo_cmd(*set_args(loop_overrides), "up", "--sim", "--record", str(rec)),
                           stderr=subprocess.PIPE, text=True)
-    log = ""
+    log = StderrLog(up)
     try:
-        deadline = time.monotonic() + 150
-        while "all processes alive" not in log and time.monotonic() < deadline:
-            line = up.stderr.readline()
-            assert line, log[-3000:]
-            log += line
+        log.wait_for("all processes alive")
         time.sleep(6.0)  # walking
-        pid = int(log.split("process=trajectory pid=")[1].split()[0])
+        pid = int(log.text.split("process=trajectory pid=")[1].split()[0])
         os.kill(pid, signal.SIGKILL)
         killed_ns = time.monotonic_ns()
-        time.sleep(15.0)  # restart (backoff 0.5 s + model loading) and walking again
+        # restarted after its backoff; model loading takes seconds, more on a loaded machine
+        log.wait_for('service=trajectory event="service running"', count=2)
+        time.sleep(5.0)  # walking again
     finally:
         up.send_signal(signal.SIGINT)
-        _out, err = up.communicate(timeout=90)
-        log += err
-    assert up.returncode == 0, log[-3000:]
-    assert "process exited, restarting\" process=trajectory" in log
+        up.wait(timeout=90)
+    text = log.finish()
+    assert up.returncode == 0, text[-3000:]
+    assert "process exited, restarting\" process=trajectory" in text
     recorded = by_key(read_all(rec)[0])
     cfg = load_config(overrides=loop_overrides, environ={})
     frames = setpoint_frames(recorded)
     assert_no_setpoint_outside_limits(frames, cfg)
+    bridge_faults = [(round((f["stamp_ns"] - killed_ns) / 1e6), f["code"], f["active"])
+                     for f in recorded.get(keys.FAULT, []) if f["source"] == "bridge"]
     for leg, joint in keys.ALL_JOINTS:
         mine = [(t, mode) for t, lg, jt, _p, mode in frames if (lg, jt) == (leg, joint)]
         last_track = max(t for t, mode in mine if mode == "track" and t < killed_ns)
         holds = [t for t, mode in mine if mode == "hold" and t > last_track]
         assert holds, (leg, joint)
         # the watchdog (50 ms) holds the joint; the margin covers scheduling on two shared cores
-        assert (holds[0] - last_track) / 1e6 < cfg.bridge.setpoint_timeout_ms + 150, (leg, joint)
+        assert (holds[0] - last_track) / 1e6 < cfg.bridge.setpoint_timeout_ms + 150, (
+            f"{leg} {joint}: first hold {(holds[0] - last_track) / 1e6:.0f} ms after the last track frame\n"
+            f"frames around the kill: {timeline(mine, killed_ns)}\nbridge faults (ms from kill): {bridge_faults}")
         resumed = [t for t, mode in mine if mode == "track" and t > holds[0]]
         assert resumed, f"{leg} {joint} never walked again:\n" + "\n".join(
-            ln for ln in log.splitlines() if "trajectory" in ln and "fault" not in ln)[-3000:]
+            ln for ln in text.splitlines() if "trajectory" in ln and "fault" not in ln)[-3000:]
     faults = recorded.get(keys.FAULT, [])
     assert any(f["code"] == "setpoint_timeout" for f in faults)
     assert any(f["code"] == "process_restart" for f in faults)
-    trajectory_pids = log.count("process=trajectory pid=")
-    assert trajectory_pids == 2, log[-2000:]  # started, restarted once
+    trajectory_pids = text.count("process=trajectory pid=")
+    assert trajectory_pids == 2, text[-2000:]  # started, restarted once

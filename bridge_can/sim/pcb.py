@@ -91,6 +91,8 @@ class PcbSimulator:
     # -- lifecycle -------------------------------------------------------------------------------
     def start(self) -> PcbSimulator:
         self._start = time.monotonic()
+        # A PCB listens to setpoints and stops only (udp_multicast also echoes our own state frames).
+        self.bus.set_filters(protocol.receive_filters(FrameKind.SETPOINT, FrameKind.STOP))
         self._notifier = can.Notifier(self.bus, [SimListener(self)], timeout=0.1)
         self._timer.start()
         return self
