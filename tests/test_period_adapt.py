@@ -53,3 +53,20 @@ def test_outliers_rejected_and_counted_then_relock_on_consistent_evidence():
         assert not adapter.observe(value)
     assert adapter.relocks == 1 and abs(adapter.period_s - 1.6) < 0.02
     assert adapter.observe(1.61)
+
+
+def test_adapted_errors_flag_targets_that_repeat_an_observed_measurement():
+    import pandas as pd
+
+    from services.period.evaluate import adapted_errors
+    from services.period.model import PeriodPrediction
+
+    # one condition: the 4th cycle repeats the 3rd's value (one trial cadence stored twice), the 5th is new
+    times = np.array([1.00, 1.02, 1.05, 1.05, 1.10])
+    rows = pd.DataFrame({"stride_time_s": times, "speed_condition": ["s1"] * 5})
+    n = len(times)
+    prior = PeriodPrediction(period_s=np.full(n, 1.0), std_s=np.full(n, 0.05), lower_s=np.full(n, 0.9),
+                             upper_s=np.full(n, 1.1), log_std=np.full(n, 0.05), extrapolated=np.zeros(n, bool))
+    errors, distinct = adapted_errors(rows, prior, AdaptSettings())
+    assert len(errors) == 2 and distinct.tolist() == [False, True]
+    assert np.all(errors > 0) and np.all(errors < 0.1)

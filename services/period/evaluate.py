@@ -86,18 +86,24 @@ def prior_metrics(true_s: np.ndarray, pred: PeriodPrediction) -> dict[str, Any]:
 
 
 def adapted_errors(rows: pd.DataFrame, pred: PeriodPrediction, settings: AdaptSettings,
-                   n_observed: int = ADAPT_OBSERVATIONS) -> np.ndarray:
-    """Relative error of the adapted period, for each row preceded by `n_observed` cycles of its condition."""
+                   n_observed: int = ADAPT_OBSERVATIONS) -> tuple[np.ndarray, np.ndarray]:
+    """Relative error of the adapted period, for each row preceded by `n_observed` cycles of its
+    condition; and whether that row's stride time is distinct from every observed one.
+
+    Moissenet 2019 stores one cadence per trial, so both cycles of a trial carry the same stride time:
+    a target that repeats an observed value is one measurement seen twice, and flatters a filter that
+    follows its last input. The distinct rows give the figure for a pilot's next real stride."""
     true_s = rows["stride_time_s"].to_numpy(dtype=float)
-    errors = []
+    errors, distinct = [], []
     for _, idx in rows.groupby("speed_condition", sort=False).indices.items():
         idx = np.sort(idx)
         for k in range(n_observed, len(idx)):
             i = idx[k]
-            observed = true_s[idx[k - n_observed:k]].tolist()
-            estimate = adapted_estimate(float(pred.period_s[i]), float(pred.log_std[i]), observed, settings)
+            observed = true_s[idx[k - n_observed:k]]
+            estimate = adapted_estimate(float(pred.period_s[i]), float(pred.log_std[i]), observed.tolist(), settings)
             errors.append(abs(estimate - true_s[i]) / true_s[i])
-    return np.asarray(errors)
+            distinct.append(not np.any(observed == true_s[i]))
+    return np.asarray(errors), np.asarray(distinct, dtype=bool)
 
 
 def metrics_by_speed(true_s: np.ndarray, speed: np.ndarray, pred: PeriodPrediction) -> list[dict[str, Any]]:
@@ -116,9 +122,11 @@ def metrics_by_speed(true_s: np.ndarray, speed: np.ndarray, pred: PeriodPredicti
 def full_metrics(rows: pd.DataFrame, pred: PeriodPrediction, settings: AdaptSettings) -> dict[str, Any]:
     true_s = rows["stride_time_s"].to_numpy(dtype=float)
     out = prior_metrics(true_s, pred)
-    adapted = adapted_errors(rows, pred, settings)
+    adapted, distinct = adapted_errors(rows, pred, settings)
     out["adapted_n"] = len(adapted)
     out["adapted_mape"] = float(adapted.mean()) if len(adapted) else None
+    out["adapted_n_distinct"] = int(distinct.sum())
+    out["adapted_mape_distinct"] = float(adapted[distinct].mean()) if distinct.any() else None
     out["by_speed"] = metrics_by_speed(true_s, rows["speed_m_s"].to_numpy(dtype=float), pred)
     return out
 

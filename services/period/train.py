@@ -54,6 +54,7 @@ from shared.log import get_logger
 log = get_logger("period.train")
 MAX_TRAIN_ROWS = 450  # GP rows per fit: cubic cost, and measured more accurate than all 937 (docs/period.md)
 ARD_KERNELS = ("rbf", "matern05", "matern15", "matern25")
+REPORTED = ("rmse_s", "mape", "coverage95", "adapted_mape", "adapted_mape_distinct")
 
 
 def training_rows(rows: pd.DataFrame) -> pd.DataFrame:
@@ -142,7 +143,7 @@ def train(paths: list[Path], out_dir: Path, report_dir: Path | None, cfg: Config
             try:
                 pred = out_of_fold(clone(base).set_params(**config), train_df, rows, n_splits, bar)
                 m = full_metrics(rows, pred, settings)
-                entry = {**config, **{k: m[k] for k in ("rmse_s", "mape", "coverage95", "adapted_mape")},
+                entry = {**config, **{k: m[k] for k in REPORTED},
                          "fit_s": round(time.time() - t0, 1)}
             except (np.linalg.LinAlgError, ValueError) as exc:  # a kernel that cannot fit this data loses
                 entry, pred = {**config, "rmse_s": None, "error": str(exc)[:200]}, None
@@ -164,7 +165,7 @@ def train(paths: list[Path], out_dir: Path, report_dir: Path | None, cfg: Config
                 f" scored out-of-fold over all {len(rows)} cycles")
     cv_metrics.update({"protocol": protocol, **chosen, "std_scale": std_scale})
     note("leave-subjects-out", std_scale=round(std_scale, 3),
-         **{k: cv_metrics[k] for k in ("rmse_s", "mape", "coverage95", "adapted_mape")})
+         **{k: cv_metrics[k] for k in REPORTED})
 
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", ConvergenceWarning)
@@ -192,7 +193,7 @@ def train(paths: list[Path], out_dir: Path, report_dir: Path | None, cfg: Config
 
     plots = plot_period_report(rows, oof, report_dir, final)
     summary = {"artifact": str(artifact), "kernel": str(final.kernel_), "log_target": final.log_target,
-               "cv": {k: cv_metrics[k] for k in ("n", "rmse_s", "mape", "coverage95", "adapted_mape")},
+               "cv": {k: cv_metrics[k] for k in ("n", *REPORTED)},
                "kernel_search": search, "report": str(report_dir), "elapsed_s": round(time.time() - started, 1)}
     (report_dir / "report.json").write_text(json.dumps({**summary, "meta": meta, "cv_full": cv_metrics,
                                                         "plots": [str(p) for p in plots]}, indent=2, default=str))
