@@ -24,7 +24,7 @@ from shared.config import load_config
 
 pytestmark = pytest.mark.slow
 
-PHASE_GAP_PP = 5.0  # online vs offline phase error, percentage points (see online_vs_offline_phase)
+PHASE_GAP_PP = 1.0  # online vs offline phase error, percentage points: issue 7's bound
 
 
 def udp_port() -> int:
@@ -141,9 +141,9 @@ def online_vs_offline_phase(recorded, cfg) -> None:
     online = [online_phase_rmse_pct(recorded, leg, cycle.stride_time_s) for leg in keys.LEGS]
     err = math.sqrt(sum(r**2 * n for r, n in online) / sum(n for _r, n in online))
     print(f"phase circular RMSE online {err:.2f} % vs offline {offline:.2f} % (cycle {cycle.subject_key})")
-    # Issue 7 asks for 1 pp. Measured here on 2 shared cores: 0.5 to 3.5 pp from run to run (the
-    # whole loop saturates both cores; see docs/benchmarks.md). The bound catches a broken online
-    # path (phase errors of 10-25 %) without failing on this machine's scheduling noise.
+    # Measured here: 0.28-0.53 pp, also with a second process taking half a core. The online
+    # estimate is scored at its input's stamp, the frame's kernel arrival, so a bridge that reads
+    # late does not count as phase error (before that stamp, 0.5-3.5 pp from run to run).
     assert abs(err - offline) <= PHASE_GAP_PP, (err, offline, online)
 
 
