@@ -112,3 +112,20 @@ def test_shipped_model_is_plausible_and_flags_standing():
     assert 0.9 < typical.period_s[0] < 1.4 and not typical.extrapolated[0]
     standing = model.predict_period(profile_features(30, "F", 1.70, 62, 0.0))
     assert standing.extrapolated[0] and standing.period_s[0] == cfg.period.max_s
+
+
+def test_subsample_mixture_averages_members_and_widens_by_their_disagreement():
+    X, y, _ = synthetic_pilots(n_subjects=10)
+    kw = {"kernel": "matern15", "pilot_length_scale_min": 30.0, "max_train_rows": 20}
+    mixture = PeriodRegressor(**kw, n_subsamples=3).fit(X, y)
+    members = [PeriodRegressor(**kw, random_state=seed).fit(X, y) for seed in (0, 1, 2)]
+    assert clone(mixture).get_params()["n_subsamples"] == 3 and len(mixture.members_) == 3
+    probe = np.vstack([profile_features(40, "F", 1.70, 65, v) for v in (0.6, 1.0, 1.4)])
+    pred = mixture.predict_period(probe)
+    single = [m.predict_period(probe) for m in members]
+    log_members = np.log([p.period_s for p in single])
+    assert np.allclose(np.log(pred.period_s), log_members.mean(axis=0))  # member 0 is the seed-0 model
+    within = np.sqrt(np.mean([p.log_std**2 for p in single], axis=0))
+    assert np.all(pred.log_std >= within - 1e-12)
+    with pytest.raises(ValueError):
+        PeriodRegressor(n_subsamples=0).fit(X, y)

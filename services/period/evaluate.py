@@ -35,7 +35,7 @@ def load_period_model(path: Path) -> tuple[PeriodRegressor, AdaptSettings, dict[
 
     payload, header = load_artifact(path, ARTIFACT_KIND, ARTIFACT_VERSION)
     model = payload.get("model") if isinstance(payload, dict) else None
-    if not isinstance(model, PeriodRegressor) or not hasattr(model, "gp_"):
+    if not isinstance(model, PeriodRegressor) or not hasattr(model, "members_"):
         raise ModelLoadError(f"{path}: the period artifact holds no fitted PeriodRegressor — retrain with "
                              "`exo train period`")
     return model, AdaptSettings(**payload.get("adapt", {})), header

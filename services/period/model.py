@@ -97,14 +97,27 @@ class PeriodPrediction:
     extrapolated: np.ndarray
 
 
+@dataclass(frozen=True)
+class _Member:
+    """One GP of the model, fitted on one seeded subsample with its own scaling and speed trend."""
+
+    scaler: StandardScaler
+    trend: np.ndarray
+    gp: GaussianProcessRegressor
+    feature_min: np.ndarray
+    feature_max: np.ndarray
+
+
 class PeriodRegressor(RegressorMixin, BaseEstimator):
     """GPR gait period model with the scikit-learn estimator API (clone, GridSearchCV, GroupKFold).
 
     `max_train_rows` fits the GP on a seeded random subset of the complete rows (speed of fit and
-    predict; see docs/period.md for its measured accuracy effect). `std_scale` multiplies the
-    predictive std: the GP's marginal likelihood sees within-subject repetitions and underestimates
-    how far a *new* person lies from the mean, so training sets it from leave-subjects-out
-    residuals (calibrated 95 % interval, see train.py).
+    predict; see docs/period.md for its measured accuracy effect). `n_subsamples` > 1 fits that many
+    GPs on different subsets (seeds random_state, +1, ...) and predicts their mixture: one subset is a
+    draw whose luck moved the out-of-fold RMSE by ±0.01 s (measured), the mixture removes the draw.
+    `std_scale` multiplies the predictive std: the GP's marginal likelihood sees within-subject
+    repetitions and underestimates how far a *new* person lies from the mean, so training sets it
+    from leave-subjects-out residuals (calibrated 95 % interval, see train.py).
     """
 
     def __init__(
@@ -118,6 +131,7 @@ class PeriodRegressor(RegressorMixin, BaseEstimator):
         extrapolation_std: float = 0.25,
         std_scale: float = 1.0,
         max_train_rows: int | None = None,
+        n_subsamples: int = 1,
         n_restarts_optimizer: int = 0,
         random_state: int | None = 0,
     ) -> None:
@@ -130,6 +144,7 @@ class PeriodRegressor(RegressorMixin, BaseEstimator):
         self.extrapolation_std = extrapolation_std
         self.std_scale = std_scale
         self.max_train_rows = max_train_rows
+        self.n_subsamples = n_subsamples
         self.n_restarts_optimizer = n_restarts_optimizer
         self.random_state = random_state
 
@@ -150,30 +165,38 @@ class PeriodRegressor(RegressorMixin, BaseEstimator):
         if keep.sum() < 2:
             raise ValueError(f"need at least 2 complete rows to fit, got {int(keep.sum())}")
         X, y = X[keep], y[keep]
+        if self.n_subsamples < 1:
+            raise ValueError("n_subsamples must be >= 1")
+        seeds = [None if self.random_state is None else self.random_state + k for k in range(self.n_subsamples)]
+        self.members_ = [self._fit_member(X, y, seed) for seed in seeds]
+        first = self.members_[0]
+        self.scaler_, self.trend_, self.gp_, self.kernel_ = first.scaler, first.trend, first.gp, first.gp.kernel_
+        self.feature_min_ = np.min([m.feature_min for m in self.members_], axis=0)
+        self.feature_max_ = np.max([m.feature_max for m in self.members_], axis=0)
+        self.n_train_ = sum(len(m.gp.y_train_) for m in self.members_)
+        self.n_features_in_ = len(FEATURES)
+        return self
+
+    def _fit_member(self, X: np.ndarray, y: np.ndarray, seed: int | None) -> _Member:
         if self.max_train_rows is not None and len(y) > self.max_train_rows:
             # a seeded subsample: GP cost is cubic, and (measured) fewer within-subject repeats overfit less
-            pick = np.sort(np.random.default_rng(self.random_state).choice(len(y), self.max_train_rows, replace=False))
+            pick = np.sort(np.random.default_rng(seed).choice(len(y), self.max_train_rows, replace=False))
             X, y = X[pick], y[pick]
         Z = self._transform_raw(X)
-        self.feature_min_ = X.min(axis=0)
-        self.feature_max_ = X.max(axis=0)
-        self.scaler_ = StandardScaler().fit(Z)
-        self.scaler_.scale_[self.scaler_.scale_ == 0] = 1.0
+        scaler = StandardScaler().fit(Z)
+        scaler.scale_[scaler.scale_ == 0] = 1.0
         kernel = self.kernel
         if isinstance(kernel, str):
             kernel = make_kernel(kernel, len(FEATURES), self.pilot_length_scale_min)
-        self.gp_ = GaussianProcessRegressor(
+        gp = GaussianProcessRegressor(
             kernel=kernel, normalize_y=True, alpha=1e-6, n_restarts_optimizer=self.n_restarts_optimizer,
-            random_state=self.random_state,
+            random_state=seed,
         )
-        Zs = self.scaler_.transform(Z)
+        Zs = scaler.transform(Z)
         target = np.log(y) if self.log_target else y
-        self.trend_ = self._fit_trend(Zs[:, SPEED_COLUMN], target)
-        self.gp_.fit(Zs, target - np.polyval(self.trend_, Zs[:, SPEED_COLUMN]))
-        self.kernel_ = self.gp_.kernel_
-        self.n_train_ = len(y)
-        self.n_features_in_ = len(FEATURES)
-        return self
+        trend = self._fit_trend(Zs[:, SPEED_COLUMN], target)
+        gp.fit(Zs, target - np.polyval(trend, Zs[:, SPEED_COLUMN]))
+        return _Member(scaler, trend, gp, X.min(axis=0), X.max(axis=0))
 
     def _fit_trend(self, log_speed: np.ndarray, target: np.ndarray) -> np.ndarray:
         """Least-squares line of the target on (standardised) log-speed: the GP's mean function, so
@@ -200,11 +223,15 @@ class PeriodRegressor(RegressorMixin, BaseEstimator):
         if bad.any():
             names = sorted({FEATURES[j] for j in np.nonzero(bad)[1]})
             raise ValueError(f"non-finite input in {', '.join(names)}: the period model needs every feature")
-        Z = self.scaler_.transform(self._transform_raw(X))
-        mu, sd = self.gp_.predict(Z, return_std=True)
-        mu = mu + np.polyval(self.trend_, Z[:, SPEED_COLUMN])
-        outside = self._outside_distance(X)
-        sd = self.std_scale * np.sqrt(sd**2 + (self.extrapolation_std * outside) ** 2)
+        mus, sds, outside = [], [], np.zeros(len(X))
+        for m in self.members_:
+            mu, sd, out = self._member_predict(m, X)
+            mus.append(mu)
+            sds.append(sd)
+            outside = np.maximum(outside, out)
+        # subsample members as a mixture: mean of the means; within plus between variance
+        mu = np.mean(mus, axis=0)
+        sd = self.std_scale * np.sqrt(np.mean(np.square(sds), axis=0) + np.var(mus, axis=0))
         if self.log_target:
             period, lower, upper = np.exp(mu), np.exp(mu - Z95 * sd), np.exp(mu + Z95 * sd)
             log_sd = sd
@@ -216,13 +243,21 @@ class PeriodRegressor(RegressorMixin, BaseEstimator):
         period, lower, upper = np.clip(period, lo, hi), np.clip(lower, lo, hi), np.clip(upper, lo, hi)
         return PeriodPrediction(period, period * log_sd, lower, upper, log_sd, (outside > 0) | clamped)
 
-    def _outside_distance(self, X: np.ndarray) -> np.ndarray:
-        """Euclidean distance outside the training box, in standardised (transformed) units."""
+    def _member_predict(self, m: _Member, X: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """One member's mean and std in the target space (std inflated outside its training box)."""
+        Z = m.scaler.transform(self._transform_raw(X))
+        mu, sd = m.gp.predict(Z, return_std=True)
+        mu = mu + np.polyval(m.trend, Z[:, SPEED_COLUMN])
+        outside = self._outside_distance(m, X)
+        return mu, np.sqrt(sd**2 + (self.extrapolation_std * outside) ** 2), outside
+
+    def _outside_distance(self, m: _Member, X: np.ndarray) -> np.ndarray:
+        """Euclidean distance outside the member's training box, in standardised (transformed) units."""
         Zx = self._transform_raw(X)
-        zmin = self._transform_raw(self.feature_min_[None])[0]
-        zmax = self._transform_raw(self.feature_max_[None])[0]
+        zmin = self._transform_raw(m.feature_min[None])[0]
+        zmax = self._transform_raw(m.feature_max[None])[0]
         excess = np.maximum(Zx - zmax, 0) + np.maximum(zmin - Zx, 0)
-        return np.sqrt(((excess / self.scaler_.scale_) ** 2).sum(axis=1))
+        return np.sqrt(((excess / m.scaler.scale_) ** 2).sum(axis=1))
 
     def predict(self, X, return_std: bool = False):
         pred = self.predict_period(X)

@@ -8,7 +8,8 @@
    of 30 σ on the pilot features' length scales; each scored out-of-fold (RMSE over all cycles)
    with GroupKFold by person, each GP fitted on a seeded subsample of MAX_TRAIN_ROWS measurements;
    then the best one on the linear target, to measure the log-target choice.
-3. The chosen configuration's std is calibrated on its out-of-fold residuals (`std_scale`); it is
+3. The chosen configuration becomes a mixture of N_SUBSAMPLES GPs on different subsamples, scored
+   out-of-fold again; its std is calibrated on those residuals (`std_scale`); it is
    refitted (same subsample size) and shipped with the out-of-fold metrics (prior and adapted) and
    the stride-to-stride noise for the Kalman filter.
 """
@@ -54,6 +55,9 @@ from shared.log import get_logger
 log = get_logger("period.train")
 MAX_TRAIN_ROWS = 450  # GP rows per fit: cubic cost, and measured more accurate than all 937 (docs/period.md)
 ARD_KERNELS = ("rbf", "matern05", "matern15", "matern25")
+# The shipped model mixes this many GPs, each on its own subsample (one subsample is a lucky or unlucky
+# draw: out-of-fold RMSE 0.111-0.124 s over five seeds; their mixture 0.114 s, docs/period.md).
+N_SUBSAMPLES = 5
 REPORTED = ("rmse_s", "mape", "coverage95", "adapted_mape", "adapted_mape_distinct")
 
 
@@ -135,7 +139,8 @@ def train(paths: list[Path], out_dir: Path, report_dir: Path | None, cfg: Config
     n_search = len(configs)
     search: list[dict[str, Any]] = []
     preds: list[PeriodPrediction | None] = []
-    with warnings.catch_warnings(), tqdm(total=(n_search + 1) * n_splits, desc="period kernel search",
+    fits = (n_search + 1 + (N_SUBSAMPLES > 1)) * n_splits
+    with warnings.catch_warnings(), tqdm(total=fits, desc="period kernel search",
                                          file=sys.stderr, disable=bool(os.environ.get("EXO_NO_PROGRESS"))) as bar:
         warnings.simplefilter("ignore", ConvergenceWarning)
         for i, config in enumerate(configs):  # grows by one: the linear-target run of the best kernel
@@ -156,6 +161,11 @@ def train(paths: list[Path], out_dir: Path, report_dir: Path | None, cfg: Config
         best = int(np.argmin([_score(e) for e in search]))
         chosen, oof = configs[best], preds[best]
         note("selected", **chosen)
+        if N_SUBSAMPLES > 1:  # the chosen kernel as a mixture of GPs on different subsamples
+            chosen = {**chosen, "n_subsamples": N_SUBSAMPLES}
+            oof = out_of_fold(clone(base).set_params(**chosen), train_df, rows, n_splits, bar)
+            note("mixture", n_subsamples=N_SUBSAMPLES,
+                 **{k: v for k, v in full_metrics(rows, oof, settings).items() if k in REPORTED})
     std_scale = calibrate_std(rows, oof) if chosen["log_target"] else 1.0
     oof = rescaled(oof, std_scale, cfg.period.min_s, cfg.period.max_s)
     settings = replace(settings, obs_std_log=stride_noise_log(rows, oof))
