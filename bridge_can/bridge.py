@@ -250,7 +250,7 @@ class Bridge:
         try:
             frame = protocol.decode(msg)
         except FrameError as exc:
-            self._on_bad_frame(msg, exc, t0)
+            self._on_bad_frame(msg, found, exc, t0)
             return
         self.node.count("frames_in")
         ch = self.by_node.get(frame.node)
@@ -292,10 +292,10 @@ class Bridge:
             ch.heartbeat_fault = int(s["pcb_state"]) == protocol.PCB_STATES["fault"]
             self._set_status_condition(ch, t0)
 
-    def _on_bad_frame(self, msg: can.Message, exc: FrameError, t0: int) -> None:
+    def _on_bad_frame(self, msg: can.Message, found: tuple[FrameKind, int] | None, exc: FrameError,
+                      t0: int) -> None:
         self.node.count("dropped")
         self.node.count(f"dropped:{exc.reason}")
-        found = protocol.classify(msg.arbitration_id)
         if found is not None and found[0] in _OWN_KINDS:
             return
         ch = self.by_node.get(found[1]) if found else None

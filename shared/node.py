@@ -66,8 +66,8 @@ class RateMeter:
 _STREAM_TYPES = (JointState, JointSetpoint, GaitPhase, CanFrames)
 
 
-# The latency-critical chain (state → phase → setpoint) goes out at once (`express`); the rest is
-# batched by Zenoh, which costs the router and the receivers markedly less CPU.
+# Only rare events that must not wait go out `express` (unbatched). The streams are batched by Zenoh:
+# measured, the whole loop needs 13 % of a core less and its latency is as good (docs/benchmarks.md).
 _EXPRESS_TYPES = (Fault, WalkCommand)
 
 

@@ -169,8 +169,7 @@ class PeriodRegressor(RegressorMixin, BaseEstimator):
             raise ValueError("n_subsamples must be >= 1")
         seeds = [None if self.random_state is None else self.random_state + k for k in range(self.n_subsamples)]
         self.members_ = [self._fit_member(X, y, seed) for seed in seeds]
-        first = self.members_[0]
-        self.scaler_, self.trend_, self.gp_, self.kernel_ = first.scaler, first.trend, first.gp, first.gp.kernel_
+        self.kernel_ = self.members_[0].gp.kernel_  # reported; the members share the kernel's form
         self.feature_min_ = np.min([m.feature_min for m in self.members_], axis=0)
         self.feature_max_ = np.max([m.feature_max for m in self.members_], axis=0)
         self.n_train_ = sum(len(m.gp.y_train_) for m in self.members_)
@@ -215,7 +214,7 @@ class PeriodRegressor(RegressorMixin, BaseEstimator):
     # -- prediction ----------------------------------------------------------------------------
     def predict_period(self, X) -> PeriodPrediction:
         """Median period, std, 95 % interval and the extrapolation flag, clamped to the period range."""
-        check_is_fitted(self, "gp_")
+        check_is_fitted(self, "members_")
         X = check_array(X, dtype=float, ensure_all_finite=False)
         if X.shape[1] != len(FEATURES):
             raise ValueError(f"X has {X.shape[1]} columns, expected {len(FEATURES)}: {', '.join(FEATURES)}")
