@@ -9,7 +9,6 @@ in (both from their final health counters); CPU share = the bridge process's CPU
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import socket
 import subprocess
@@ -18,6 +17,7 @@ import threading
 import time
 from typing import Any
 
+from bench.env import print_and_save
 from shared import keys
 from shared.config import dump_toml_value, load_config
 from shared.messages import Health
@@ -135,12 +135,7 @@ def main() -> int:
     parser.add_argument("--seconds", type=float, default=60.0)
     parser.add_argument("--json", help="write {'bridge': ...} here")
     args = parser.parse_args()
-    result = {"bridge": bench_bridge(args.seconds)}
-    text = json.dumps(result, indent=2)
-    print(text)
-    if args.json:
-        with open(args.json, "w") as f:
-            f.write(text + "\n")
+    print_and_save({"bridge": bench_bridge(args.seconds)}, args.json)
     return 0
 
 

@@ -12,7 +12,6 @@ setpoint on the bus (`latency_us.can_to_setpoint_p50/p99` in `exo/health/bridge`
 from __future__ import annotations
 
 import argparse
-import json
 import socket
 import subprocess
 import sys
@@ -23,6 +22,7 @@ from typing import Any
 import numpy as np
 
 from bench.bench_bridge import _free_port, _set_args
+from bench.env import print_and_save
 from shared import keys
 from shared.config import load_config
 from shared.messages import GaitPhase, Health
@@ -98,12 +98,7 @@ def main() -> int:
     parser.add_argument("--seconds", type=float, default=20.0)
     parser.add_argument("--json", help="write {'latency': ...} here")
     args = parser.parse_args()
-    result = {"latency": bench_e2e(args.seconds)}
-    text = json.dumps(result, indent=2)
-    if args.json:
-        with open(args.json, "w") as f:
-            f.write(text)
-    print(text)
+    print_and_save({"latency": bench_e2e(args.seconds)}, args.json)
     return 0
 
 

@@ -8,13 +8,13 @@ the benchmark runs wherever the shipped models are, with or without ../shared/da
 from __future__ import annotations
 
 import argparse
-import json
 import time
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from bench.env import print_and_save
 from shared.config import Config, load_config
 from shared.gaitdata.synth import synthesize
 
@@ -87,10 +87,7 @@ def main() -> int:
     parser.add_argument("--models", type=Path, default=None)
     parser.add_argument("--json")
     args = parser.parse_args()
-    text = json.dumps(bench_models(args.models), indent=2)
-    if args.json:
-        Path(args.json).write_text(text)
-    print(text)
+    print_and_save(bench_models(args.models), args.json)
     return 0
 
 

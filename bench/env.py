@@ -3,14 +3,25 @@
 from __future__ import annotations
 
 import importlib.metadata
+import json
 import os
 import platform
 import subprocess
+from pathlib import Path
 
 from shared.config import PROJECT_ROOT
 
 PACKAGES = ("exo-hlc", "torch", "numpy", "scipy", "scikit-learn", "eclipse-zenoh", "mcap", "python-can",
             "cantools", "msgspec")
+
+
+def print_and_save(result: dict, json_path: str | Path | None) -> None:
+    """A benchmark's result as indented JSON on stdout, and in `json_path` when given."""
+    text = json.dumps(result, indent=2)
+    if json_path:
+        Path(json_path).parent.mkdir(parents=True, exist_ok=True)
+        Path(json_path).write_text(text + "\n")
+    print(text)
 
 
 def cpu_model() -> str:

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import argparse
-import json
 import time
 from pathlib import Path
 
@@ -23,7 +22,7 @@ def run(args: argparse.Namespace) -> int:
     from bench.bench_e2e import bench_e2e
     from bench.bench_models import bench_models
     from bench.bench_recorder import bench_recorder
-    from bench.env import environment
+    from bench.env import environment, print_and_save
     from exo.cli import config_from_args
 
     config_from_args(args)  # validates the config and sets the log level
@@ -44,7 +43,5 @@ def run(args: argparse.Namespace) -> int:
         else:
             result[name] = out
     result["wall_s"] = round(time.monotonic() - t0, 1)
-    args.json.parent.mkdir(parents=True, exist_ok=True)
-    args.json.write_text(json.dumps(result, indent=2))
-    print(json.dumps(result, indent=2))
+    print_and_save(result, args.json)
     return 0
