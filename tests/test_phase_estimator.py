@@ -142,6 +142,16 @@ def steady(t_s: float, pos_deg: float = 5.0, vel_deg_s: float = 0.0, joints=("kn
     return t_ns, {j: (math.radians(pos_deg), math.radians(vel_deg_s), t_ns) for j in joints}
 
 
+def walked_two_cycles(models, schreiber_cycles):
+    """An estimator after two cycles of the first Schreiber stride (hip and knee): (est, t, outputs)."""
+    df, splines = schreiber_cycles
+    stride = float(df["stride_time_s"].iloc[0])
+    est = StreamingPhaseEstimator(models, CFG)
+    est.set_period(stride)
+    t, _truth, outs = run_stream(est, splines[0], stride, reps=2)
+    return est, t, outs
+
+
 def test_invalid_when_standing_still(models) -> None:
     est = StreamingPhaseEstimator(models, CFG)
     outs = [est.update(*steady(i / 100)) for i in range(200)]
@@ -151,11 +161,7 @@ def test_invalid_when_standing_still(models) -> None:
 
 @needs_data(SCHREIBER)
 def test_stops_and_restarts_with_the_pilot(models, schreiber_cycles) -> None:
-    df, splines = schreiber_cycles
-    stride = float(df["stride_time_s"].iloc[0])
-    est = StreamingPhaseEstimator(models, CFG)
-    est.set_period(stride)
-    t, _truth, outs = run_stream(est, splines[0], stride, reps=2)
+    est, t, outs = walked_two_cycles(models, schreiber_cycles)
     assert outs[-1].valid
     held = [est.update(*steady(t[-1] + 0.01 * (i + 1), 5.0, 0.0, HIP_KNEE)) for i in range(300)]
     assert not held[-1].valid and held[-1].reason == "standing"
@@ -164,11 +170,7 @@ def test_stops_and_restarts_with_the_pilot(models, schreiber_cycles) -> None:
 
 @needs_data(SCHREIBER)
 def test_invalid_on_stale_nan_and_out_of_range_inputs(models, schreiber_cycles) -> None:
-    df, splines = schreiber_cycles
-    stride = float(df["stride_time_s"].iloc[0])
-    est = StreamingPhaseEstimator(models, CFG)
-    est.set_period(stride)
-    t, _truth, outs = run_stream(est, splines[0], stride, reps=2)
+    est, t, outs = walked_two_cycles(models, schreiber_cycles)
     assert outs[-1].valid and outs[-1].inputs == HIP_KNEE
     t_ns = int((t[-1] + 0.01) * 1e9)
     pos, vel = math.radians(20.0), math.radians(50.0)
