@@ -320,8 +320,11 @@ def test_joint_state_stamp_is_the_frames_arrival_not_when_it_was_read():
     from bridge_can.bridge import arrival_ns
 
     msg = protocol.encode_state(1, 0.0, 0.0, 0, 0)
-    msg.timestamp = time.time() - 0.030  # read 30 ms after the kernel received it
-    age_ms = (now_ns() - arrival_ns(msg)) / 1e6
-    assert 29.0 < age_ms < 40.0
+    wall, mono = time.time(), now_ns()
+    msg.timestamp = wall - 0.030  # read 30 ms after the kernel received it
+    stamp = arrival_ns(msg)
+    late_ns = (now_ns() - mono) + (time.time() - wall) * 1e9  # both clocks' time spent since
+    assert abs(stamp - (mono - 30e6)) <= late_ns + 1e6
     msg.timestamp = 12.5  # an adapter counting from its power-on: not a wall-clock stamp
-    assert abs(now_ns() - arrival_ns(msg)) < 5e6
+    before = now_ns()
+    assert before <= arrival_ns(msg) <= now_ns()
