@@ -300,19 +300,3 @@ def test_service_refuses_to_start_without_its_model(overrides, tmp_path):
     result = run_exo(*set_args({**overrides, "models.dir": str(tmp_path)}), "service", "trajectory", "--duration", "5")
     assert result.returncode == 2
     assert "cannot start" in result.stderr and "trajectory.pt" in result.stderr
-
-
-def test_a_phase_sample_just_ahead_of_the_deadline_goes_out_at_once_and_the_rate_holds(model_dir):
-    core = TrajectoryCore(load_config(environ={}), model_dir)
-    rig = Rig(core)
-    rig.start()
-    rig.feed()
-    for _ in range(100):  # walking, one phase sample per leg every 5 ms
-        rig.step()
-    key = keys.joint_setpoint("left", "knee_flexion")
-    early = rig.step(dt_ms=4.0)  # 1 ms ahead of the leg's deadline; the timer would wait 3.5 ms more
-    assert key in setpoints(early)
-    assert setpoints(early)[key]["mode"] == "track"
-    # samples every 2 ms: thinned to the control rate (200 Hz), not one set of setpoints per sample
-    sent = sum(key in setpoints(rig.step(dt_ms=2.0)) for _ in range(250))  # 0.5 s
-    assert 95 <= sent <= 105

@@ -117,12 +117,9 @@ class TrajectoryCore:
             raise ModelLoadError(f"{path}: the trajectory model lacks {missing} — retrain with `exo train trajectory`"
                                  " on tables that hold every joint")
         self.cfg = cfg
-        # Setpoints go out on each phase sample that arrives at most half a period before the leg's
-        # next control-rate deadline: a fresh phase reaches the bus at once instead of waiting for a
-        # grid it arrived just ahead of (measured: setpoint p50 ~3-10 ms lower under load). The grid
-        # keeps the average at the control rate, and consecutive setpoints are at least half a
-        # period apart. The timer (at twice the rate) covers the deadlines no phase sample met
-        # (standing, holding, stale inputs).
+        # Setpoints go out on the first phase sample past each control-rate deadline, so a fresh
+        # phase reaches the bus without waiting for a timer; the timer (at twice the rate) covers
+        # the deadlines no phase sample met (standing, holding, stale inputs).
         self.control_ns = int(1e9 / cfg.rates.control_hz)
         self.tick_hz = 2 * cfg.rates.control_hz
         self.stale_ns = int(cfg.trajectory.stale_after_ms * 1e6)
@@ -178,7 +175,7 @@ class TrajectoryCore:
             for joint in JOINTS:
                 out += self._generate(msg.leg, joint, t_ns)
             leg.dirty = not all(self.tracks[(msg.leg, j)].reference is not None for j in JOINTS)
-        if t_ns >= leg.next_due_ns - self.control_ns // 2:
+        if t_ns >= leg.next_due_ns:
             out += self._leg_setpoints(msg.leg, t_ns)
         return out
 
@@ -242,10 +239,9 @@ class TrajectoryCore:
 
     def _leg_setpoints(self, leg: Leg, t_ns: int) -> list[Output]:
         lp = self.legs[leg]
-        due = lp.next_due_ns + self.control_ns
-        if due <= t_ns:  # fell behind (or first call): restart the grid, no burst
-            due = t_ns + self.control_ns
-        lp.next_due_ns = max(due, t_ns + self.control_ns // 2)
+        lp.next_due_ns += self.control_ns
+        if lp.next_due_ns <= t_ns:  # fell behind (or first call): restart the grid, no burst
+            lp.next_due_ns = t_ns + self.control_ns
         out = []
         for joint in JOINTS:
             sp = self._setpoint(leg, joint, self.tracks[(leg, joint)], t_ns)
