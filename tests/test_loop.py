@@ -9,13 +9,13 @@ import os
 import signal
 import socket
 import subprocess
-import threading
 import time
 
 import can
 import numpy as np
 import pytest
 from conftest import SCHREIBER, exo_cmd, set_args
+from helpers.stderr_log import StderrLog
 
 from bridge_can import protocol
 from recorder.reader import read_all
@@ -145,31 +145,6 @@ def online_vs_offline_phase(recorded, cfg) -> None:
     # estimate is scored at its input's stamp, the frame's kernel arrival, so a bridge that reads
     # late does not count as phase error (before that stamp, 0.5-3.5 pp from run to run).
     assert abs(err - offline) <= PHASE_GAP_PP, (err, offline, online)
-
-
-class StderrLog:
-    """The supervisor's log, read on a thread (a full pipe would stall it); waits for lines."""
-
-    def __init__(self, proc: subprocess.Popen) -> None:
-        self.text = ""
-        self._cond = threading.Condition()
-        self._thread = threading.Thread(target=self._read, args=(proc,), daemon=True)
-        self._thread.start()
-
-    def _read(self, proc: subprocess.Popen) -> None:
-        for line in proc.stderr:  # type: ignore[union-attr]
-            with self._cond:
-                self.text += line
-                self._cond.notify_all()
-
-    def wait_for(self, needle: str, count: int = 1, timeout_s: float = 150.0) -> None:
-        with self._cond:
-            ok = self._cond.wait_for(lambda: self.text.count(needle) >= count, timeout_s)
-        assert ok, f"no {needle!r} (x{count}) within {timeout_s} s:\n{self.text[-3000:]}"
-
-    def finish(self) -> str:
-        self._thread.join(30)
-        return self.text
 
 
 def timeline(mine: list[tuple[int, str]], around_ns: int, span_ms: float = 400.0) -> str:

@@ -7,6 +7,7 @@ import subprocess
 import time
 
 from conftest import exo_cmd, set_args
+from helpers.stderr_log import StderrLog
 
 STARTED = re.compile(r'event="process started" process=(\w+) pid=(\d+)')
 
@@ -46,22 +47,14 @@ def test_killed_process_is_restarted(overrides):
         exo_cmd(*set_args(overrides), "up", "--sim", "--no-record"),
         stderr=subprocess.PIPE, text=True,
     )
-    log = ""
+    reader = StderrLog(proc)
     try:
-        deadline = time.monotonic() + 120
-        while "all processes alive" not in log and time.monotonic() < deadline:
-            line = proc.stderr.readline()
-            assert line, f"exo up ended early:\n{log[-3000:]}"
-            log += line
-        pids = dict(started_pids(log))
+        reader.wait_for("all processes alive", timeout_s=120)
+        pids = dict(started_pids(reader.text))
         victim = "phase" if "phase" in pids else "router"
         os.kill(pids[victim], signal.SIGKILL)
-        while time.monotonic() < deadline:
-            line = proc.stderr.readline()
-            log += line
-            restarted = [p for n, p in started_pids(log) if n == victim]
-            if len(restarted) == 2 and f"process={victim}" in log.split("restarting")[-1]:
-                break
+        reader.wait_for(f'event="process started" process={victim} ', count=2, timeout_s=120)
+        log = reader.text
         assert re.search(rf'event="process exited, restarting" process={victim} exit_code=-9', log), log[-3000:]
         new_pid = [p for n, p in started_pids(log) if n == victim][-1]
         assert new_pid != pids[victim]
@@ -69,7 +62,8 @@ def test_killed_process_is_restarted(overrides):
         assert pid_alive(new_pid)
     finally:
         proc.send_signal(signal.SIGINT)
-        _out, _ = proc.communicate(timeout=60)
+        proc.wait(timeout=60)
+    log = reader.finish()
     assert proc.returncode == 0
     time.sleep(0.2)
     assert [p for _n, p in started_pids(log) if pid_alive(p)] == []
