@@ -3,9 +3,17 @@
     taskset -c 0 .venv/bin/python bench/bench_trajectory.py [--models DIR] [--repeats 300]
 
 `update_6_joints`: what the service does when a trajectory must change, for all six joints (key-point
-network, anchor conditioning, safety filter, spline build) — issue 4 target <= 2 ms. `tick`: one 200 Hz tick
-of a walking TrajectoryCore (six spline evaluations and clamps). Single-threaded numpy (BLAS threads
-pinned to 1). The machine's load average is reported with the numbers: on a shared CPU they vary.
+network, anchor conditioning, safety filter, spline build) — issue 4 target <= 2 ms. Each update takes a
+new random speed (a speed change: the phase-set cache of `spline` misses for the first leg), the legs half
+a cycle apart as in walking, and each joint's current angle where a walking person's would be: the
+population mean curve at that speed and phase plus N(0, 3°) (a person's offset). `update_6_joints_cold`:
+the same with the caches emptied before every update (the worst case). `update_6_joints_fixed_angle`:
+the current angle fixed at 0.3 rad (hip abduction 0) whatever the phase, as this bench did before
+2026-12-13: far from most real cycles, so about a quarter of the joints take the slower fallback path.
+`update_leg_new_cycle`: one leg's three joints at a new cycle, speed unchanged (the common case while
+walking). `tick`: one 200 Hz tick of a walking TrajectoryCore (six spline evaluations and clamps).
+Single-threaded numpy (BLAS threads pinned to 1). The machine's load
+average is reported with the numbers: on a shared CPU they vary.
 """
 
 from __future__ import annotations
@@ -23,6 +31,7 @@ from pathlib import Path  # noqa: E402
 import numpy as np  # noqa: E402
 
 from bench.env import environment  # noqa: E402
+from services.trajectory import spline  # noqa: E402
 from services.trajectory.core import Cycle, TrajectoryCore  # noqa: E402
 from services.trajectory.model import make_inputs  # noqa: E402
 from shared import keys  # noqa: E402
@@ -40,15 +49,45 @@ def bench_trajectory(model_dir: Path | None = None, repeats: int = 300) -> dict:
     cfg = load_config(environ={})
     core = TrajectoryCore(cfg, model_dir)
     rng = np.random.default_rng(0)
-    update = []
+    counters = core.model.safety.counters
+
+    def clear_caches() -> None:
+        spline.clear_cache()
+        for jm in core.model.joints.values():
+            jm.net.clear_cache()
+
+    def walking_angle(joint: str, speed: float, phase: float) -> float:
+        curve = core.model.joints[joint].population.curve(speed)
+        return float(np.interp(phase, np.linspace(0, 1, len(curve)), curve)) + np.radians(3.0) * rng.standard_normal()
+
+    def fixed_angle(joint: str, _speed: float, _phase: float) -> float:
+        return 0.3 if joint != "hip_abduction" else 0.0
+
+    def generate_leg(speed: float, phase: float, angle_of=walking_angle, cold: bool = False) -> float:
+        if cold:
+            clear_caches()
+        angles = {joint: angle_of(joint, speed, phase) for joint in JOINTS}  # not timed: the bridge's input
+        t0 = time.perf_counter()
+        for joint in JOINTS:
+            x = make_inputs(30.0, "F", 1.70, 62.0, speed, phase, angles[joint])
+            Cycle(core.model.generate(joint, x, 1.2).keypoints, 1.2)
+        return time.perf_counter() - t0
+
+    samples: dict[str, list[float]] = {"update_6_joints": [], "update_6_joints_cold": [],
+                                       "update_6_joints_fixed_angle": [], "update_leg_new_cycle": []}
+    fallbacks: dict[str, int] = {}
     for _ in range(repeats):
         speed, phase = float(rng.uniform(0.3, 1.6)), float(rng.uniform(0, 1))
-        t0 = time.perf_counter()
-        for _leg in LEGS:
-            for joint in JOINTS:
-                x = make_inputs(30.0, "F", 1.70, 62.0, speed, phase, 0.3 if joint != "hip_abduction" else 0.0)
-                Cycle(core.model.generate(joint, x, 1.2).keypoints, 1.2)
-        update.append(time.perf_counter() - t0)
+        for name in ("update_6_joints", "update_6_joints_cold", "update_6_joints_fixed_angle"):
+            if name != "update_6_joints":  # that one follows another speed's update: its first leg misses
+                clear_caches()
+            before = counters["fallback"]
+            angle_of = fixed_angle if name.endswith("fixed_angle") else walking_angle
+            cold = name.endswith("cold")
+            samples[name].append(sum(generate_leg(speed, (phase + off) % 1.0, angle_of, cold)
+                                     for off in (0.0, 0.5)))  # left, right: half a cycle apart
+            fallbacks[name] = fallbacks.get(name, 0) + counters["fallback"] - before
+        samples["update_leg_new_cycle"].append(generate_leg(speed, float(rng.uniform(0.0, 0.05))))
     t = 1_000_000_000
     h = {"stamp_ns": t, "source": "bench", "seq": 0}
     core.handle(keys.GAIT_PERIOD, GaitPeriod(**h, period_s=1.2, std_s=0.0, prior_s=1.2, prior_std_s=0.0,
@@ -73,7 +112,9 @@ def bench_trajectory(model_dir: Path | None = None, repeats: int = 300) -> dict:
                                                                uncertainty=0.0, valid=True), now)
         ticks.append(time.perf_counter() - t0)
     assert sum(k.endswith("/setpoint") for k, _f in out) == 6
-    return {"update_6_joints": _stats(update), "tick": _stats(ticks), "target_update_us": 2000,
+    return {**{name: _stats(v) for name, v in samples.items()},
+            "fallback_share": {name: n / (6 * repeats) for name, n in fallbacks.items()},
+            "tick": _stats(ticks), "target_update_us": 2000,
             "repeats": repeats, "loadavg_1min": os.getloadavg()[0], "env": environment()}
 
 

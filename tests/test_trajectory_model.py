@@ -76,6 +76,9 @@ def test_fit_learns_and_numpy_export_matches(knee):
     assert np.abs(pred[:, :, 1] - y[:, :, 1]).mean() < 0.6 * mean_err, "no better than the mean key points"
     net = pickle.loads(pickle.dumps(est.export()))
     np.testing.assert_allclose(net.predict(X), pred)
+    assert not net.prior_only
+    for i in (0, 1, 0):  # one row at a time (the control path, speed prior kept per speed) = batched
+        np.testing.assert_allclose(net.predict(X[i:i + 1]), pred[i:i + 1])
     # same seed, same result
     again = KeypointRegressor(hidden=(32, 32), epochs=40, lr=3e-3, seed=0).fit(X, y)
     np.testing.assert_allclose(again.predict(X), pred)
@@ -198,6 +201,12 @@ def test_zero_epochs_is_the_speed_prior_exactly(knee):
     est = KeypointRegressor(hidden=(8,), epochs=0).fit(X, y)
     prior = train_mod.prior_keypoints(est, X)
     np.testing.assert_allclose(est.predict(X), prior, atol=1e-12)
+    net = est.export()
+    assert net.prior_only
+    first = net.predict(X[:1])
+    first[0, 3, 1] += 1.0  # callers may change what they get without touching the kept copy
+    for i in (0, 5, 0):
+        np.testing.assert_allclose(net.predict(X[i:i + 1]), prior[i:i + 1], atol=1e-12)
 
 
 def test_spline_of_predictions_is_periodic(knee):

@@ -106,3 +106,22 @@ def test_periodic_spline_equals_keypoint_spline_everywhere():
         assert float(fast(0.3)) == pytest.approx(float(ref(0.3)), abs=1e-12)
     with pytest.raises(ValueError):
         spline.PeriodicSpline(np.full((12, 2), np.nan))
+
+
+def test_phase_set_cache_is_bounded_read_only_and_exact_after_eviction():
+    rng = np.random.default_rng(3)
+    spline.clear_cache()
+    kps = [random_keypoints(rng) for _ in range(spline.CACHE_SIZE + 5)]
+    first = kps[0]
+    ref = KeypointSpline(first)(GRID)
+    ops = spline.CurveOps(first[:, 0], GRID)
+    assert spline.CurveOps(first[:, 0].copy(), GRID).S is ops.S  # same phases: one solve
+    with pytest.raises(ValueError):
+        ops.S[0, 0] = 1.0  # shared arrays cannot be corrupted by one user
+    for kp in kps[1:]:
+        spline.CurveOps(kp[:, 0], GRID)
+    assert len(spline._operators) == spline.CACHE_SIZE
+    again = spline.CurveOps(first[:, 0], GRID)  # evicted, solved again
+    assert again.S is not ops.S
+    np.testing.assert_allclose(again.profile(first[:, 1])[0], ref, atol=1e-12)
+    np.testing.assert_allclose(spline.PeriodicSpline(first)(GRID), ref, atol=1e-12)

@@ -36,6 +36,7 @@ NEGATIVE_SLOPE = 0.01  # LeakyReLU, as the baseline
 FEATURES = ("age_years", "sex_male", "height_m", "mass_kg", "speed_m_s", "anchor_phase", "anchor_angle_rad")
 ANCHOR_PHASE = FEATURES.index("anchor_phase")
 SPEED = FEATURES.index("speed_m_s")
+SPEED_CACHE_SIZE = 64  # speeds whose prior-only key points a KeypointNet keeps
 _NON_PHASE = [i for i in range(len(FEATURES)) if i != ANCHOR_PHASE]
 
 
@@ -273,12 +274,37 @@ class KeypointNet:
         self.prior_angles = np.asarray(prior_angles, dtype=float)
         if self.weights[0][0].shape[0] != len(FEATURES) + 1 or self.weights[-1][0].shape[1] != 2 * (N_KEYPOINTS - 1):
             raise ValueError("network weights do not match the key-point model's input/output layout")
+        # A zero output layer (the `epochs: 0` candidate: the speed prior alone) outputs 0 for any input.
+        self.prior_only = not any(np.any(a) for a in self.weights[-1])
+        # The control path regenerates one row at a time, at every new cycle, mostly at an unchanged
+        # speed: the speed prior (and, prior-only, the whole key-point set) is kept per speed.
+        self._by_speed: dict[float, tuple[np.ndarray, np.ndarray | None]] = {}
 
     def predict(self, X: np.ndarray) -> np.ndarray:
         X = np.atleast_2d(np.asarray(X, dtype=float))
+        if len(X) != 1:
+            out = forward_numpy(self.weights, encode_inputs(X, self.x_mean, self.x_scale))
+            return decode_outputs(out, self._prior(X), self.angle_scale)
+        speed = float(X[0, SPEED])
+        hit = self._by_speed.get(speed)
+        if hit is None:
+            if len(self._by_speed) >= SPEED_CACHE_SIZE:
+                self._by_speed.clear()
+            prior = self._prior(X)
+            zero = np.zeros((1, 2 * (N_KEYPOINTS - 1)))
+            hit = self._by_speed[speed] = (prior, decode_outputs(zero, prior, self.angle_scale)
+                                           if self.prior_only else None)
+        prior, prior_keypoints = hit
+        if prior_keypoints is not None:
+            return prior_keypoints.copy()
         out = forward_numpy(self.weights, encode_inputs(X, self.x_mean, self.x_scale))
-        prior = speed_prior(self.prior_speed, self.prior_logits, self.prior_angles, X[:, SPEED])
         return decode_outputs(out, prior, self.angle_scale)
+
+    def clear_cache(self) -> None:
+        self._by_speed.clear()
+
+    def _prior(self, X: np.ndarray) -> np.ndarray:
+        return speed_prior(self.prior_speed, self.prior_logits, self.prior_angles, X[:, SPEED])
 
     def to_dict(self) -> dict[str, Any]:
         """Plain arrays (the artifact payload); `KeypointNet(**d)` rebuilds it."""

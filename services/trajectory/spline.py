@@ -13,6 +13,9 @@ this module with it to round-off.
 
 from __future__ import annotations
 
+import threading
+from collections import OrderedDict
+
 import numpy as np
 
 N_KEYPOINTS = 12
@@ -46,17 +49,39 @@ def slope_operator(x: np.ndarray) -> np.ndarray:
     return np.concatenate([slopes, slopes[:, :1]], axis=1)
 
 
-_last: list = [b"", None]  # the last single-cycle slope operator: generator and safety filter share phases
+CACHE_SIZE = 32  # phase sets kept: 3 joints x 2 legs x (network, fallback), with room for speed changes
+_operators: OrderedDict[bytes, tuple[np.ndarray, dict]] = OrderedDict()
+_operators_lock = threading.Lock()
+
+
+def _cached(x: np.ndarray) -> tuple[np.ndarray, dict]:
+    """(slope operator, grid weights by grid) of one phase set, least recently used out. The generator,
+    the safety filter and the service's spline share phases; and where the key points are the speed
+    prior alone (knee and hip flexion: `meta.chosen`), the phases depend only on the speed, so both
+    legs and every cycle at that speed reuse one solve."""
+    key = x.tobytes()
+    with _operators_lock:
+        hit = _operators.get(key)
+        if hit is not None:
+            _operators.move_to_end(key)
+            return hit
+    hit = (_slope_operator_uncached(x), {})
+    with _operators_lock:
+        _operators[key] = hit
+        if len(_operators) > CACHE_SIZE:
+            _operators.popitem(last=False)
+    return hit
+
+
+def clear_cache() -> None:
+    """Forget every cached phase set (benchmarks measure the cold path with it)."""
+    with _operators_lock:
+        _operators.clear()
 
 
 def _slope_operator_one(x: np.ndarray) -> np.ndarray:
     """`slope_operator` for one cycle (2-D arrays: a fraction of the batched version's overhead)."""
-    key = x.tobytes()
-    if key == _last[0]:
-        return _last[1]
-    S = _slope_operator_uncached(x)
-    _last[0], _last[1] = key, S
-    return S
+    return _cached(x)[0]
 
 
 def _slope_operator_uncached(x: np.ndarray) -> np.ndarray:
@@ -155,20 +180,12 @@ class CurveOps:
     def __init__(self, x: np.ndarray, grid: np.ndarray) -> None:
         x = np.asarray(x, dtype=float)
         self.x = x
-        self.S = _slope_operator_one(x)  # (12, 12)
+        self.S, by_grid = _cached(x)  # (12, 12)
         self.grid = grid
-        self._w = self._weights(grid)
-
-    def _weights(self, t: np.ndarray) -> tuple[np.ndarray, ...]:
-        x = self.x
-        i = np.clip(np.searchsorted(x, t, side="right") - 1, 0, _K - 1)
-        h = x[i + 1] - x[i]
-        u = (t - x[i]) / h
-        uu = u * u
-        a1 = uu * (3 - 2 * u)
-        da1 = 6 * u * (1 - u) / h
-        return (i, 1 - a1, a1, h * u * (1 - u) ** 2, h * uu * (u - 1), -da1, da1, 1 - u * (4 - 3 * u),
-                u * (3 * u - 2))
+        cached = by_grid.get(id(grid))
+        if cached is None or cached[0] is not grid:
+            cached = by_grid[id(grid)] = (grid, _grid_weights(x, grid))  # holding grid keeps its id unique
+        self._w = cached[1]
 
     def slopes(self, y: np.ndarray) -> np.ndarray:
         m = self.S @ y
@@ -185,6 +202,21 @@ class CurveOps:
     def row(self, phase: float, y: np.ndarray) -> np.ndarray:
         """(12,) basis row at `phase` for the extremum mask of `y`."""
         return _row(self.x, self.S, phase, y)
+
+
+def _grid_weights(x: np.ndarray, t: np.ndarray) -> tuple[np.ndarray, ...]:
+    """Hermite weights of the phases `t` on the intervals of `x` (what `CurveOps.profile` combines)."""
+    i = np.clip(np.searchsorted(x, t, side="right") - 1, 0, _K - 1)
+    h = x[i + 1] - x[i]
+    u = (t - x[i]) / h
+    uu = u * u
+    a1 = uu * (3 - 2 * u)
+    da1 = 6 * u * (1 - u) / h
+    weights = (i, 1 - a1, a1, h * u * (1 - u) ** 2, h * uu * (u - 1), -da1, da1, 1 - u * (4 - 3 * u),
+               u * (3 * u - 2))
+    for w in weights:
+        w.flags.writeable = False  # shared through the cache
+    return weights
 
 
 def row_at(x: np.ndarray, y: np.ndarray, phase: float) -> np.ndarray:
