@@ -27,7 +27,7 @@ def _stats_us(samples_us: np.ndarray | list[float]) -> dict[str, float]:
 def bench_phase(cfg: Config, model_dir: Path) -> tuple[dict[str, float], dict[str, float]]:
     """(ours per sample, the baseline GPR per sample), µs, both on the same hip+knee cycles."""
     from services.phase.evaluate import rows_with, stream_rows
-    from services.phase.model import load_model_set
+    from services.phase.net import load_model_set
     from services.phase.playback import cycle_splines
 
     models, _ = load_model_set(model_dir / cfg.models.phase)
@@ -36,7 +36,7 @@ def bench_phase(cfg: Config, model_dir: Path) -> tuple[dict[str, float], dict[st
     rows = rows_with(df, joints)
     results = stream_rows(models, cfg, df, joints, rows, desc="phase bench")
     ours = np.concatenate([r["latency_ns"] for r in results]) / 1e3
-    baseline = models.baselines.get("+".join(joints))
+    baseline = models.baseline("+".join(joints))
     base_us: list[float] = []
     if baseline is not None:
         sub = df.iloc[rows].reset_index(drop=True)

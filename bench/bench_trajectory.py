@@ -33,7 +33,7 @@ import numpy as np  # noqa: E402
 from bench.env import environment  # noqa: E402
 from services.trajectory import spline  # noqa: E402
 from services.trajectory.core import Cycle, TrajectoryCore  # noqa: E402
-from services.trajectory.model import make_inputs  # noqa: E402
+from services.trajectory.net import make_inputs  # noqa: E402
 from shared import keys  # noqa: E402
 from shared.config import load_config  # noqa: E402
 from shared.keys import ALL_JOINTS, JOINTS, LEGS  # noqa: E402

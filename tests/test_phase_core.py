@@ -12,7 +12,7 @@ import pytest
 from msgspec.structs import replace
 
 from services.phase.core import PhaseCore
-from services.phase.model import HIP_KNEE, ModelLoadError, circular_error
+from services.phase.net import HIP_KNEE, ModelLoadError, circular_error
 from services.phase.playback import cycle_splines, play_cycle
 from shared import keys
 from shared.config import Config

@@ -11,15 +11,8 @@ from sklearn.base import clone
 
 from services.phase.estimator import StreamingPhaseEstimator
 from services.phase.evaluate import stream_cycle
-from services.phase.model import (
-    HIP_KNEE,
-    KNEE_ONLY,
-    ModelLoadError,
-    PhaseModelSet,
-    PhaseRegressor,
-    circular_error,
-    load_model_set,
-)
+from services.phase.model import PhaseRegressor
+from services.phase.net import HIP_KNEE, KNEE_ONLY, ModelLoadError, PhaseModelSet, circular_error, load_model_set
 from services.phase.playback import CycleSplines, close_cycle, cycle_splines, play_cycle
 from shared.config import load_config
 from shared.gaitdata import load_tables
@@ -86,6 +79,17 @@ def test_corrupt_or_wrong_artifact_is_refused(tmp_path: Path) -> None:
         load_model_set(bad)
     with pytest.raises(ModelLoadError, match="missing"):
         load_model_set(tmp_path / "absent.pt")
+
+
+def test_shipped_baseline_gpr_is_unpickled_only_when_asked_for() -> None:
+    models, header = load_model_set(CFG.model_path("phase"))
+    assert header["version"] == 2
+    assert all(isinstance(b, bytes) for b in models._baselines.values())  # what the service holds
+    gpr = models.baseline("knee_flexion")
+    assert models.baseline("knee_flexion") is gpr  # unpickled once
+    estimate = gpr.predict(np.array([[5.0, 100.0], [60.0, -300.0]]))
+    assert np.all((estimate >= 0) & (estimate <= 100)), estimate  # phase in % (the thesis' linear target)
+    assert models.baseline("no_such_set") is None
 
 
 @needs_data(SCHREIBER)

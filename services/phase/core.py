@@ -17,7 +17,7 @@ from pathlib import Path
 from typing import Any
 
 from services.phase.estimator import JointSample, StreamingPhaseEstimator
-from services.phase.model import KNEE_ONLY, ModelLoadError, load_model_set
+from services.phase.net import KNEE_ONLY, ModelLoadError, load_model_set
 from shared import keys
 from shared.config import Config
 from shared.messages import STATUS_FAULT_MASK, GaitPeriod, JointState, Message

@@ -28,7 +28,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from services.phase.model import PhaseModelSet, PhaseNet
+from services.phase.net import PhaseModelSet, PhaseNet
 from shared.config import Config
 
 TWO_PI = 2.0 * math.pi

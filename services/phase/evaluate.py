@@ -23,7 +23,7 @@ import pandas as pd
 from tqdm import tqdm
 
 from services.phase.estimator import StreamingPhaseEstimator
-from services.phase.model import EMA_TAUS, JOINT_SETS, PhaseModelSet, circular_error, load_model_set
+from services.phase.net import EMA_TAUS, JOINT_SETS, PhaseModelSet, circular_error, load_model_set
 from services.phase.playback import CycleSplines, cycle_splines, play_cycle, stride_times
 from shared.config import Config
 from shared.gaitdata import joint_present
@@ -135,7 +135,7 @@ def evaluate(df: pd.DataFrame, model_dir: Path, cfg: Config, plots_dir: Path | N
         results = stream_rows(models, cfg, df, joints, rows)
         section = summarize(results, df, rows)
         sub = df.iloc[rows].reset_index(drop=True)
-        baseline = models.baselines.get(name)
+        baseline = models.baseline(name)
         if baseline is not None:
             section["baseline_gpr"] = baseline_errors(baseline, results, cycle_splines(sub, joints))
         if joints == ("knee_flexion",):

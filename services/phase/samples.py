@@ -17,7 +17,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import pandas as pd
 
-from services.phase.model import EMA_TAUS, features
+from services.phase.net import EMA_TAUS, features
 from services.phase.playback import cycle_splines, stride_times
 from shared.keys import JointName
 

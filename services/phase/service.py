@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 from services.phase.core import PhaseCore
-from services.phase.model import ModelLoadError
+from services.phase.net import ModelLoadError
 from shared.config import Config
 from shared.log import get_logger
 from shared.service import run_service

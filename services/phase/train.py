@@ -26,15 +26,8 @@ from tqdm import tqdm
 
 from services.phase.baseline_gpr import BaselinePhaseGPR
 from services.phase.evaluate import baseline_errors, rows_with, stream_rows, summarize
-from services.phase.model import (
-    EMA_TAUS,
-    HIP_KNEE,
-    KNEE_ONLY,
-    PhaseModelSet,
-    PhaseNet,
-    PhaseRegressor,
-    save_model_set,
-)
+from services.phase.model import PhaseRegressor, save_model_set
+from services.phase.net import EMA_TAUS, HIP_KNEE, KNEE_ONLY, PhaseModelSet, PhaseNet
 from services.phase.playback import cycle_splines
 from services.phase.samples import Augment, training_samples
 from shared.config import Config

@@ -22,7 +22,7 @@ from typing import Any
 import numpy as np
 
 from services.trajectory.generator import TrajectoryModel
-from services.trajectory.model import make_inputs
+from services.trajectory.net import make_inputs
 from services.trajectory.safety import JointLimits
 from services.trajectory.spline import PeriodicSpline
 from shared import keys

@@ -18,7 +18,7 @@ import numpy as np
 import pandas as pd
 
 from services.trajectory.keypoints import extract_batch
-from services.trajectory.model import FEATURES
+from services.trajectory.net import FEATURES
 from shared.gaitdata import joint_curves, person_groups
 from shared.keys import JointName
 

@@ -14,7 +14,7 @@ from typing import Any
 import numpy as np
 
 from services.trajectory.anchor import condition
-from services.trajectory.model import FEATURES, KeypointNet
+from services.trajectory.net import FEATURES, KeypointNet
 from services.trajectory.population import PopulationMean
 from services.trajectory.safety import FilterResult, JointLimits, SafetyFilter
 from shared.artifact import ModelLoadError, load_artifact, save_artifact

@@ -18,13 +18,18 @@ from __future__ import annotations
 
 import itertools
 from dataclasses import dataclass
-from typing import Literal
+from typing import TYPE_CHECKING, Literal
 
 import numpy as np
-from scipy.interpolate import CubicSpline, PchipInterpolator, make_interp_spline
-from scipy.optimize import brentq
 
 from shared.keys import JointName
+
+if TYPE_CHECKING:
+    from scipy.interpolate import CubicSpline
+
+# scipy is imported where extraction and the non-default spline methods need it: the trajectory
+# service loads this module for the reference spline only, and scipy.interpolate costs ~0.5 s of
+# start-up (and of every restart after a crash).
 
 N_KEYPOINTS = 12
 N_SAMPLES = 101
@@ -84,6 +89,8 @@ def _interval_roots(coef: np.ndarray, knots: np.ndarray, order: int) -> tuple[np
         hi = float(h[i])
         fa, fb = f(0.0), f(hi)
         if fa * fb < 0:
+            from scipy.optimize import brentq
+
             roots.append(knots[i] + brentq(f, 0.0, hi, xtol=1e-10))
         else:  # a root on a knot, seen with round-off on one side
             roots.append(knots[i] + (0.0 if abs(fa) <= abs(fb) else hi))
@@ -171,6 +178,8 @@ def extract_keypoints(curve: np.ndarray, joint: JointName, shoulders: bool = Tru
         raise KeypointError(f"{joint}: curve has non-finite samples")
     if joint not in EXPECTED_EXTREMA:
         raise KeypointError(f"unknown joint {joint!r}")
+    from scipy.interpolate import CubicSpline
+
     spline = CubicSpline(SAMPLE_PHASE, curve)
     infl, infl_falls = _interval_roots(spline.c, spline.x, order=2)
     extrema = _select_extrema(spline, joint, infl, infl_falls, shoulders)
@@ -296,8 +305,12 @@ class KeypointSpline:
         x, y = kp[:, 0], kp[:, 1].copy()
         y[-1] = y[0]
         if method == "interp":
+            from scipy.interpolate import make_interp_spline
+
             self._spline = make_interp_spline(x, y, k=3)
         elif method == "pchip":
+            from scipy.interpolate import PchipInterpolator
+
             self._spline = PchipInterpolator(x, y)
         else:
             slopes = periodic_spline_slopes(x, y)

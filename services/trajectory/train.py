@@ -28,7 +28,8 @@ from services.trajectory.anchor import fit_covariance
 from services.trajectory.data import Cycles, cycles, training_anchor_phases, with_anchors
 from services.trajectory.evaluate import joint_report, score_joint
 from services.trajectory.generator import JointModel, TrajectoryModel, pack_joint, save_model
-from services.trajectory.model import FEATURES, KeypointRegressor, decode_outputs
+from services.trajectory.model import KeypointRegressor
+from services.trajectory.net import FEATURES, decode_outputs
 from services.trajectory.population import PopulationMean
 from services.trajectory.safety import JointLimits
 from shared.config import Config
