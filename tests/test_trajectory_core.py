@@ -184,6 +184,32 @@ def test_setpoint_is_the_trajectory_at_extrapolated_phase_plus_lookahead(model_d
     assert f["velocity_rad_s"] == pytest.approx(float(spline.derivative(expected)) / PERIOD, abs=1e-9)
 
 
+def test_phase_is_extrapolated_and_aged_from_its_input_sample(model_dir):
+    """A phase published 12 ms after its knee sample arrived is the phase of that arrival: setpoints
+    extrapolate from there (no lag by the phase service's latency) and its age counts from there."""
+    cfg = load_config(environ={})
+    core = TrajectoryCore(cfg, model_dir)
+    rig = Rig(core)
+    rig.start()
+    rig.feed()
+    for _ in range(220):
+        rig.step()
+    key = keys.trajectory("right", "hip_flexion")
+    traj = [f for _, k, f in rig.outputs if k == key][-1]
+    spline = KeypointSpline(np.column_stack([traj["knot_phase"], traj["knot_angle_rad"]]))
+    rig.t += 5 * MS
+    measured_at = rig.t - 12 * MS
+    phase = 0.4
+    out = setpoints(core.handle(keys.gait_phase("right"), GaitPhase(
+        **header(rig.t), leg="right", phase=phase, uncertainty=0.01, valid=True, cycle=rig.cycle["right"],
+        input_stamp_ns=measured_at), rig.t))
+    f = out[keys.joint_setpoint("right", "hip_flexion")]
+    expected = (phase + 0.012 / PERIOD + cfg.trajectory.lookahead_s / PERIOD) % 1.0
+    assert f["position_rad"] == pytest.approx(float(spline(expected)), abs=1e-9)
+    stale_at = measured_at + int(cfg.trajectory.stale_after_ms * MS) + MS  # 39 ms after it was published
+    assert core._phase_now("right", stale_at) is None
+
+
 def test_speed_change_blends_without_a_jump(model_dir):
     core = TrajectoryCore(load_config(environ={}), model_dir)
     rig = Rig(core)

@@ -166,7 +166,11 @@ class TrajectoryCore:
     def _on_phase(self, msg: GaitPhase, t_ns: int) -> list[Output]:
         leg = self.legs[msg.leg]
         prev = leg.msg
-        leg.msg, leg.t_ns = msg, msg.stamp_ns
+        # The estimate is the phase at its input sample's arrival (`input_stamp_ns`), not at its own
+        # publication: extrapolating from there covers the phase service's latency, and staleness
+        # counts the age of what was measured.
+        leg.msg = msg
+        leg.t_ns = msg.input_stamp_ns if msg.input_stamp_ns is not None else msg.stamp_ns
         new_cycle = prev is not None and (msg.cycle > prev.cycle or prev.phase - msg.phase > 0.5)
         if self.mode != "walk" or not msg.valid or self.period is None:
             return []
