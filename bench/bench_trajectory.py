@@ -7,13 +7,13 @@ network, anchor conditioning, safety filter, spline build) — issue 4 target <=
 new random speed (a speed change: the phase-set cache of `spline` misses for the first leg), the legs half
 a cycle apart as in walking, and each joint's current angle where a walking person's would be: the
 population mean curve at that speed and phase plus N(0, 3°) (a person's offset). `update_6_joints_cold`:
-the same with the caches emptied before every update (the worst case). `update_6_joints_fixed_angle`:
+the same with the caches emptied before each leg (the worst case). `update_6_joints_fixed_angle`:
 the current angle fixed at 0.3 rad (hip abduction 0) whatever the phase, as this bench did before
 2026-12-13: far from most real cycles, so about a quarter of the joints take the slower fallback path.
 `update_leg_new_cycle`: one leg's three joints at a new cycle, speed unchanged (the common case while
 walking). `tick`: one 200 Hz tick of a walking TrajectoryCore (six spline evaluations and clamps).
-Single-threaded numpy (BLAS threads pinned to 1). The machine's load
-average is reported with the numbers: on a shared CPU they vary.
+Single-threaded numpy (BLAS threads pinned to 1). The machine's load average is reported with the
+numbers: on a shared CPU they vary.
 """
 
 from __future__ import annotations

@@ -90,6 +90,9 @@ def test_shipped_baseline_gpr_is_unpickled_only_when_asked_for() -> None:
     estimate = gpr.predict(np.array([[5.0, 100.0], [60.0, -300.0]]))
     assert np.all((estimate >= 0) & (estimate <= 100)), estimate  # phase in % (the thesis' linear target)
     assert models.baseline("no_such_set") is None
+    broken = PhaseModelSet(models.nets, {"knee_flexion": b"not a pickle"})
+    with pytest.raises(ModelLoadError, match="retrain"):
+        broken.baseline("knee_flexion")
 
 
 @needs_data(SCHREIBER)

@@ -81,7 +81,11 @@ class PhaseModelSet:
         """The baseline GPR of the joint set `name` ("hip_flexion+..."), or None."""
         b = self._baselines.get(name)
         if isinstance(b, bytes):
-            b = self._baselines[name] = pickle.loads(b)
+            try:
+                b = self._baselines[name] = pickle.loads(b)
+            except Exception as exc:  # checksum-valid, but not loadable by this code / scikit-learn
+                raise ModelLoadError(f"phase baseline GPR {name} cannot be loaded ({exc!r})"
+                                     " — retrain with `exo train phase`") from exc
         return b
 
     @property

@@ -20,7 +20,7 @@ NEGATIVE_SLOPE = 0.01  # LeakyReLU, as the baseline
 FEATURES = ("age_years", "sex_male", "height_m", "mass_kg", "speed_m_s", "anchor_phase", "anchor_angle_rad")
 ANCHOR_PHASE = FEATURES.index("anchor_phase")
 SPEED = FEATURES.index("speed_m_s")
-SPEED_CACHE_SIZE = 64  # speeds whose prior-only key points a KeypointNet keeps
+SPEED_CACHE_SIZE = 64  # speeds whose prior (prior-only nets: key points) a KeypointNet keeps
 _NON_PHASE = [i for i in range(len(FEATURES)) if i != ANCHOR_PHASE]
 
 
@@ -96,9 +96,17 @@ class KeypointNet:
 
     def predict(self, X: np.ndarray) -> np.ndarray:
         X = np.atleast_2d(np.asarray(X, dtype=float))
-        if len(X) != 1:
-            out = forward_numpy(self.weights, encode_inputs(X, self.x_mean, self.x_scale))
-            return decode_outputs(out, self._prior(X), self.angle_scale)
+        if len(X) == 1:
+            prior, prior_keypoints = self._kept(X)
+            if prior_keypoints is not None:
+                return prior_keypoints.copy()
+        else:
+            prior = self._prior(X)
+        out = forward_numpy(self.weights, encode_inputs(X, self.x_mean, self.x_scale))
+        return decode_outputs(out, prior, self.angle_scale)
+
+    def _kept(self, X: np.ndarray) -> tuple[np.ndarray, np.ndarray | None]:
+        """(speed prior, prior-only key points or None) of a one-row input, kept per speed."""
         speed = float(X[0, SPEED])
         hit = self._by_speed.get(speed)
         if hit is None:
@@ -108,11 +116,7 @@ class KeypointNet:
             zero = np.zeros((1, 2 * (N_KEYPOINTS - 1)))
             hit = self._by_speed[speed] = (prior, decode_outputs(zero, prior, self.angle_scale)
                                            if self.prior_only else None)
-        prior, prior_keypoints = hit
-        if prior_keypoints is not None:
-            return prior_keypoints.copy()
-        out = forward_numpy(self.weights, encode_inputs(X, self.x_mean, self.x_scale))
-        return decode_outputs(out, prior, self.angle_scale)
+        return hit
 
     def clear_cache(self) -> None:
         self._by_speed.clear()

@@ -182,10 +182,8 @@ class CurveOps:
         self.x = x
         self.S, by_grid = _cached(x)  # (12, 12)
         self.grid = grid
-        cached = by_grid.get(id(grid))
-        if cached is None or cached[0] is not grid:
-            cached = by_grid[id(grid)] = (grid, _grid_weights(x, grid))  # holding grid keeps its id unique
-        self._w = cached[1]
+        key = grid.tobytes()
+        self._w = by_grid.get(key) or by_grid.setdefault(key, _grid_weights(x, grid))
 
     def slopes(self, y: np.ndarray) -> np.ndarray:
         m = self.S @ y
