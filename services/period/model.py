@@ -223,8 +223,9 @@ class PeriodRegressor(RegressorMixin, BaseEstimator):
             names = sorted({FEATURES[j] for j in np.nonzero(bad)[1]})
             raise ValueError(f"non-finite input in {', '.join(names)}: the period model needs every feature")
         mus, sds, outside = [], [], np.zeros(len(X))
+        Zx = self._transform_raw(X)
         for m in self.members_:
-            mu, sd, out = self._member_predict(m, X)
+            mu, sd, out = self._member_predict(m, Zx)
             mus.append(mu)
             sds.append(sd)
             outside = np.maximum(outside, out)
@@ -242,17 +243,17 @@ class PeriodRegressor(RegressorMixin, BaseEstimator):
         period, lower, upper = np.clip(period, lo, hi), np.clip(lower, lo, hi), np.clip(upper, lo, hi)
         return PeriodPrediction(period, period * log_sd, lower, upper, log_sd, (outside > 0) | clamped)
 
-    def _member_predict(self, m: _Member, X: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """One member's mean and std in the target space (std inflated outside its training box)."""
-        Z = m.scaler.transform(self._transform_raw(X))
+    def _member_predict(self, m: _Member, Zx: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """One member's mean and std in the target space (std inflated outside its training box), from
+        the inputs after `_transform_raw`."""
+        Z = m.scaler.transform(Zx)
         mu, sd = m.gp.predict(Z, return_std=True)
         mu = mu + np.polyval(m.trend, Z[:, SPEED_COLUMN])
-        outside = self._outside_distance(m, X)
+        outside = self._outside_distance(m, Zx)
         return mu, np.sqrt(sd**2 + (self.extrapolation_std * outside) ** 2), outside
 
-    def _outside_distance(self, m: _Member, X: np.ndarray) -> np.ndarray:
+    def _outside_distance(self, m: _Member, Zx: np.ndarray) -> np.ndarray:
         """Euclidean distance outside the member's training box, in standardised (transformed) units."""
-        Zx = self._transform_raw(X)
         zmin = self._transform_raw(m.feature_min[None])[0]
         zmax = self._transform_raw(m.feature_max[None])[0]
         excess = np.maximum(Zx - zmax, 0) + np.maximum(zmin - Zx, 0)
