@@ -164,7 +164,7 @@ def test_killed_service_is_held_restarted_and_walking_resumes(loop_overrides, tm
         pid = int(log.text.split("process=trajectory pid=")[1].split()[0])
         os.kill(pid, signal.SIGKILL)
         killed_ns = time.monotonic_ns()
-        # restarted after its backoff; model loading takes seconds, more on a loaded machine
+        # restarted after its backoff and start-up (~0.2 s idle, seconds on a loaded machine)
         log.wait_for('service=trajectory event="service running"', count=2)
         time.sleep(5.0)  # walking again
     finally:

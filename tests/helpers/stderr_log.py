@@ -7,7 +7,8 @@ import threading
 
 
 class StderrLog:
-    """The supervisor's log, read on a thread (a full pipe would stall it); waits for lines."""
+    """A child's stderr (e.g. the supervisor's log), read on a thread (a full pipe would stall the
+    child); waits for lines."""
 
     def __init__(self, proc: subprocess.Popen) -> None:
         self.text = ""
