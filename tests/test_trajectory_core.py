@@ -210,6 +210,42 @@ def test_phase_is_extrapolated_and_aged_from_its_input_sample(model_dir):
     assert core._phase_now("right", stale_at) is None
 
 
+@pytest.mark.parametrize("offset_ms", [0.5, 2.0, 3.5, 4.9])
+def test_setpoints_go_out_on_fresh_phase_samples_at_the_control_rate(model_dir, offset_ms):
+    """Phase samples on the bridge's 200 Hz state grid over 500 Hz PCB frames arrive 6 and 4 ms apart.
+    Whatever their offset to the control grid, each slot sends the setpoints of a fresh sample (not a
+    timer re-send of one several ms old), and the rate stays the control rate."""
+    core = TrajectoryCore(load_config(environ={}), model_dir)
+    rig = Rig(core)
+    rig.start()
+    rig.feed()
+    t0 = rig.t
+    samples = t0 + int(offset_ms * MS) + np.cumsum(np.tile([6, 4], 200)) * MS  # 2 s of samples
+    timer = t0 + np.arange(1, 801) * 5 * MS // 2  # the service's tick at twice the control rate
+    events = sorted([(int(t), "sample") for t in samples] + [(int(t), "tick") for t in timer])
+    ages_ms, first = [], len(rig.outputs)
+    last_sample = t0
+    for t, kind in events:
+        dt_ms = (t - rig.t) / MS
+        rig.t = t
+        for leg in LEGS:
+            p = rig.phase[leg] + dt_ms / 1000 / PERIOD
+            rig.cycle[leg] += p >= 1.0
+            rig.phase[leg] = p % 1.0
+        n = len(rig.outputs)
+        if kind == "sample":
+            rig.feed()
+            last_sample = t
+        else:
+            rig.outputs += [(t, k, f) for k, f in core.tick(t)]
+        sent = [1 for _t, k, _f in rig.outputs[n:] if k == keys.joint_setpoint("left", "knee_flexion")]
+        ages_ms += [(t - last_sample) / MS] * len(sent)
+    settled = ages_ms[40:]  # the slot grid has locked on within 0.2 s
+    assert max(settled) == 0.0, f"{sum(a > 0 for a in settled)} of {len(settled)} setpoints re-sent an old phase"
+    rate = sum(1 for t, k, _f in rig.outputs[first:] if k == keys.joint_setpoint("left", "knee_flexion")) / 2.0
+    assert rate == pytest.approx(200.0, abs=1.0)
+
+
 def test_speed_change_blends_without_a_jump(model_dir):
     core = TrajectoryCore(load_config(environ={}), model_dir)
     rig = Rig(core)

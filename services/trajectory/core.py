@@ -34,6 +34,7 @@ from shared.messages import GaitPeriod, GaitPhase, JointState, Message, PilotPro
 Output = tuple[str, dict[str, Any]]
 PERIOD_CHANGE = 0.02  # relative period change that regenerates (the safety check depends on it)
 MAX_BLEND_DEPTH = 3
+SLOT_LOCK_GAIN = 0.2  # share of a phase sample's offset from its slot's due time the slot grid follows
 
 
 class Flat:
@@ -101,7 +102,11 @@ class LegPhase:
     msg: GaitPhase | None = None
     t_ns: int = 0
     dirty: bool = True  # regenerate at the next phase sample
-    next_due_ns: int = 0  # when this leg's next setpoints are due (the control-rate grid)
+    slot_ns: int = 0  # centre of this leg's next control slot, on a grid at the control rate ...
+    lock_ns: float = 0.0  # ... shifted by this (within half a slot) towards the phase samples' arrivals
+
+    def due_ns(self) -> float:
+        return self.slot_ns + self.lock_ns
 
 
 class TrajectoryCore:
@@ -117,9 +122,9 @@ class TrajectoryCore:
             raise ModelLoadError(f"{path}: the trajectory model lacks {missing} — retrain with `exo train trajectory`"
                                  " on tables that hold every joint")
         self.cfg = cfg
-        # Setpoints go out on the first phase sample past each control-rate deadline, so a fresh
-        # phase reaches the bus without waiting for a timer; the timer (at twice the rate) covers
-        # the deadlines no phase sample met (standing, holding, stale inputs).
+        # Setpoints go out on the first phase sample of each control slot, so a fresh phase reaches
+        # the bus without waiting for a timer; the timer (at twice the rate) covers the slots no phase
+        # sample reached (standing, holding, stale inputs). See `_on_phase` for the slot lock.
         self.control_ns = int(1e9 / cfg.rates.control_hz)
         self.tick_hz = 2 * cfg.rates.control_hz
         self.stale_ns = int(cfg.trajectory.stale_after_ms * 1e6)
@@ -174,14 +179,23 @@ class TrajectoryCore:
         new_cycle = prev is not None and (msg.cycle > prev.cycle or prev.phase - msg.phase > 0.5)
         if self.mode != "walk" or not msg.valid or self.period is None:
             return []
-        out = []
+        cycles = []
         if leg.dirty or new_cycle or any(self.tracks[(msg.leg, j)].reference is None for j in JOINTS):
             for joint in JOINTS:
-                out += self._generate(msg.leg, joint, t_ns)
+                cycles += self._generate(msg.leg, joint, t_ns)
             leg.dirty = not all(self.tracks[(msg.leg, j)].reference is not None for j in JOINTS)
-        if t_ns >= leg.next_due_ns:
-            out += self._leg_setpoints(msg.leg, t_ns)
-        return out
+        setpoints = []
+        # A slot spans half a control period either side of its due time. The slot grid keeps the
+        # control rate exactly; its offset drifts towards where phase samples arrive, so that with
+        # samples at about the control rate (the bridge's state grid) each slot's first sample is the
+        # one sent, instead of a timer re-sending a sample several ms old whenever the two grids
+        # beat against each other.
+        due = leg.due_ns()
+        if t_ns >= due - self.control_ns / 2:
+            half = self.control_ns / 2
+            leg.lock_ns = min(max(leg.lock_ns + SLOT_LOCK_GAIN * (t_ns - due), -half), half)
+            setpoints = self._leg_setpoints(msg.leg, t_ns)
+        return setpoints + cycles  # the setpoints first: the published cycles can wait a moment
 
     # --- generation (cycle boundaries and changes only) -----------------------------------------
     def _phase_now(self, leg: Leg, t_ns: int) -> float | None:
@@ -237,15 +251,15 @@ class TrajectoryCore:
             return []
         out = []
         for leg, lp in self.legs.items():
-            if t_ns >= lp.next_due_ns + self.control_ns // 2:  # no phase sample met this deadline
+            if t_ns >= lp.due_ns() + self.control_ns / 2:  # no phase sample reached this slot
                 out += self._leg_setpoints(leg, t_ns)
         return out
 
     def _leg_setpoints(self, leg: Leg, t_ns: int) -> list[Output]:
         lp = self.legs[leg]
-        lp.next_due_ns += self.control_ns
-        if lp.next_due_ns <= t_ns:  # fell behind (or first call): restart the grid, no burst
-            lp.next_due_ns = t_ns + self.control_ns
+        lp.slot_ns += self.control_ns
+        if lp.due_ns() + self.control_ns / 2 <= t_ns:  # fell a slot behind (or first call): restart, no burst
+            lp.slot_ns = int(t_ns + self.control_ns - lp.lock_ns)
         out = []
         for joint in JOINTS:
             sp = self._setpoint(leg, joint, self.tracks[(leg, joint)], t_ns)
