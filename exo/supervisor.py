@@ -21,6 +21,7 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from exo import scheduling
 from shared import keys
 from shared.config import Config
 from shared.log import get_logger
@@ -34,14 +35,12 @@ STOP_TIMEOUT_S = 5.0
 _PR_SET_PDEATHSIG = 1
 
 
-def _child_setup(nice: int):
+def _child_setup(sched: scheduling.Scheduling, rt_priority: int):
     def setup() -> None:
         """Children get SIGTERM if the supervisor dies, even by SIGKILL: no orphans left behind."""
         with contextlib.suppress(OSError):
             ctypes.CDLL("libc.so.6", use_errno=True).prctl(_PR_SET_PDEATHSIG, signal.SIGTERM)
-        if nice:
-            with contextlib.suppress(OSError):  # raising priority needs privileges: default then
-                os.nice(nice)
+        scheduling.apply(sched, rt_priority)
 
     return setup
 
@@ -51,7 +50,6 @@ class ProcessSpec:
     name: str  # also the liveliness name the process announces
     argv: list[str]  # after `exo [global options]`
     module: str  # the module that implements it; a spec whose module is absent is skipped
-    nice: int = 0  # scheduling priority; where the CPU is short the control path is served first
 
 
 @dataclass
@@ -70,14 +68,14 @@ def process_specs(cfg: Config, sim: bool, record: str | None, sim_args: list[str
     if cfg.zenoh.embedded_router:
         specs.append(ProcessSpec("router", ["router"], "exo.commands.router"))
     if record is not None:
-        specs.append(ProcessSpec("recorder", ["record", "--out", record], "recorder.recorder", nice=5))
+        specs.append(ProcessSpec("recorder", ["record", "--out", record], "recorder.recorder"))
     if sim:
-        specs.append(ProcessSpec("sim", ["sim", "pcb", *(sim_args or [])], "bridge_can.sim", nice=-5))
+        specs.append(ProcessSpec("sim", ["sim", "pcb", *(sim_args or [])], "bridge_can.sim"))
     specs += [
-        ProcessSpec("bridge", ["bridge"], "bridge_can.bridge", nice=-10),
-        ProcessSpec("period", ["service", "period"], "services.period.service", nice=5),
-        ProcessSpec("phase", ["service", "phase"], "services.phase.service", nice=-5),
-        ProcessSpec("trajectory", ["service", "trajectory"], "services.trajectory.service", nice=-5),
+        ProcessSpec("bridge", ["bridge"], "bridge_can.bridge"),
+        ProcessSpec("period", ["service", "period"], "services.period.service"),
+        ProcessSpec("phase", ["service", "phase"], "services.phase.service"),
+        ProcessSpec("trajectory", ["service", "trajectory"], "services.trajectory.service"),
     ]
     return [s for s in specs if importlib.util.find_spec(s.module) is not None]
 
@@ -92,14 +90,23 @@ class Supervisor:
         self.alive: set[str] = set()
         self._alive_lock = threading.Lock()
         self.exit_code = 0
+        self._rt_refused_logged = False
 
     # -- processes -----------------------------------------------------------------------------
     def _spawn(self, m: Managed) -> None:
         cmd = [sys.executable, "-m", "exo", *self.global_argv, *m.spec.argv]
         env = dict(os.environ, PYTHONUNBUFFERED="1")
-        m.proc = subprocess.Popen(cmd, env=env, start_new_session=True, preexec_fn=_child_setup(m.spec.nice))
+        sched = scheduling.for_process(m.spec.name)
+        rt_priority = self.cfg.scheduling.realtime_priority
+        m.proc = subprocess.Popen(cmd, env=env, start_new_session=True, preexec_fn=_child_setup(sched, rt_priority))
         m.started_at = time.monotonic()
-        self.log.info("process started", process=m.spec.name, pid=m.proc.pid, argv=" ".join(m.spec.argv))
+        policy = scheduling.policy_of(m.proc.pid)  # the child's set-up ran before Popen returned
+        self.log.info("process started", process=m.spec.name, pid=m.proc.pid, argv=" ".join(m.spec.argv),
+                      scheduling=policy)
+        if sched.realtime and rt_priority > 0 and not policy.startswith("fifo") and not self._rt_refused_logged:
+            self._rt_refused_logged = True
+            self.log.warning("real-time scheduling not permitted (needs root, CAP_SYS_NICE or RLIMIT_RTPRIO):"
+                             " the control path runs at nice levels only", process=m.spec.name)
 
     def _wait_alive(self, m: Managed, timeout: float) -> bool:
         deadline = time.monotonic() + timeout

@@ -12,6 +12,7 @@ import sys
 from dataclasses import dataclass
 from pathlib import Path
 
+from exo import scheduling
 from shared.config import PROJECT_ROOT, Config
 
 TEMPLATES = PROJECT_ROOT / "deploy" / "systemd"
@@ -33,12 +34,11 @@ class UnitSpec:
     exec_args: str
     after: tuple[str, ...]
     watchdog_s: int = 5
-    nice: int | None = None
 
 
 UNITS = (
     UnitSpec("router", "Zenoh router", "router", ()),
-    UnitSpec("bridge", "CAN bridge to the joint PCBs", "bridge", ("router",), nice=-10),
+    UnitSpec("bridge", "CAN bridge to the joint PCBs", "bridge", ("router",)),
     UnitSpec("recorder", "MCAP recorder", "record", ("router",), watchdog_s=10),
     UnitSpec("period", "gait period service", "service period", ("router", "bridge")),
     UnitSpec("phase", "gait phase service", "service phase", ("router", "bridge")),
@@ -60,6 +60,17 @@ def _ordering(spec: UnitSpec) -> str:
     if "bridge" in spec.after:
         lines.append(f"Wants={unit_file('bridge')}")
     return "\n".join(lines)
+
+
+def _scheduling_lines(name: str, rt_priority: int) -> str:
+    """The same policy `exo up` applies (exo/scheduling.py); system units only (a user manager may not
+    raise priority)."""
+    sched = scheduling.for_process(name)
+    lines = f"Nice={sched.nice}\n" if sched.nice else ""
+    if sched.realtime and rt_priority > 0:
+        lines += (f"CPUSchedulingPolicy=fifo\nCPUSchedulingPriority={rt_priority}\n"
+                  f"LimitRTTIME={scheduling.RTTIME_SOFT_US}:{scheduling.RTTIME_HARD_US}\n")
+    return lines
 
 
 def render_units(cfg: Config, config_path: Path, user: bool, exo_bin: Path | None = None) -> dict[str, str]:
@@ -84,7 +95,7 @@ def render_units(cfg: Config, config_path: Path, user: bool, exo_bin: Path | Non
             workdir=PROJECT_ROOT,
             user_lines=user_lines,
             watchdog_s=spec.watchdog_s,
-            nice_line="" if spec.nice is None or user else f"Nice={spec.nice}\n",
+            scheduling_lines="" if user else _scheduling_lines(spec.name, cfg.scheduling.realtime_priority),
             rw_paths=rw_paths,
         )
     wants = " ".join(unit_file(s.name) for s in UNITS)

@@ -13,7 +13,7 @@ import tomllib
 from collections.abc import Mapping
 from importlib import resources
 from pathlib import Path
-from typing import Any, Literal
+from typing import Annotated, Any, Literal
 
 import msgspec
 
@@ -151,6 +151,10 @@ class LogConfig(_Section):
     level: Literal["DEBUG", "INFO", "WARNING", "ERROR"]
 
 
+class SchedulingConfig(_Section):
+    realtime_priority: Annotated[int, msgspec.Meta(ge=0, le=99)]
+
+
 class Config(_Section):
     zenoh: ZenohConfig
     pilot: PilotConfig
@@ -166,6 +170,7 @@ class Config(_Section):
     sim: SimConfig
     record: RecordConfig
     log: LogConfig
+    scheduling: SchedulingConfig
     source_files: list[str] = []
 
     def limits(self, joint: JointName) -> JointLimits:

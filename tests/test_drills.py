@@ -38,6 +38,7 @@ import pytest
 from conftest import exo_cmd, free_port, overrides_for_port, set_args
 from helpers.can_rig import free_udp_port
 from helpers.recording import Alive, series, wait_for
+from helpers.sched import threads_started_realtime
 from test_supervisor import pid_alive, started_pids
 
 from bridge_can import protocol
@@ -156,7 +157,8 @@ class Walk:
         self.nodes.append(sim_node)
         sim_bus = open_bus(cfg.can)
         self.buses.append(sim_bus)
-        self.sim = PcbSimulator(cfg, sim_bus, "replay", ReplayMotion(self.cycle), [], sim_node).start()
+        with threads_started_realtime(cfg.scheduling.realtime_priority):  # like `exo up --sim`'s simulator
+            self.sim = PcbSimulator(cfg, sim_bus, "replay", ReplayMotion(self.cycle), [], sim_node).start()
         self.profile_pub = sim_node.publisher(keys.PILOT_PROFILE)
         self.command_pub = sim_node.publisher(keys.PILOT_COMMAND)
         threading.Thread(target=self._announce, daemon=True).start()
