@@ -7,6 +7,7 @@ import json
 import os
 import platform
 import subprocess
+import sys
 from pathlib import Path
 
 from shared.config import PROJECT_ROOT
@@ -59,4 +60,18 @@ def environment() -> dict:
         "packages": versions,
         "git_commit": git_commit(),
         "openblas_coretype": os.environ.get("OPENBLAS_CORETYPE"),
+        "realtime": realtime(),
     }
+
+
+def realtime() -> dict:
+    """Whether `exo up` could put the control path on SCHED_FIFO here (the latency rows depend on it)."""
+    from shared.config import load_config
+
+    priority = load_config().scheduling.realtime_priority
+    probe = "import os; os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(1))"
+    try:
+        permitted = subprocess.run([sys.executable, "-c", probe], capture_output=True, timeout=10).returncode == 0
+    except (OSError, subprocess.TimeoutExpired):
+        permitted = False
+    return {"priority": priority, "permitted": permitted, "in_use": permitted and priority > 0}
