@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import collections
 import contextlib
+import gc
 import queue
 import signal
 import threading
@@ -166,6 +167,15 @@ class Worker:
         self._thread.join(timeout)
 
 
+def freeze_startup_objects() -> None:
+    """Start-up is over: modules, models and sessions live as long as the process. Moved out of the
+    collector's reach (gc.freeze), a full collection no longer rescans them: with the phase and
+    trajectory models loaded one took 4-6 ms, a stall the size of the whole latency budget, and ~0 ms
+    frozen. Rare in steady state (none in 30 s of walking), so a guard for long runs."""
+    gc.collect()
+    gc.freeze()
+
+
 class Node:
     """One exo process on the Zenoh network."""
 
@@ -318,6 +328,7 @@ class Node:
         """
         self.state = "ok"
         self.start_health()
+        freeze_startup_objects()
         sdnotify.notify("READY=1")
         ping_s = sdnotify.watchdog_interval_s()
         if ping_s is not None:

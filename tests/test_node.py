@@ -71,3 +71,17 @@ def test_worker_keeps_callbacks_short_and_drops_oldest_when_full(router, cfg):
         assert done == [3, 4]
         assert node.counters["dropped:slow"] == 3
         worker.stop()
+
+
+def test_start_up_objects_are_frozen_out_of_the_collector_when_the_process_is_ready(router, cfg):
+    import gc
+
+    gc.unfreeze()
+    with Node("gc-probe", cfg) as node:
+        models = [[float(i)] for i in range(10_000)]  # stands in for what start-up loaded
+        node.run_until_stopped(0.01)
+        try:
+            assert gc.get_freeze_count() >= len(models)
+            assert not any(obj is models for obj in gc.get_objects())  # a full collection skips them
+        finally:
+            gc.unfreeze()
