@@ -38,6 +38,7 @@ from shared import keys  # noqa: E402
 from shared.config import load_config  # noqa: E402
 from shared.keys import ALL_JOINTS, JOINTS, LEGS  # noqa: E402
 from shared.messages import GaitPeriod, GaitPhase, JointState, WalkCommand  # noqa: E402
+from shared.node import freeze_startup_objects  # noqa: E402
 
 
 def _stats(samples_s: list[float]) -> dict[str, float]:
@@ -48,6 +49,7 @@ def _stats(samples_s: list[float]) -> dict[str, float]:
 def bench_trajectory(model_dir: Path | None = None, repeats: int = 300) -> dict:
     cfg = load_config(environ={})
     core = TrajectoryCore(cfg, model_dir)
+    freeze_startup_objects()  # as the service does when it is ready (shared.node)
     rng = np.random.default_rng(0)
     counters = core.model.safety.counters
 

@@ -20,9 +20,11 @@ import resource
 from dataclasses import dataclass
 
 # CPU time a real-time process may use without blocking: SIGXCPU at the soft limit, SIGKILL at the
-# hard one. Every control step takes milliseconds and model loading well under a second.
-RTTIME_SOFT_US = 1_000_000
-RTTIME_HARD_US = 2_000_000
+# hard one. A control step takes milliseconds, but start-up runs real-time too and reading imports and
+# models from the page cache does not block: 0.3-0.6 s of CPU per process here, so the limit leaves
+# room for a computer several times slower.
+RTTIME_SOFT_US = 10_000_000
+RTTIME_HARD_US = 20_000_000
 
 
 @dataclass(frozen=True)
