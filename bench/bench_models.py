@@ -50,7 +50,7 @@ def bench_phase(cfg: Config, model_dir: Path) -> tuple[dict[str, float], dict[st
 
 
 def bench_period(cfg: Config, model_dir: Path, repeats: int = 500) -> dict[str, float]:
-    from services.period.evaluate import load_period_model
+    from services.period.gp import load_period_model
 
     model, _settings, _ = load_period_model(model_dir / cfg.models.period)
     rng = np.random.default_rng(0)

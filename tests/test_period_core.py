@@ -12,7 +12,7 @@ import pytest
 from conftest import exo_cmd, run_exo, set_args, wait_for
 
 from services.period.core import PeriodCore
-from services.period.evaluate import ARTIFACT_KIND, ARTIFACT_VERSION
+from services.period.gp import ARTIFACT_KIND, ARTIFACT_VERSION
 from services.period.model import PeriodRegressor
 from services.period.service import run as run_period_service
 from shared import keys
@@ -36,7 +36,7 @@ def tiny_period_artifact(models_dir: Path) -> Path:
             y.append(1.05 * speed**-0.45 * np.exp(rng.normal(0, 0.03)))
     model = PeriodRegressor(kernel="dot_product").fit(np.array(X), np.array(y))
     return save_artifact(models_dir / "period.joblib", ARTIFACT_KIND, ARTIFACT_VERSION,
-                         {"model": model, "adapt": {"obs_std_log": 0.03}}, {"training_groups": []})
+                         {"gp": model.gp_.to_dict(), "adapt": {"obs_std_log": 0.03}}, {"training_groups": []})
 
 
 @pytest.fixture

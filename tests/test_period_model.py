@@ -8,8 +8,8 @@ from sklearn.base import clone
 from sklearn.exceptions import NotFittedError
 from sklearn.model_selection import GridSearchCV, GroupKFold
 
-from services.period.evaluate import ARTIFACT_KIND, ARTIFACT_VERSION, load_period_model
-from services.period.model import PeriodRegressor, profile_features
+from services.period.gp import ARTIFACT_KIND, ARTIFACT_VERSION, load_period_model
+from services.period.model import PeriodRegressor, make_kernel, profile_features
 from shared.artifact import ModelLoadError, save_artifact
 
 
@@ -82,7 +82,8 @@ def test_artifact_round_trip_and_load_errors(tmp_path, fitted):
     path = tmp_path / "period.joblib"
     with pytest.raises(ModelLoadError, match="missing"):
         load_period_model(path)
-    save_artifact(path, ARTIFACT_KIND, ARTIFACT_VERSION, {"model": fitted, "adapt": {"obs_std_log": 0.04}}, {})
+    save_artifact(path, ARTIFACT_KIND, ARTIFACT_VERSION, {"gp": fitted.gp_.to_dict(), "adapt": {"obs_std_log": 0.04}},
+                  {})
     model, settings, _ = load_period_model(path)
     assert settings.obs_std_log == 0.04
     np.testing.assert_allclose(model.predict(profile_features(40, "F", 1.7, 60, 1.0)),
@@ -91,13 +92,16 @@ def test_artifact_round_trip_and_load_errors(tmp_path, fitted):
     path.write_bytes(raw[:-20])
     with pytest.raises(ModelLoadError, match="checksum"):
         load_period_model(path)
-    save_artifact(path, ARTIFACT_KIND, ARTIFACT_VERSION + 1, {"model": fitted}, {})
+    save_artifact(path, ARTIFACT_KIND, ARTIFACT_VERSION + 1, {"gp": fitted.gp_.to_dict()}, {})
     with pytest.raises(ModelLoadError, match="version"):
         load_period_model(path)
-    save_artifact(path, "phase", ARTIFACT_VERSION, {"model": fitted}, {})
+    save_artifact(path, "phase", ARTIFACT_VERSION, {"gp": fitted.gp_.to_dict()}, {})
     with pytest.raises(ModelLoadError, match="expected 'period'"):
         load_period_model(path)
     save_artifact(path, ARTIFACT_KIND, ARTIFACT_VERSION, {"model": PeriodRegressor()}, {})
+    with pytest.raises(ModelLoadError, match="no fitted"):
+        load_period_model(path)
+    save_artifact(path, ARTIFACT_KIND, ARTIFACT_VERSION, {"gp": {"members": []}}, {})
     with pytest.raises(ModelLoadError, match="no fitted"):
         load_period_model(path)
 
@@ -129,3 +133,48 @@ def test_subsample_mixture_averages_members_and_widens_by_their_disagreement():
     assert np.all(pred.log_std >= within - 1e-12)
     with pytest.raises(ValueError):
         PeriodRegressor(n_subsamples=0).fit(X, y)
+
+
+@pytest.mark.parametrize("kernel", ["rbf", "matern05", "matern15", "matern25", "rational_quadratic", "dot_product"])
+def test_numpy_twin_predicts_what_scikit_learn_predicts(kernel):
+    """Every prediction runs on the exported numpy GP (the service has no scikit-learn): mean and std
+    of each member equal `GaussianProcessRegressor.predict`'s, for every kernel of the search."""
+    from services.period.gp import transform_raw
+
+    X, y, _ = synthetic_pilots(seed=3)
+    model = PeriodRegressor(kernel=kernel, n_subsamples=2, max_train_rows=30).fit(X, y)
+    probe = np.vstack([profile_features(a, s, h, m, v) for a, s, h, m, v in
+                       [(25, "F", 1.62, 55, 0.4), (45, "M", 1.85, 90, 1.2), (70, "F", 1.7, 70, 2.4)]])
+    Zx = transform_raw(probe)
+    for member, twin in zip(model.members_, model.gp_.members, strict=True):
+        Z = member.scaler.transform(Zx)
+        mu, sd = member.gp.predict(Z, return_std=True)
+        twin_mu, twin_sd, _ = twin.predict(Zx, extrapolation_std=0.0)
+        np.testing.assert_allclose(twin_mu, mu + np.polyval(member.trend, Z[:, 4]), rtol=0, atol=1e-9)
+        np.testing.assert_allclose(twin_sd, sd, rtol=1e-7, atol=1e-10)
+
+
+def test_kernel_without_numpy_form_is_refused_at_fit():
+    from sklearn.gaussian_process.kernels import RBF, WhiteKernel
+
+    X, y, _ = synthetic_pilots()
+    with pytest.raises(ValueError, match="no numpy form"):  # no ConstantKernel factor
+        PeriodRegressor(kernel=RBF(1.0) + WhiteKernel(0.01)).fit(X, y)
+    assert make_kernel("rbf").k2.__class__ is WhiteKernel  # the search's own kernels all have one
+
+
+def test_train_period_cli_writes_an_artifact_the_service_loads(tmp_path):
+    """`exo train period` end to end on a small synthetic table: search, report, format-2 artifact that
+    loads with numpy alone and predicts what the report's final model predicted."""
+    from conftest import run_exo
+
+    data = tmp_path / "synthetic.parquet"
+    assert run_exo("data", "synth", "-o", str(data), "--subjects", "10", "--cycles", "3").returncode == 0
+    done = run_exo("train", "period", "--data", str(data), "--out", str(tmp_path / "models"),
+                   "--report", str(tmp_path / "report"), timeout=300)
+    assert done.returncode == 0, done.stderr[-3000:]
+    gp, settings, header = load_period_model(tmp_path / "models" / "period.joblib")
+    assert header["version"] == ARTIFACT_VERSION and header["meta"]["cycles"] > 0
+    period_s, std_s, _log_std, _extrapolated = gp.predict_one(30, "F", 1.70, 62, 1.0)
+    assert 0.7 <= period_s <= 5.0 and std_s > 0 and 0 < settings.obs_std_log < 0.5
+    assert list((tmp_path / "report" / "period").glob("*.png")), "the report has its plots"

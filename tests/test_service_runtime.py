@@ -51,15 +51,16 @@ def test_offline_driver_ticks_in_recorded_time():
 
 
 def test_control_path_services_start_without_training_libraries():
-    """Phase and trajectory load their shipped models with numpy alone: scikit-learn, scipy, torch and
-    pandas would add seconds to every start and to every restart after a crash (measured ~1.2 s idle,
-    > 5 s on the loaded 2-core machine)."""
+    """Phase, trajectory and period load their shipped models with numpy alone: scikit-learn, scipy,
+    torch and pandas would add seconds to every start and to every restart after a crash (measured
+    ~1.2 s idle, > 5 s on the loaded 2-core machine, 11-20 s for the period service there)."""
     probe = ("import sys\n"
+             "from services.period.core import PeriodCore\n"
              "from services.phase.core import PhaseCore\n"
              "from services.trajectory.core import TrajectoryCore\n"
              "from shared.config import load_config\n"
              "cfg = load_config(environ={})\n"
-             "PhaseCore(cfg); TrajectoryCore(cfg)\n"
+             "PhaseCore(cfg); TrajectoryCore(cfg); PeriodCore(cfg)\n"
              "print(','.join(m for m in ('sklearn', 'scipy', 'torch', 'pandas') if m in sys.modules))\n")
     out = subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True, timeout=120,
                          cwd=Path(__file__).parents[1])

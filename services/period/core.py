@@ -12,7 +12,7 @@ from pathlib import Path
 from typing import Any
 
 from services.period.adapt import PeriodAdapter
-from services.period.evaluate import load_period_model
+from services.period.gp import load_period_model
 from shared import keys
 from shared.artifact import ModelLoadError
 from shared.config import Config

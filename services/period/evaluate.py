@@ -18,27 +18,13 @@ import numpy as np
 import pandas as pd
 
 from services.period.adapt import AdaptSettings, adapted_estimate
-from services.period.model import PeriodPrediction, PeriodRegressor, feature_matrix
-from shared.artifact import load_artifact
+from services.period.gp import PeriodPrediction, load_period_model
+from services.period.model import feature_matrix
 from shared.config import Config
 from shared.gaitdata import person_groups
 
-ARTIFACT_KIND = "period"
-ARTIFACT_VERSION = 1
 ADAPT_OBSERVATIONS = 3
 CONDITION_SPEED_JUMP = 0.15  # |Δ log speed| between consecutive cycles that starts a new speed condition
-
-
-def load_period_model(path: Path) -> tuple[PeriodRegressor, AdaptSettings, dict[str, Any]]:
-    """(model, adaptation settings, artifact header); raises shared.artifact.ModelLoadError."""
-    from shared.artifact import ModelLoadError
-
-    payload, header = load_artifact(path, ARTIFACT_KIND, ARTIFACT_VERSION)
-    model = payload.get("model") if isinstance(payload, dict) else None
-    if not isinstance(model, PeriodRegressor) or not hasattr(model, "members_"):
-        raise ModelLoadError(f"{path}: the period artifact holds no fitted PeriodRegressor — retrain with "
-                             "`exo train period`")
-    return model, AdaptSettings(**payload.get("adapt", {})), header
 
 
 def usable_rows(df: pd.DataFrame) -> tuple[pd.DataFrame, dict[str, int]]:

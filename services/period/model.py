@@ -29,10 +29,20 @@ from sklearn.gaussian_process.kernels import (
 from sklearn.preprocessing import StandardScaler
 from sklearn.utils.validation import check_array, check_is_fitted
 
-FEATURES = ("age_years", "sex", "height_m", "mass_kg", "speed_m_s")
-SPEED_COLUMN = FEATURES.index("speed_m_s")
-MIN_SPEED_FOR_LOG = 0.05  # m/s; speeds below (standing) are far outside the data and flagged anyway
-Z95 = 1.959964
+from services.period.gp import (
+    FEATURES,
+    SPEED_COLUMN,
+    Member,
+    PeriodGP,
+    PeriodPrediction,
+    profile_features,
+    rescaled,
+    transform_raw,
+)
+
+__all__ = ["FEATURES", "KERNEL_NAMES", "PeriodPrediction", "PeriodRegressor", "export_gp", "feature_matrix",
+           "make_kernel", "profile_features", "rescaled"]
+
 
 KERNEL_NAMES = ("rbf", "matern05", "matern15", "matern25", "rational_quadratic", "dot_product", "exp_sine_squared")
 
@@ -69,32 +79,6 @@ def feature_matrix(df: pd.DataFrame) -> np.ndarray:
     sex = df["sex"].map({"F": 0.0, "M": 1.0}).astype(float)
     cols = [sex if c == "sex" else pd.to_numeric(df[c], errors="coerce").astype(float) for c in FEATURES]
     return np.column_stack([np.asarray(c, dtype=float) for c in cols])
-
-
-def profile_features(age_years: float, sex: str, height_m: float, mass_kg: float, speed_m_s: float) -> np.ndarray:
-    if sex not in ("F", "M"):
-        raise ValueError(f"sex must be 'F' or 'M', got {sex!r}")
-    return np.array([[age_years, 0.0 if sex == "F" else 1.0, height_m, mass_kg, speed_m_s]], dtype=float)
-
-
-def rescaled(pred: PeriodPrediction, factor: float, min_s: float, max_s: float) -> PeriodPrediction:
-    """The same medians with the (log-space) std multiplied by `factor`: exact for the log target."""
-    log_std = pred.log_std * factor
-    lower = np.clip(pred.period_s * np.exp(-Z95 * log_std), min_s, max_s)
-    upper = np.clip(pred.period_s * np.exp(Z95 * log_std), min_s, max_s)
-    return PeriodPrediction(pred.period_s, pred.period_s * log_std, lower, upper, log_std, pred.extrapolated)
-
-
-@dataclass(frozen=True)
-class PeriodPrediction:
-    """Per row: median period, std (s), 95 % interval, and whether it left the training range."""
-
-    period_s: np.ndarray
-    std_s: np.ndarray
-    lower_s: np.ndarray
-    upper_s: np.ndarray
-    log_std: np.ndarray
-    extrapolated: np.ndarray
 
 
 @dataclass(frozen=True)
@@ -174,6 +158,7 @@ class PeriodRegressor(RegressorMixin, BaseEstimator):
         self.feature_max_ = np.max([m.feature_max for m in self.members_], axis=0)
         self.n_train_ = sum(len(m.gp.y_train_) for m in self.members_)
         self.n_features_in_ = len(FEATURES)
+        self.gp_ = export_gp(self)  # every prediction runs on the numpy twin, as in the service
         return self
 
     def _fit_member(self, X: np.ndarray, y: np.ndarray, seed: int | None) -> _Member:
@@ -181,7 +166,7 @@ class PeriodRegressor(RegressorMixin, BaseEstimator):
             # a seeded subsample: GP cost is cubic, and (measured) fewer within-subject repeats overfit less
             pick = np.sort(np.random.default_rng(seed).choice(len(y), self.max_train_rows, replace=False))
             X, y = X[pick], y[pick]
-        Z = self._transform_raw(X)
+        Z = transform_raw(X)
         scaler = StandardScaler().fit(Z)
         scaler.scale_[scaler.scale_ == 0] = 1.0
         kernel = self.kernel
@@ -205,59 +190,13 @@ class PeriodRegressor(RegressorMixin, BaseEstimator):
             return np.zeros(2)
         return np.polyfit(log_speed, target, 1)
 
-    @staticmethod
-    def _transform_raw(X: np.ndarray) -> np.ndarray:
-        Z = X.copy()
-        Z[:, SPEED_COLUMN] = np.log(np.maximum(Z[:, SPEED_COLUMN], MIN_SPEED_FOR_LOG))
-        return Z
-
     # -- prediction ----------------------------------------------------------------------------
     def predict_period(self, X) -> PeriodPrediction:
-        """Median period, std, 95 % interval and the extrapolation flag, clamped to the period range."""
-        check_is_fitted(self, "members_")
+        """Median period, std, 95 % interval and the extrapolation flag, clamped to the period range
+        (computed by the exported numpy twin, `gp.PeriodGP`)."""
+        check_is_fitted(self, "gp_")
         X = check_array(X, dtype=float, ensure_all_finite=False)
-        if X.shape[1] != len(FEATURES):
-            raise ValueError(f"X has {X.shape[1]} columns, expected {len(FEATURES)}: {', '.join(FEATURES)}")
-        bad = ~np.isfinite(X)
-        if bad.any():
-            names = sorted({FEATURES[j] for j in np.nonzero(bad)[1]})
-            raise ValueError(f"non-finite input in {', '.join(names)}: the period model needs every feature")
-        mus, sds, outside = [], [], np.zeros(len(X))
-        Zx = self._transform_raw(X)
-        for m in self.members_:
-            mu, sd, out = self._member_predict(m, Zx)
-            mus.append(mu)
-            sds.append(sd)
-            outside = np.maximum(outside, out)
-        # subsample members as a mixture: mean of the means; within plus between variance
-        mu = np.mean(mus, axis=0)
-        sd = self.std_scale * np.sqrt(np.mean(np.square(sds), axis=0) + np.var(mus, axis=0))
-        if self.log_target:
-            period, lower, upper = np.exp(mu), np.exp(mu - Z95 * sd), np.exp(mu + Z95 * sd)
-            log_sd = sd
-        else:
-            period, lower, upper = mu, mu - Z95 * sd, mu + Z95 * sd
-            log_sd = sd / np.maximum(np.abs(mu), self.min_period_s)
-        clamped = (period < self.min_period_s) | (period > self.max_period_s)
-        lo, hi = self.min_period_s, self.max_period_s
-        period, lower, upper = np.clip(period, lo, hi), np.clip(lower, lo, hi), np.clip(upper, lo, hi)
-        return PeriodPrediction(period, period * log_sd, lower, upper, log_sd, (outside > 0) | clamped)
-
-    def _member_predict(self, m: _Member, Zx: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """One member's mean and std in the target space (std inflated outside its training box), from
-        the inputs after `_transform_raw`."""
-        Z = m.scaler.transform(Zx)
-        mu, sd = m.gp.predict(Z, return_std=True)
-        mu = mu + np.polyval(m.trend, Z[:, SPEED_COLUMN])
-        outside = self._outside_distance(m, Zx)
-        return mu, np.sqrt(sd**2 + (self.extrapolation_std * outside) ** 2), outside
-
-    def _outside_distance(self, m: _Member, Zx: np.ndarray) -> np.ndarray:
-        """Euclidean distance outside the member's training box, in standardised (transformed) units."""
-        zmin = self._transform_raw(m.feature_min[None])[0]
-        zmax = self._transform_raw(m.feature_max[None])[0]
-        excess = np.maximum(Zx - zmax, 0) + np.maximum(zmin - Zx, 0)
-        return np.sqrt(((excess / m.scaler.scale_) ** 2).sum(axis=1))
+        return self.gp_.predict_period(X)
 
     def predict(self, X, return_std: bool = False):
         pred = self.predict_period(X)
@@ -267,3 +206,43 @@ class PeriodRegressor(RegressorMixin, BaseEstimator):
         """(period_s, std_s, log_std, extrapolated) for one pilot at one speed."""
         pred = self.predict_period(profile_features(age_years, sex, height_m, mass_kg, speed_m_s))
         return float(pred.period_s[0]), float(pred.std_s[0]), float(pred.log_std[0]), bool(pred.extrapolated[0])
+
+
+def _kernel_dict(kernel: Kernel) -> dict:
+    """The fitted `ConstantKernel × variable + WhiteKernel` as numbers (gp.kernel_cross)."""
+    try:
+        product, white = kernel.k1, kernel.k2
+        constant, variable = product.k1, product.k2
+        assert isinstance(white, WhiteKernel) and isinstance(constant, ConstantKernel)
+    except (AttributeError, AssertionError):
+        raise ValueError(f"kernel {kernel} is not ConstantKernel × k + WhiteKernel: no numpy form") from None
+    k = {"constant": float(constant.constant_value), "noise_level": float(white.noise_level)}
+    if isinstance(variable, Matern) and variable.nu in (0.5, 1.5, 2.5):
+        form = {0.5: "matern05", 1.5: "matern15", 2.5: "matern25"}[variable.nu]
+        return {**k, "form": form, "length_scale": np.atleast_1d(variable.length_scale).astype(float)}
+    if isinstance(variable, RBF) and not isinstance(variable, Matern):
+        return {**k, "form": "rbf", "length_scale": np.atleast_1d(variable.length_scale).astype(float)}
+    if isinstance(variable, RationalQuadratic):
+        return {**k, "form": "rational_quadratic", "length_scale": float(variable.length_scale),
+                "alpha": float(variable.alpha)}
+    if isinstance(variable, DotProduct):
+        return {**k, "form": "dot_product", "sigma_0": float(variable.sigma_0)}
+    raise ValueError(f"kernel {variable} has no numpy form (supported: rbf, matern ν 0.5/1.5/2.5, "
+                     "rational_quadratic, dot_product)")
+
+
+def export_gp(model: PeriodRegressor) -> PeriodGP:
+    """The fitted members as numpy arrays: what the artifact stores and every prediction uses."""
+    members = []
+    for m in model.members_:
+        gp = m.gp
+        members.append(Member(
+            mean=m.scaler.mean_.copy(), scale=m.scaler.scale_.copy(), trend=np.asarray(m.trend, dtype=float),
+            kernel=_kernel_dict(gp.kernel_), X_train=np.asarray(gp.X_train_, dtype=float),
+            alpha=np.asarray(gp.alpha_, dtype=float).ravel(),
+            L_inv=np.linalg.inv(gp.L_),  # once here, so a prediction is a product, not a solve
+            y_mean=float(np.ravel(gp._y_train_mean)[0]), y_std=float(np.ravel(gp._y_train_std)[0]),
+            feature_min=m.feature_min.copy(), feature_max=m.feature_max.copy(),
+        ))
+    return PeriodGP(tuple(members), model.log_target, model.min_period_s, model.max_period_s,
+                    model.extrapolation_std, model.std_scale)

@@ -11,10 +11,10 @@ import matplotlib.pyplot as plt
 import numpy as np
 import pandas as pd
 
-from services.period.model import PeriodPrediction, PeriodRegressor, profile_features
+from services.period.gp import PeriodGP, PeriodPrediction, profile_features
 
 
-def plot_period_report(rows: pd.DataFrame, pred: PeriodPrediction, out_dir: Path, model: PeriodRegressor,
+def plot_period_report(rows: pd.DataFrame, pred: PeriodPrediction, out_dir: Path, model: PeriodGP,
                        title: str = "") -> list[Path]:
     out_dir.mkdir(parents=True, exist_ok=True)
     true_s = rows["stride_time_s"].to_numpy(dtype=float)

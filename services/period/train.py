@@ -33,20 +33,9 @@ from sklearn.model_selection import GroupKFold
 from tqdm import tqdm
 
 from services.period.adapt import AdaptSettings
-from services.period.evaluate import (
-    ARTIFACT_KIND,
-    ARTIFACT_VERSION,
-    full_metrics,
-    usable_rows,
-)
-from services.period.model import (
-    KERNEL_NAMES,
-    Z95,
-    PeriodPrediction,
-    PeriodRegressor,
-    feature_matrix,
-    rescaled,
-)
+from services.period.evaluate import full_metrics, usable_rows
+from services.period.gp import ARTIFACT_KIND, ARTIFACT_VERSION, Z95, PeriodPrediction, rescaled
+from services.period.model import KERNEL_NAMES, PeriodRegressor, feature_matrix
 from shared.artifact import save_artifact
 from shared.config import Config
 from shared.gaitdata import load_tables, person_groups
@@ -197,11 +186,11 @@ def train(paths: list[Path], out_dir: Path, report_dir: Path | None, cfg: Config
     adapt = {k: getattr(settings, k) for k in ("process_std_log", "obs_std_log", "gate_sigma", "relock_after",
                                                "min_s", "max_s")}
     artifact = save_artifact(Path(out_dir) / cfg.models.period, ARTIFACT_KIND, ARTIFACT_VERSION,
-                             {"model": final, "adapt": adapt}, meta)
+                             {"gp": final.gp_.to_dict(), "adapt": adapt}, meta)
 
     from services.period.plots import plot_period_report
 
-    plots = plot_period_report(rows, oof, report_dir, final)
+    plots = plot_period_report(rows, oof, report_dir, final.gp_)
     summary = {"artifact": str(artifact), "kernel": str(final.kernel_), "log_target": final.log_target,
                "cv": {k: cv_metrics[k] for k in ("n", *REPORTED)},
                "kernel_search": search, "report": str(report_dir), "elapsed_s": round(time.time() - started, 1)}
