@@ -21,8 +21,7 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from exo import scheduling
-from shared import keys
+from shared import keys, scheduling
 from shared.config import Config
 from shared.log import get_logger
 from shared.node import Node
@@ -35,12 +34,13 @@ STOP_TIMEOUT_S = 5.0
 _PR_SET_PDEATHSIG = 1
 
 
-def _child_setup(sched: scheduling.Scheduling, rt_priority: int):
+def _child_setup(name: str):
     def setup() -> None:
-        """Children get SIGTERM if the supervisor dies, even by SIGKILL: no orphans left behind."""
+        """Children get SIGTERM if the supervisor dies, even by SIGKILL: no orphans left behind. Their
+        nice level is set here; a control-path process turns real-time itself once it is ready."""
         with contextlib.suppress(OSError):
             ctypes.CDLL("libc.so.6", use_errno=True).prctl(_PR_SET_PDEATHSIG, signal.SIGTERM)
-        scheduling.apply(sched, rt_priority)
+        scheduling.apply_nice(name)
 
     return setup
 
@@ -90,23 +90,14 @@ class Supervisor:
         self.alive: set[str] = set()
         self._alive_lock = threading.Lock()
         self.exit_code = 0
-        self._rt_refused_logged = False
 
     # -- processes -----------------------------------------------------------------------------
     def _spawn(self, m: Managed) -> None:
         cmd = [sys.executable, "-m", "exo", *self.global_argv, *m.spec.argv]
         env = dict(os.environ, PYTHONUNBUFFERED="1")
-        sched = scheduling.for_process(m.spec.name)
-        rt_priority = self.cfg.scheduling.realtime_priority
-        m.proc = subprocess.Popen(cmd, env=env, start_new_session=True, preexec_fn=_child_setup(sched, rt_priority))
+        m.proc = subprocess.Popen(cmd, env=env, start_new_session=True, preexec_fn=_child_setup(m.spec.name))
         m.started_at = time.monotonic()
-        policy = scheduling.policy_of(m.proc.pid)  # the child's set-up ran before Popen returned
-        self.log.info("process started", process=m.spec.name, pid=m.proc.pid, argv=" ".join(m.spec.argv),
-                      scheduling=policy)
-        if sched.realtime and rt_priority > 0 and not policy.startswith("fifo") and not self._rt_refused_logged:
-            self._rt_refused_logged = True
-            self.log.warning("real-time scheduling not permitted (needs root, CAP_SYS_NICE or RLIMIT_RTPRIO):"
-                             " the control path runs at nice levels only", process=m.spec.name)
+        self.log.info("process started", process=m.spec.name, pid=m.proc.pid, argv=" ".join(m.spec.argv))
 
     def _wait_alive(self, m: Managed, timeout: float) -> bool:
         deadline = time.monotonic() + timeout

@@ -12,7 +12,7 @@ import sys
 from dataclasses import dataclass
 from pathlib import Path
 
-from exo import scheduling
+from shared import scheduling
 from shared.config import PROJECT_ROOT, Config
 
 TEMPLATES = PROJECT_ROOT / "deploy" / "systemd"
@@ -63,12 +63,13 @@ def _ordering(spec: UnitSpec) -> str:
 
 
 def _scheduling_lines(name: str, rt_priority: int) -> str:
-    """The same policy `exo up` applies (exo/scheduling.py); system units only (a user manager may not
-    raise priority)."""
+    """The same policy as under `exo up` (shared/scheduling.py); system units only (a user manager may
+    not raise priority). The process turns real-time itself once ready: the unit only permits it
+    (LimitRTPRIO, no capability needed)."""
     sched = scheduling.for_process(name)
     lines = f"Nice={sched.nice}\n" if sched.nice else ""
     if sched.realtime and rt_priority > 0:
-        lines += (f"CPUSchedulingPolicy=fifo\nCPUSchedulingPriority={rt_priority}\n"
+        lines += (f"LimitRTPRIO={rt_priority}\n"
                   f"LimitRTTIME={scheduling.RTTIME_SOFT_US}:{scheduling.RTTIME_HARD_US}\n")
     return lines
 

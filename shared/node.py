@@ -21,7 +21,7 @@ from typing import Any
 
 import zenoh
 
-from shared import keys, sdnotify
+from shared import keys, scheduling, sdnotify
 from shared.config import Config
 from shared.log import get_logger
 from shared.messages import (
@@ -329,6 +329,7 @@ class Node:
         self.state = "ok"
         self.start_health()
         freeze_startup_objects()
+        self._enter_realtime()
         sdnotify.notify("READY=1")
         ping_s = sdnotify.watchdog_interval_s()
         if ping_s is not None:
@@ -345,6 +346,15 @@ class Node:
             if deadline is not None and time.monotonic() >= deadline:
                 break
         sdnotify.notify("STOPPING=1")
+
+    def _enter_realtime(self) -> None:
+        """Start-up is over: a control-path process turns real-time now (shared/scheduling.py)."""
+        policy = scheduling.enter_realtime(self.name, self.cfg.scheduling.realtime_priority)
+        if policy.startswith("refused"):
+            self.log.warning("real-time scheduling refused (needs root, CAP_SYS_NICE or RLIMIT_RTPRIO):"
+                             " nice level only", reason=policy)
+        elif policy != "normal":
+            self.log.info("real-time scheduling", policy=policy)
 
     def close(self) -> None:
         self._stop.set()

@@ -1,33 +1,45 @@
-"""Process scheduling (exo/scheduling.py) applied to real child processes, as `exo up` does."""
+"""Process scheduling (shared/scheduling.py) in real processes: real-time once ready, every thread."""
 
 import os
 import subprocess
 import sys
 
 import pytest
-from helpers.sched import rt_permitted, thread_policies
+from helpers.sched import rt_permitted
 
-from exo import scheduling
+from shared import scheduling
+
+# A child that starts threads (as Zenoh and the worker do), turns real-time like a ready process, then
+# starts one more; it prints the policy and stays up for inspection.
+CHILD = """
+import sys, threading, time
+from shared import scheduling
+threads = [threading.Thread(target=time.sleep, args=(5,), daemon=True) for _ in range(3)]
+[t.start() for t in threads]
+policy = scheduling.enter_realtime(sys.argv[1], int(sys.argv[2]))
+threading.Thread(target=time.sleep, args=(5,), daemon=True).start()
+print(policy, flush=True)
+time.sleep(5)
+"""
 
 
-def spawn(sched: scheduling.Scheduling, rt_priority: int) -> subprocess.Popen:
-    # Threads started after exec must inherit the policy (Zenoh's runtime threads do the same).
-    code = "import threading, time; [threading.Thread(target=time.sleep, args=(5,)).start() for _ in range(3)]"
-    return subprocess.Popen([sys.executable, "-c", code], preexec_fn=lambda: scheduling.apply(sched, rt_priority))
+def run_child(name: str, rt_priority: int) -> tuple[subprocess.Popen, str]:
+    proc = subprocess.Popen([sys.executable, "-c", CHILD, name, str(rt_priority)], stdout=subprocess.PIPE,
+                            text=True, preexec_fn=lambda: scheduling.apply_nice(name))
+    return proc, proc.stdout.readline().strip()
 
 
 @pytest.mark.skipif(sys.platform != "linux", reason="Linux scheduling API")
-def test_control_path_runs_fifo_with_a_cpu_time_guard_where_permitted():
-    proc = spawn(scheduling.for_process("trajectory"), 20)
+def test_control_path_process_turns_fifo_with_a_cpu_time_guard_where_permitted():
+    proc, policy = run_child("trajectory", 20)
     try:
         if not rt_permitted():
-            assert scheduling.policy_of(proc.pid) == "normal"  # refused: nice levels only, still starts
+            assert policy.startswith("refused")  # nice level only, the process keeps running
+            assert scheduling.thread_policies(proc.pid) == {os.SCHED_OTHER}
             return
-        assert scheduling.policy_of(proc.pid) == "fifo:20"
-        import time
-
-        time.sleep(0.3)  # the threads exist
-        assert thread_policies(proc.pid) == {os.SCHED_FIFO}
+        assert policy == "fifo:20"
+        assert scheduling.thread_policies(proc.pid) == {os.SCHED_FIFO}  # the old threads and the new one
+        assert os.sched_getparam(proc.pid).sched_priority == 20
         with open(f"/proc/{proc.pid}/limits") as f:
             line = next(ln for ln in f if ln.startswith("Max realtime timeout"))
         assert line.split()[3:5] == [str(scheduling.RTTIME_SOFT_US), str(scheduling.RTTIME_HARD_US)]
@@ -38,9 +50,9 @@ def test_control_path_runs_fifo_with_a_cpu_time_guard_where_permitted():
 
 @pytest.mark.parametrize(("name", "rt_priority"), [("recorder", 20), ("period", 20), ("bridge", 0)])
 def test_other_processes_and_priority_zero_stay_normal(name, rt_priority):
-    proc = spawn(scheduling.for_process(name), rt_priority)
+    proc, policy = run_child(name, rt_priority)
     try:
-        assert scheduling.policy_of(proc.pid) == "normal"
+        assert policy == "normal" and scheduling.thread_policies(proc.pid) == {os.SCHED_OTHER}
         assert os.getpriority(os.PRIO_PROCESS, proc.pid) - os.nice(0) in (scheduling.for_process(name).nice, 0)
     finally:
         proc.kill()

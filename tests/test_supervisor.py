@@ -6,11 +6,11 @@ import signal
 import subprocess
 import time
 
-from conftest import exo_cmd, set_args
-from helpers.sched import rt_permitted, thread_policies
+from conftest import exo_cmd, set_args, wait_for
+from helpers.sched import rt_permitted
 from helpers.stderr_log import StderrLog
 
-from exo import scheduling
+from shared import scheduling
 
 STARTED = re.compile(r'event="process started" process=(\w+) pid=(\d+)')
 
@@ -55,10 +55,11 @@ def test_killed_process_is_restarted(overrides):
         reader.wait_for("all processes alive", timeout_s=120)
         pids = dict(started_pids(reader.text))
         realtime = rt_permitted()
-        for name, pid in pids.items():  # the control path on SCHED_FIFO, every thread, where permitted
+        for name, pid in pids.items():  # the control path on SCHED_FIFO once ready, every thread
             fifo = scheduling.for_process(name).realtime and realtime
-            assert thread_policies(pid) == {os.SCHED_FIFO if fifo else os.SCHED_OTHER}, name
-        assert ("real-time scheduling not permitted" in reader.text) is not realtime
+            expected = {os.SCHED_FIFO if fifo else os.SCHED_OTHER}
+            assert wait_for(lambda pid=pid, expected=expected: scheduling.thread_policies(pid) == expected, 20), name
+        assert ("real-time scheduling refused" in reader.text) is not realtime
         victim = "phase" if "phase" in pids else "router"
         os.kill(pids[victim], signal.SIGKILL)
         reader.wait_for(f'event="process started" process={victim} ', count=2, timeout_s=120)
@@ -68,7 +69,8 @@ def test_killed_process_is_restarted(overrides):
         assert new_pid != pids[victim]
         time.sleep(1.0)
         assert pid_alive(new_pid)
-        assert thread_policies(new_pid) == thread_policies(pids["bridge"])  # a restart keeps its policy
+        bridge_policy = scheduling.thread_policies(pids["bridge"])  # a restart gets its policy back
+        assert wait_for(lambda: scheduling.thread_policies(new_pid) == bridge_policy, 20)
     finally:
         proc.send_signal(signal.SIGINT)
         proc.wait(timeout=60)

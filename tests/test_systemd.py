@@ -26,11 +26,11 @@ def test_install_renders_units_that_verify(tmp_path, user):
             assert ("User=exo" in text) is not user
     assert "After=network.target exo-router.service exo-bridge.service" in units["exo-phase.service"]
     assert "exo-bridge.service" in units["exo.target"]
-    for name in ("router", "bridge", "phase", "trajectory"):  # the control path, as under `exo up`
+    for name in ("router", "bridge", "phase", "trajectory"):  # the control path may turn real-time itself
         text = units[f"exo-{name}.service"]
-        assert ("CPUSchedulingPolicy=fifo" in text and "CPUSchedulingPriority=20" in text) is not user, name
-        assert ("LimitRTTIME=" in text) is not user
-    assert "CPUSchedulingPolicy" not in units["exo-recorder.service"] + units["exo-period.service"]
+        assert ("LimitRTPRIO=20" in text and "LimitRTTIME=" in text) is not user, name
+        assert "CPUSchedulingPolicy" not in text  # not from exec: start-up runs in normal scheduling
+    assert "LimitRTPRIO" not in units["exo-recorder.service"] + units["exo-period.service"]
     assert ("Nice=-10" in units["exo-bridge.service"]) is not user
     if ANALYZE is None:
         pytest.skip("systemd-analyze not installed: units rendered but not verified")

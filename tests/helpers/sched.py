@@ -12,20 +12,11 @@ def rt_permitted() -> bool:
     return subprocess.run([sys.executable, "-c", probe], capture_output=True).returncode == 0
 
 
-def thread_policies(pid: int) -> set[int]:
-    """The scheduling policy (field 41 of /proc/<pid>/task/<tid>/stat) of every thread of a process."""
-    policies = set()
-    for tid in os.listdir(f"/proc/{pid}/task"):
-        with open(f"/proc/{pid}/task/{tid}/stat") as f:
-            policies.add(int(f.read().rsplit(")", 1)[1].split()[38]))
-    return policies
-
-
 @contextlib.contextmanager
 def threads_started_realtime(priority: int) -> Iterator[bool]:
     """Threads started inside run SCHED_FIFO where permitted: they inherit the policy of the thread
-    that starts them. For the in-process simulated PCBs, which `exo up --sim` runs real-time too
-    (exo/scheduling.py); in normal scheduling they starve behind the real-time loop."""
+    that starts them. For the in-process simulated PCBs, which run real-time under `exo up --sim` too
+    (shared/scheduling.py); in normal scheduling they starve behind the real-time loop."""
     try:
         os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))  # 0: this thread only
         permitted = priority > 0

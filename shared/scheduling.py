@@ -1,0 +1,84 @@
+"""CPU scheduling of each process: one table for `exo up`, the systemd units and the processes.
+
+The control path (router, bridge, phase, trajectory, and in simulation the PCBs that stand in for
+hardware) runs under SCHED_FIFO at one priority where the OS permits it (root, CAP_SYS_NICE or an
+RLIMIT_RTPRIO, which the systemd units grant): a frame's way bridge → router → phase → router →
+trajectory → router → bridge is then never queued behind the recorder, the period service or anything
+else on the machine. One priority for all, not a ladder: each stage waits for the one before it, so
+ranking them only made a higher-ranked stage's unrelated work delay the lower ones (measured,
+docs/benchmarks.md).
+
+A process turns real-time itself, every thread of it, when it is ready (`Node.run_until_stopped`),
+not at exec: its start-up (imports, model loading: 0.3-0.6 s of CPU here) runs in normal scheduling,
+so a restarted service never holds a core ahead of the running control path. RLIMIT_RTTIME then
+bounds how long a real-time thread may run without blocking: a runaway loop is killed (and restarted
+by the supervisor or systemd) instead of starving the machine. Where real-time is refused, the nice
+levels (set by `exo up` at spawn and by the units) apply.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import os
+import resource
+from dataclasses import dataclass
+
+# CPU time a real-time thread may use without blocking: SIGXCPU at the soft limit, SIGKILL at the hard
+# one. A control step takes milliseconds; start-up is not counted (it runs before the switch).
+RTTIME_SOFT_US = 1_000_000
+RTTIME_HARD_US = 2_000_000
+
+
+@dataclass(frozen=True)
+class Scheduling:
+    nice: int = 0  # where the CPU is short the control path is served first
+    realtime: bool = False  # SCHED_FIFO at `scheduling.realtime_priority` once ready, where permitted
+
+
+SCHEDULING: dict[str, Scheduling] = {
+    "router": Scheduling(realtime=True),
+    "bridge": Scheduling(nice=-10, realtime=True),
+    "phase": Scheduling(nice=-5, realtime=True),
+    "trajectory": Scheduling(nice=-5, realtime=True),
+    "sim": Scheduling(nice=-5, realtime=True),  # stands in for hardware that keeps its own time
+    "recorder": Scheduling(nice=5),
+    "period": Scheduling(nice=5),  # changes with the speed command only
+}
+
+
+def for_process(name: str) -> Scheduling:
+    return SCHEDULING.get(name, Scheduling())
+
+
+def apply_nice(name: str) -> None:
+    """At spawn (before exec): the process's nice level; raising priority needs privileges."""
+    nice = for_process(name).nice
+    if nice:
+        with contextlib.suppress(OSError):
+            os.nice(nice)
+
+
+def enter_realtime(name: str, rt_priority: int) -> str:
+    """Every thread of this process to SCHED_FIFO at `rt_priority` (threads started later inherit it
+    from their creator). Returns 'fifo:<priority>', 'normal' (not a real-time process, or priority 0)
+    or 'refused: <reason>'."""
+    if not for_process(name).realtime or rt_priority <= 0:
+        return "normal"
+    try:
+        resource.setrlimit(resource.RLIMIT_RTTIME, (RTTIME_SOFT_US, RTTIME_HARD_US))
+        param = os.sched_param(rt_priority)
+        for tid in sorted(int(t) for t in os.listdir("/proc/self/task")):
+            with contextlib.suppress(ProcessLookupError):  # a thread that just ended
+                os.sched_setscheduler(tid, os.SCHED_FIFO, param)
+    except (OSError, ValueError) as exc:
+        return f"refused: {exc}"
+    return f"fifo:{rt_priority}"
+
+
+def thread_policies(pid: int) -> set[int]:
+    """The scheduling policy (field 41 of /proc/<pid>/task/<tid>/stat) of every thread of a process."""
+    policies = set()
+    for tid in os.listdir(f"/proc/{pid}/task"):
+        with contextlib.suppress(FileNotFoundError), open(f"/proc/{pid}/task/{tid}/stat") as f:
+            policies.add(int(f.read().rsplit(")", 1)[1].split()[38]))
+    return policies
