@@ -210,18 +210,29 @@ def test_phase_is_extrapolated_and_aged_from_its_input_sample(model_dir):
     assert core._phase_now("right", stale_at) is None
 
 
+SAMPLE_SPACINGS_MS = {
+    "bridge_grid": [6, 4],  # the bridge's 200 Hz state grid over 500 Hz PCB frames
+    "slow_clock": [5.025],  # PCBs 0.5 % slow: 199 Hz
+    "fast_clock": [4.975],  # 0.5 % fast: 201 Hz
+}
+EXPECTED_RATE_HZ = {"bridge_grid": 200.0, "slow_clock": 1000 / 5.025, "fast_clock": 200.0}
+
+
+@pytest.mark.parametrize("spacing", list(SAMPLE_SPACINGS_MS))
 @pytest.mark.parametrize("offset_ms", [0.5, 2.0, 3.5, 4.9])
-def test_setpoints_go_out_on_fresh_phase_samples_at_the_control_rate(model_dir, offset_ms):
-    """Phase samples on the bridge's 200 Hz state grid over 500 Hz PCB frames arrive 6 and 4 ms apart.
-    Whatever their offset to the control grid, each slot sends the setpoints of a fresh sample (not a
-    timer re-send of one several ms old), and the rate stays the control rate."""
+def test_setpoints_go_out_on_fresh_phase_samples_at_the_control_rate(model_dir, offset_ms, spacing):
+    """Whatever the phase samples' offset to the control grid, each slot sends the setpoints of a fresh
+    sample (not a timer re-send of one several ms old), never two sends back to back, at the control
+    rate (or the samples' rate where the PCBs run slower, never faster)."""
     core = TrajectoryCore(load_config(environ={}), model_dir)
     rig = Rig(core)
     rig.start()
     rig.feed()
     t0 = rig.t
-    samples = t0 + int(offset_ms * MS) + np.cumsum(np.tile([6, 4], 200)) * MS  # 2 s of samples
+    pattern = SAMPLE_SPACINGS_MS[spacing]
+    samples = t0 + int(offset_ms * MS) + np.cumsum(np.tile(pattern, 400 // len(pattern))) * MS  # 2 s
     timer = t0 + np.arange(1, 801) * 5 * MS // 2  # the service's tick at twice the control rate
+    timer = timer[timer <= samples[-1]]  # while samples come
     events = sorted([(int(t), "sample") for t in samples] + [(int(t), "tick") for t in timer])
     ages_ms, first = [], len(rig.outputs)
     last_sample = t0
@@ -242,8 +253,9 @@ def test_setpoints_go_out_on_fresh_phase_samples_at_the_control_rate(model_dir, 
         ages_ms += [(t - last_sample) / MS] * len(sent)
     settled = ages_ms[40:]  # the slot grid has locked on within 0.2 s
     assert max(settled) == 0.0, f"{sum(a > 0 for a in settled)} of {len(settled)} setpoints re-sent an old phase"
-    rate = sum(1 for t, k, _f in rig.outputs[first:] if k == keys.joint_setpoint("left", "knee_flexion")) / 2.0
-    assert rate == pytest.approx(200.0, abs=1.0)
+    sent = np.array([t for t, k, _f in rig.outputs[first:] if k == keys.joint_setpoint("left", "knee_flexion")])
+    assert np.diff(sent[40:]).min() >= 2 * MS, "two sends back to back"  # once locked on
+    assert len(sent) / ((samples[-1] - t0) / 1e9) == pytest.approx(EXPECTED_RATE_HZ[spacing], abs=1.0)
 
 
 def test_speed_change_blends_without_a_jump(model_dir):

@@ -185,17 +185,30 @@ class TrajectoryCore:
                 cycles += self._generate(msg.leg, joint, t_ns)
             leg.dirty = not all(self.tracks[(msg.leg, j)].reference is not None for j in JOINTS)
         setpoints = []
-        # A slot spans half a control period either side of its due time. The slot grid keeps the
-        # control rate exactly; its offset drifts towards where phase samples arrive, so that with
-        # samples at about the control rate (the bridge's state grid) each slot's first sample is the
-        # one sent, instead of a timer re-sending a sample several ms old whenever the two grids
-        # beat against each other.
+        # A slot spans half a control period either side of its due time. The slot grid runs at the
+        # control rate; its offset drifts towards where phase samples arrive, so that with samples
+        # at about the control rate (the bridge's state grid) each slot's first sample is the one
+        # sent, instead of a timer re-sending a sample several ms old whenever the two grids beat
+        # against each other.
         due = leg.due_ns()
         if t_ns >= due - self.control_ns / 2:
-            half = self.control_ns / 2
-            leg.lock_ns = min(max(leg.lock_ns + SLOT_LOCK_GAIN * (t_ns - due), -half), half)
+            self._lock_slots(leg, t_ns - due)
             setpoints = self._leg_setpoints(msg.leg, t_ns)
         return setpoints + cycles  # the setpoints first: the published cycles can wait a moment
+
+    def _lock_slots(self, leg: LegPhase, error_ns: float) -> None:
+        """Move the slot grid towards where this sample arrived. Samples slower than the control rate
+        (a PCB clock running slow) are followed: the grid slows with them (the offset wraps by a whole
+        slot, the due time stays put), instead of sliding off them until a timer re-send and the next
+        sample go out back to back. Faster ones are not: the offset stops half a slot early, so
+        setpoints never exceed the control rate. The error is clamped: a first sample, or one after a
+        pause, says nothing about the samples' spacing."""
+        half = self.control_ns / 2
+        lock = leg.lock_ns + SLOT_LOCK_GAIN * min(max(error_ns, -half), half)
+        if lock > half:
+            lock -= self.control_ns
+            leg.slot_ns += self.control_ns
+        leg.lock_ns = max(lock, -half)
 
     # --- generation (cycle boundaries and changes only) -----------------------------------------
     def _phase_now(self, leg: Leg, t_ns: int) -> float | None:
