@@ -99,10 +99,21 @@ def test_artifact_round_trip_and_load_errors(tmp_path, fitted):
     with pytest.raises(ModelLoadError, match="expected 'period'"):
         load_period_model(path)
     save_artifact(path, ARTIFACT_KIND, ARTIFACT_VERSION, {"model": PeriodRegressor()}, {})
-    with pytest.raises(ModelLoadError, match="no fitted"):
+    with pytest.raises(ModelLoadError, match="no usable fitted"):
         load_period_model(path)
     save_artifact(path, ARTIFACT_KIND, ARTIFACT_VERSION, {"gp": {"members": []}}, {})
-    with pytest.raises(ModelLoadError, match="no fitted"):
+    with pytest.raises(ModelLoadError, match="no usable fitted"):
+        load_period_model(path)
+    good = fitted.gp_.to_dict()
+    for corrupt in ({"form": "exp_sine_squared"}, {"alpha": np.full(3, np.nan)}, {"L_inv": None}):
+        member = {**good["members"][0], **{k: v for k, v in corrupt.items() if k != "form"}}
+        if "form" in corrupt:
+            member["kernel"] = {**member["kernel"], "form": corrupt["form"]}
+        save_artifact(path, ARTIFACT_KIND, ARTIFACT_VERSION, {"gp": {**good, "members": [member]}}, {})
+        with pytest.raises(ModelLoadError, match="no usable fitted"):
+            load_period_model(path)
+    save_artifact(path, ARTIFACT_KIND, ARTIFACT_VERSION, {"gp": good, "adapt": {"bogus": 1}}, {})
+    with pytest.raises(ModelLoadError, match="no usable fitted"):
         load_period_model(path)
 
 

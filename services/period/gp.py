@@ -63,7 +63,9 @@ def transform_raw(X: np.ndarray) -> np.ndarray:
 
 
 def _sq_dists(A: np.ndarray, B: np.ndarray) -> np.ndarray:
-    return np.maximum((A * A).sum(1)[:, None] + (B * B).sum(1)[None, :] - 2.0 * A @ B.T, 0.0)
+    """Squared distances from the differences (|a|² + |b|² − 2ab cancels near training points)."""
+    diff = A[:, None, :] - B[None, :, :]
+    return np.einsum("ijk,ijk->ij", diff, diff)
 
 
 def kernel_cross(k: dict[str, Any], A: np.ndarray, B: np.ndarray) -> np.ndarray:
@@ -207,7 +209,14 @@ def load_period_model(path: Path):
     payload, header = load_artifact(path, ARTIFACT_KIND, ARTIFACT_VERSION)
     try:
         gp = PeriodGP.from_dict(payload["gp"])
-    except (KeyError, TypeError, ValueError) as exc:
-        raise ModelLoadError(f"{path}: the period artifact holds no fitted model ({exc!r}) — retrain with "
-                             "`exo train period`") from exc
-    return gp, AdaptSettings(**payload.get("adapt", {})), header
+        settings = AdaptSettings(**(payload.get("adapt") or {}))
+        forms = {m.kernel["form"] for m in gp.members}
+        if not forms <= set(KERNEL_FORMS):
+            raise ValueError(f"unknown kernel form {sorted(forms - set(KERNEL_FORMS))}")
+        probe = gp.predict_one(30.0, "F", 1.70, 62.0, 1.0)  # shapes and values, before anyone relies on it
+        if not all(np.isfinite(probe[:3])):
+            raise ValueError(f"non-finite prediction {probe}")
+    except (KeyError, TypeError, ValueError, AttributeError, IndexError) as exc:
+        raise ModelLoadError(f"{path}: the period artifact holds no usable fitted model ({exc!r}) — retrain "
+                             "with `exo train period`") from exc
+    return gp, settings, header
