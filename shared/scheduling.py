@@ -12,8 +12,10 @@ A process turns real-time itself, every thread of it, when it is ready (`Node.ru
 not at exec: its start-up (imports, model loading: 0.3-0.6 s of CPU here) runs in normal scheduling,
 so a restarted service never holds a core ahead of the running control path. RLIMIT_RTTIME then
 bounds how long a real-time thread may run without blocking: a runaway loop is killed (and restarted
-by the supervisor or systemd) instead of starving the machine. Where real-time is refused, the nice
-levels (set by `exo up` at spawn and by the units) apply.
+by the supervisor or systemd). A thread that is busy but blocks now and then (a message storm) is not
+caught by it; the kernel's real-time throttling (kernel.sched_rt_runtime_us, 95 % by default) still
+leaves the rest of the machine a share, and the services' own counters and health show the storm.
+Where real-time is refused, the nice levels (set by `exo up` at spawn and by the units) apply.
 """
 
 from __future__ import annotations
@@ -65,14 +67,24 @@ def enter_realtime(name: str, rt_priority: int) -> str:
     if not for_process(name).realtime or rt_priority <= 0:
         return "normal"
     try:
-        resource.setrlimit(resource.RLIMIT_RTTIME, (RTTIME_SOFT_US, RTTIME_HARD_US))
+        limit_rttime()
         param = os.sched_param(rt_priority)
-        for tid in sorted(int(t) for t in os.listdir("/proc/self/task")):
-            with contextlib.suppress(ProcessLookupError):  # a thread that just ended
-                os.sched_setscheduler(tid, os.SCHED_FIFO, param)
+        done: set[int] = set()
+        while todo := {int(t) for t in os.listdir("/proc/self/task")} - done:  # until no new thread appears
+            for tid in sorted(todo):
+                with contextlib.suppress(ProcessLookupError):  # a thread that just ended
+                    os.sched_setscheduler(tid, os.SCHED_FIFO, param)
+            done |= todo
     except (OSError, ValueError) as exc:
         return f"refused: {exc}"
     return f"fifo:{rt_priority}"
+
+
+def limit_rttime() -> None:
+    """RLIMIT_RTTIME at RTTIME_SOFT/HARD_US, or tighter where an inherited hard limit is lower."""
+    _soft, hard = resource.getrlimit(resource.RLIMIT_RTTIME)
+    cap = hard if hard != resource.RLIM_INFINITY else RTTIME_HARD_US
+    resource.setrlimit(resource.RLIMIT_RTTIME, (min(RTTIME_SOFT_US, cap), min(RTTIME_HARD_US, cap)))
 
 
 def thread_policies(pid: int) -> set[int]:

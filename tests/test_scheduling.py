@@ -8,12 +8,14 @@ import pytest
 from helpers.sched import rt_permitted
 
 from shared import scheduling
+from shared.config import PROJECT_ROOT
 
 # A child that starts threads (as Zenoh and the worker do), turns real-time like a ready process, then
 # starts one more; it prints the policy and stays up for inspection.
 CHILD = """
 import sys, threading, time
 from shared import scheduling
+from shared.config import PROJECT_ROOT
 threads = [threading.Thread(target=time.sleep, args=(5,), daemon=True) for _ in range(3)]
 [t.start() for t in threads]
 policy = scheduling.enter_realtime(sys.argv[1], int(sys.argv[2]))
@@ -25,7 +27,7 @@ time.sleep(5)
 
 def run_child(name: str, rt_priority: int) -> tuple[subprocess.Popen, str]:
     proc = subprocess.Popen([sys.executable, "-c", CHILD, name, str(rt_priority)], stdout=subprocess.PIPE,
-                            text=True, preexec_fn=lambda: scheduling.apply_nice(name))
+                            text=True, preexec_fn=lambda: scheduling.apply_nice(name), cwd=PROJECT_ROOT)
     return proc, proc.stdout.readline().strip()
 
 

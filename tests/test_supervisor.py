@@ -59,6 +59,8 @@ def test_killed_process_is_restarted(overrides):
             fifo = scheduling.for_process(name).realtime and realtime
             expected = {os.SCHED_FIFO if fifo else os.SCHED_OTHER}
             assert wait_for(lambda pid=pid, expected=expected: scheduling.thread_policies(pid) == expected, 20), name
+        if not realtime:  # each control-path process says so once it is ready
+            reader.wait_for("real-time scheduling refused", timeout_s=60)
         assert ("real-time scheduling refused" in reader.text) is not realtime
         victim = "phase" if "phase" in pids else "router"
         os.kill(pids[victim], signal.SIGKILL)

@@ -18,6 +18,9 @@ def threads_started_realtime(priority: int) -> Iterator[bool]:
     that starts them. For the in-process simulated PCBs, which run real-time under `exo up --sim` too
     (shared/scheduling.py); in normal scheduling they starve behind the real-time loop."""
     try:
+        from shared.scheduling import limit_rttime
+
+        limit_rttime()  # the same guard as the processes' real-time threads
         os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))  # 0: this thread only
         permitted = priority > 0
     except OSError:
