@@ -53,7 +53,7 @@ def bench_e2e(seconds: float = 20.0, warmup_s: float = 5.0) -> dict[str, Any]:
     lock = threading.Lock()
     recording = threading.Event()
     try:
-        _wait_until_up(up)
+        _wait_until_up(up, _realtime_processes(load_config(overrides=overrides)))  # the children read the environment
         with Node("bench", load_config(overrides=overrides, environ={})) as node:
             def on_phase(msg: GaitPhase, _key: str) -> None:
                 if recording.is_set() and msg.valid and msg.input_stamp_ns:
@@ -79,18 +79,32 @@ def bench_e2e(seconds: float = 20.0, warmup_s: float = 5.0) -> dict[str, Any]:
             "seconds": seconds, "endpoint": cfg.zenoh.connect[0]}
 
 
-def _wait_until_up(up: subprocess.Popen, timeout_s: float = 120.0) -> None:
+def _wait_until_up(up: subprocess.Popen, realtime_processes: int = 0, timeout_s: float = 120.0) -> None:
+    """Until every process is alive and each real-time one has switched (or said it may not): the
+    measurement must not start while a service still runs its start-up in normal scheduling."""
     deadline = time.monotonic() + timeout_s
-    log = ""
+    log, alive, switched = "", False, 0
     while time.monotonic() < deadline:
         line = up.stderr.readline()
         if not line:
             raise RuntimeError(f"exo up ended before it was up:\n{log[-2000:]}")
         log += line
-        if "all processes alive" in line:
+        alive = alive or "all processes alive" in line
+        switched += 'event="real-time scheduling' in line  # "... scheduling" or "... scheduling refused ..."
+        if alive and switched >= realtime_processes:
             threading.Thread(target=lambda: [None for _ in up.stderr], daemon=True).start()  # keep draining
             return
     raise RuntimeError("exo up did not come up in time")
+
+
+def _realtime_processes(cfg) -> int:
+    """How many processes of `exo up --sim --no-record` turn real-time (or log that they may not)."""
+    from exo.supervisor import process_specs
+    from shared import scheduling
+
+    if cfg.scheduling.realtime_priority <= 0:
+        return 0
+    return sum(scheduling.for_process(s.name).realtime for s in process_specs(cfg, sim=True, record=None))
 
 
 def main() -> int:
