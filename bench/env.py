@@ -7,7 +7,6 @@ import json
 import os
 import platform
 import subprocess
-import sys
 from pathlib import Path
 
 from shared.config import PROJECT_ROOT
@@ -67,11 +66,8 @@ def environment() -> dict:
 def realtime() -> dict:
     """Whether `exo up` could put the control path on SCHED_FIFO here (the latency rows depend on it)."""
     from shared.config import load_config
+    from shared.scheduling import realtime_permitted
 
     priority = load_config().scheduling.realtime_priority
-    probe = "import os; os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(1))"
-    try:
-        permitted = subprocess.run([sys.executable, "-c", probe], capture_output=True, timeout=10).returncode == 0
-    except (OSError, subprocess.TimeoutExpired):
-        permitted = False
+    permitted = realtime_permitted()
     return {"priority": priority, "permitted": permitted, "in_use": permitted and priority > 0}

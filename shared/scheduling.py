@@ -23,6 +23,8 @@ from __future__ import annotations
 import contextlib
 import os
 import resource
+import subprocess
+import sys
 from dataclasses import dataclass
 
 # CPU time a real-time thread may use without blocking: SIGXCPU at the soft limit, SIGKILL at the hard
@@ -87,10 +89,10 @@ def limit_rttime() -> None:
     resource.setrlimit(resource.RLIMIT_RTTIME, (min(RTTIME_SOFT_US, cap), min(RTTIME_HARD_US, cap)))
 
 
-def thread_policies(pid: int) -> set[int]:
-    """The scheduling policy (field 41 of /proc/<pid>/task/<tid>/stat) of every thread of a process."""
-    policies = set()
-    for tid in os.listdir(f"/proc/{pid}/task"):
-        with contextlib.suppress(FileNotFoundError), open(f"/proc/{pid}/task/{tid}/stat") as f:
-            policies.add(int(f.read().rsplit(")", 1)[1].split()[38]))
-    return policies
+def realtime_permitted() -> bool:
+    """Whether a process started here may turn SCHED_FIFO (probed in a child, nothing changes here)."""
+    probe = "import os; os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(1))"
+    try:
+        return subprocess.run([sys.executable, "-c", probe], capture_output=True, timeout=10).returncode == 0
+    except (OSError, subprocess.TimeoutExpired):
+        return False

@@ -5,10 +5,11 @@ import subprocess
 import sys
 
 import pytest
-from helpers.sched import rt_permitted
+from helpers.sched import thread_policies
 
 from shared import scheduling
 from shared.config import PROJECT_ROOT
+from shared.scheduling import realtime_permitted
 
 # A child that starts threads (as Zenoh and the worker do), turns real-time like a ready process, then
 # starts one more; it prints the policy and stays up for inspection.
@@ -35,12 +36,12 @@ def run_child(name: str, rt_priority: int) -> tuple[subprocess.Popen, str]:
 def test_control_path_process_turns_fifo_with_a_cpu_time_guard_where_permitted():
     proc, policy = run_child("trajectory", 20)
     try:
-        if not rt_permitted():
+        if not realtime_permitted():
             assert policy.startswith("refused")  # nice level only, the process keeps running
-            assert scheduling.thread_policies(proc.pid) == {os.SCHED_OTHER}
+            assert thread_policies(proc.pid) == {os.SCHED_OTHER}
             return
         assert policy == "fifo:20"
-        assert scheduling.thread_policies(proc.pid) == {os.SCHED_FIFO}  # the old threads and the new one
+        assert thread_policies(proc.pid) == {os.SCHED_FIFO}  # the old threads and the new one
         assert os.sched_getparam(proc.pid).sched_priority == 20
         with open(f"/proc/{proc.pid}/limits") as f:
             line = next(ln for ln in f if ln.startswith("Max realtime timeout"))
@@ -54,7 +55,7 @@ def test_control_path_process_turns_fifo_with_a_cpu_time_guard_where_permitted()
 def test_other_processes_and_priority_zero_stay_normal(name, rt_priority):
     proc, policy = run_child(name, rt_priority)
     try:
-        assert policy == "normal" and scheduling.thread_policies(proc.pid) == {os.SCHED_OTHER}
+        assert policy == "normal" and thread_policies(proc.pid) == {os.SCHED_OTHER}
         assert os.getpriority(os.PRIO_PROCESS, proc.pid) - os.nice(0) in (scheduling.for_process(name).nice, 0)
     finally:
         proc.kill()

@@ -7,10 +7,11 @@ import subprocess
 import time
 
 from conftest import exo_cmd, set_args, wait_for
-from helpers.sched import rt_permitted
+from helpers.sched import thread_policies
 from helpers.stderr_log import StderrLog
 
 from shared import scheduling
+from shared.scheduling import realtime_permitted
 
 STARTED = re.compile(r'event="process started" process=(\w+) pid=(\d+)')
 
@@ -54,11 +55,11 @@ def test_killed_process_is_restarted(overrides):
     try:
         reader.wait_for("all processes alive", timeout_s=120)
         pids = dict(started_pids(reader.text))
-        realtime = rt_permitted()
+        realtime = realtime_permitted()
         for name, pid in pids.items():  # the control path on SCHED_FIFO once ready, every thread
             fifo = scheduling.for_process(name).realtime and realtime
             expected = {os.SCHED_FIFO if fifo else os.SCHED_OTHER}
-            assert wait_for(lambda pid=pid, expected=expected: scheduling.thread_policies(pid) == expected, 20), name
+            assert wait_for(lambda pid=pid, expected=expected: thread_policies(pid) == expected, 20), name
         if not realtime:  # each control-path process says so once it is ready
             reader.wait_for("real-time scheduling refused", timeout_s=60)
         assert ("real-time scheduling refused" in reader.text) is not realtime
@@ -71,8 +72,8 @@ def test_killed_process_is_restarted(overrides):
         assert new_pid != pids[victim]
         time.sleep(1.0)
         assert pid_alive(new_pid)
-        bridge_policy = scheduling.thread_policies(pids["bridge"])  # a restart gets its policy back
-        assert wait_for(lambda: scheduling.thread_policies(new_pid) == bridge_policy, 20)
+        bridge_policy = thread_policies(pids["bridge"])  # a restart gets its policy back
+        assert wait_for(lambda: thread_policies(new_pid) == bridge_policy, 20)
     finally:
         proc.send_signal(signal.SIGINT)
         proc.wait(timeout=60)

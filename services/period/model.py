@@ -199,13 +199,13 @@ class PeriodRegressor(RegressorMixin, BaseEstimator):
         return self.gp_.predict_period(X)
 
     def predict(self, X, return_std: bool = False):
-        pred = self.predict_period(X)
-        return (pred.period_s, pred.std_s) if return_std else pred.period_s
+        check_is_fitted(self, "gp_")
+        return self.gp_.predict(check_array(X, dtype=float, ensure_all_finite=False), return_std)
 
     def predict_one(self, age_years: float, sex: str, height_m: float, mass_kg: float, speed_m_s: float):
-        """(period_s, std_s, log_std, extrapolated) for one pilot at one speed."""
-        pred = self.predict_period(profile_features(age_years, sex, height_m, mass_kg, speed_m_s))
-        return float(pred.period_s[0]), float(pred.std_s[0]), float(pred.log_std[0]), bool(pred.extrapolated[0])
+        """(period_s, std_s, log_std, extrapolated) for one pilot at one speed (`PeriodGP.predict_one`)."""
+        check_is_fitted(self, "gp_")
+        return self.gp_.predict_one(age_years, sex, height_m, mass_kg, speed_m_s)
 
 
 def _kernel_dict(kernel: Kernel) -> dict:

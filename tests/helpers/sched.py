@@ -2,14 +2,16 @@
 
 import contextlib
 import os
-import subprocess
-import sys
 from collections.abc import Iterator
 
 
-def rt_permitted() -> bool:
-    probe = "import os; os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(1))"
-    return subprocess.run([sys.executable, "-c", probe], capture_output=True).returncode == 0
+def thread_policies(pid: int) -> set[int]:
+    """The scheduling policy (field 41 of /proc/<pid>/task/<tid>/stat) of every thread of a process."""
+    policies = set()
+    for tid in os.listdir(f"/proc/{pid}/task"):
+        with contextlib.suppress(FileNotFoundError), open(f"/proc/{pid}/task/{tid}/stat") as f:
+            policies.add(int(f.read().rsplit(")", 1)[1].split()[38]))
+    return policies
 
 
 @contextlib.contextmanager
