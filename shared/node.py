@@ -1,5 +1,5 @@
 """The process runtime every exo process uses: one Zenoh session, typed publishers and subscribers,
-liveliness, health reporting, fault publishing, and a worker that keeps model work off Zenoh's thread.
+liveliness, health reporting, fault publishing, and inboxes that keep model work off Zenoh's thread.
 
     with Node("phase", cfg) as node:
         pub = node.publisher(keys.gait_phase("left"))
@@ -12,7 +12,6 @@ from __future__ import annotations
 import collections
 import contextlib
 import gc
-import queue
 import signal
 import threading
 import time
@@ -124,47 +123,61 @@ class TypedPublisher:
         return True
 
 
-class Worker:
-    """A thread that runs submitted jobs in order, so that callbacks return at once.
+class InboxClosedError(Exception):
+    """The session of an inbox was closed: its reader should return."""
 
-    The queue is bounded; when it is full the oldest job is dropped and counted, because a newer
-    sample supersedes an older one in a control loop.
+
+class Inbox:
+    """The messages of one key expression, taken by a thread of the caller's own.
+
+    Zenoh's receive thread only pushes the sample into a ring buffer (no Python, no GIL); `take`
+    blocks the reader with the GIL released until a sample is there. A Python callback handing off
+    to a worker queue costs one more GIL acquisition and thread wake-up per message, on the control
+    path (docs/benchmarks.md, "Inboxes"). A full ring drops its oldest sample: such losses, like any
+    other, show as gaps in a publisher's `seq` and are counted as `lost:<key>`.
+
+    An inbox ends with its node's session (`take` raises InboxClosedError); it is never undeclared on
+    its own, because zenoh-python aborts the process when a subscriber is undeclared while another
+    thread waits in its `recv`.
     """
 
-    def __init__(self, node: Node, name: str, maxsize: int = 256) -> None:
-        self.node, self.name = node, name
-        self._queue: queue.Queue[tuple[Callable[..., None], tuple[Any, ...]] | None] = queue.Queue(maxsize)
-        self._thread = threading.Thread(target=self._run, name=f"{node.name}-{name}", daemon=True)
-        self._thread.start()
+    def __init__(self, node: Node, key: str, capacity: int = 4096, cls: type[Message] | None = None) -> None:
+        self.node, self.key = node, key
+        self.cls = cls or message_type(key)
+        if self.cls is None:
+            raise ValueError(f"no message type for {key!r}; pass cls")
+        self._sub = node.session.declare_subscriber(key, zenoh.handlers.RingChannel(capacity))
+        self._last_seq: dict[tuple[str, str], int] = {}
 
-    def submit(self, fn: Callable[..., None], *args: Any) -> None:
-        while True:
-            try:
-                self._queue.put_nowait((fn, args))
-                return
-            except queue.Full:
-                try:
-                    self._queue.get_nowait()
-                    self.node.count(f"dropped:{self.name}")
-                except queue.Empty:
-                    pass
+    def take(self, newest_only: bool = False) -> list[tuple[str, Message]]:
+        """Wait for the next message: `[(key, msg)]`. With `newest_only`, everything else already
+        waiting comes along, reduced to the newest message per key (a measured position: only the
+        latest matters, and a burst of them must not delay what waits behind)."""
+        try:
+            samples = [self._sub.recv()]
+            if newest_only:
+                while (more := self._sub.try_recv()) is not None:
+                    samples.append(more)
+        except zenoh.ZError as exc:
+            raise InboxClosedError(self.key) from exc
+        if newest_only:
+            samples = list({str(x.key_expr): x for x in samples}.values())
+        taken = []
+        for sample in samples:
+            key = str(sample.key_expr)
+            msg = self.node.decode_sample(sample, self.cls)
+            if msg is None:
+                continue
+            if not newest_only:
+                self._count_gap(key, msg)
+            taken.append((key, msg))
+        return taken
 
-    def _run(self) -> None:
-        while (job := self._queue.get()) is not None:
-            fn, args = job
-            try:
-                fn(*args)
-            except Exception:
-                self.node.count(f"errors:{self.name}")
-                self.node.log.error("worker job failed", worker=self.name, exc_info=True)
-
-    def alive(self) -> bool:
-        return self._thread.is_alive()
-
-    def stop(self, timeout: float = 2.0) -> None:
-        with contextlib.suppress(queue.Full):
-            self._queue.put(None, timeout=timeout)
-        self._thread.join(timeout)
+    def _count_gap(self, key: str, msg: Message) -> None:
+        last = self._last_seq.get((msg.source, key))
+        self._last_seq[(msg.source, key)] = msg.seq
+        if last is not None and msg.seq > last + 1:  # a lower seq: the publisher restarted
+            self.node.count(f"lost:{key}", msg.seq - last - 1)
 
 
 def freeze_startup_objects() -> None:
@@ -188,7 +201,7 @@ class Node:
         self._counter_lock = threading.Lock()
         self.latency_us: dict[str, float] = {}
         self.health_extra: list[Callable[[], dict[str, Any]]] = []
-        # Checks that must all pass for the systemd watchdog to be pinged (e.g. worker threads alive).
+        # Checks that must all pass for the systemd watchdog to be pinged (e.g. input threads alive).
         self.watchdog_checks: list[Callable[[], bool]] = []
         self._stop = threading.Event()
         self._malformed: collections.Counter[str] = collections.Counter()
@@ -241,12 +254,9 @@ class Node:
 
         def handler(sample: zenoh.Sample) -> None:
             sample_key = str(sample.key_expr)
-            try:
-                msg = decode(cls, sample.payload.to_bytes())
-            except PayloadError as exc:
-                self._reject(sample_key, exc)
+            msg = self.decode_sample(sample, cls)
+            if msg is None:
                 return
-            self.count(f"rx:{sample_key}")
             try:
                 callback(msg, sample_key)
             except Exception:
@@ -254,6 +264,22 @@ class Node:
                 self.log.error("callback failed", key=sample_key, exc_info=True)
 
         self._subscribers.append(self.session.declare_subscriber(key, handler))
+
+    def inbox(self, key: str, capacity: int = 4096) -> Inbox:
+        """Messages on `key` for a thread of the caller's (see `Inbox`)."""
+        return Inbox(self, key, capacity)
+
+    def decode_sample(self, sample: zenoh.Sample, cls: type[Message]) -> Message | None:
+        """The typed message of a sample, counted as `rx:<key>`; None (logged, counted
+        `malformed:<key>`) for a payload that violates the schema."""
+        key = str(sample.key_expr)
+        try:
+            msg = decode(cls, sample.payload.to_bytes())
+        except PayloadError as exc:
+            self._reject(key, exc)
+            return None
+        self.count(f"rx:{key}")
+        return msg
 
     def subscribe_raw(self, key: str, callback: Callable[[zenoh.Sample], None]) -> None:
         """Undecoded samples (the recorder and `exo status` want the bytes)."""

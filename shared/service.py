@@ -1,10 +1,11 @@
 """The one runtime of the model services: a `ServiceCore` (pure logic, no I/O) driven by Zenoh.
 
-A core declares the keys it consumes and how often it wants a tick; `run_service` subscribes,
-feeds every valid message to `core.handle` on ONE worker thread (never on Zenoh's callback thread),
-calls `core.tick` at `core.tick_hz` on the same thread discipline (a lock), and publishes what
-they return. The same cores run offline (`exo replay --offline`) by feeding recorded messages in
-order: `drive_offline`. So online and offline behaviour cannot drift apart.
+A core declares the keys it consumes and how often it wants a tick; `run_service` gives each input
+key expression an inbox and a thread of its own that feeds every valid message to `core.handle`
+(never on Zenoh's receive thread), calls `core.tick` at `core.tick_hz`, one call at a time (a
+lock), and publishes what they return. The same cores run offline (`exo replay --offline`) by
+feeding recorded messages in order: `drive_offline`. So online and offline behaviour cannot drift
+apart.
 """
 
 from __future__ import annotations
@@ -18,7 +19,7 @@ import numpy as np
 
 from shared.config import Config
 from shared.messages import Message, matches, now_ns
-from shared.node import Node, Worker
+from shared.node import Inbox, InboxClosedError, Node
 
 Output = tuple[str, dict[str, Any]]  # (key, message fields without the header)
 
@@ -62,7 +63,6 @@ def run_service(core: ServiceCore, cfg: Config, duration_s: float | None = None)
     """Run `core` as the process `core.name` until SIGINT/SIGTERM or `duration_s`."""
     with Node(core.name, cfg) as node:
         lock = threading.Lock()
-        worker = Worker(node, "inputs", maxsize=4096)
         latency = LatencyStats()
         publishers: dict[str, Any] = {}
 
@@ -79,35 +79,18 @@ def run_service(core: ServiceCore, cfg: Config, duration_s: float | None = None)
                 latency.add((now_ns() - msg.stamp_ns) / 1e3)
 
         latest_only = tuple(getattr(core, "latest_only", ()))
-        pending: dict[str, Message] = {}  # newest unprocessed message per latest-only key
-        pending_lock = threading.Lock()
-
-        def apply_pending() -> None:
-            with pending_lock:
-                batch = list(pending.items())
-                pending.clear()
-            for key, msg in batch:
-                process(key, msg)
-
-        def on_latest(msg: Message, key: str) -> None:
-            with pending_lock:
-                first = not pending
-                pending[key] = msg
-            if first:
-                worker.submit(apply_pending)
-
-        def on_queued(msg: Message, key: str) -> None:
-            worker.submit(process, key, msg)
-
-        for pattern in core.inputs:
-            node.subscribe(pattern, on_latest if pattern in latest_only else on_queued)
+        readers = [threading.Thread(target=_read_inbox, name=f"{core.name}-in{i}", daemon=True,
+                                    args=(node, node.inbox(pattern), pattern in latest_only, process))
+                   for i, pattern in enumerate(core.inputs)]
+        for reader in readers:
+            reader.start()
+            node.watchdog_checks.append(reader.is_alive)
 
         def health() -> dict[str, Any]:
             node.latency_us.update(latency.summary("input_to_output"))
             return core.health()
 
         node.health_extra.append(health)
-        node.watchdog_checks.append(worker.alive)
         ticker = None
         if core.tick_hz:
             ticker = threading.Thread(target=_tick_loop, args=(core, node, lock, publish), daemon=True)
@@ -119,8 +102,21 @@ def run_service(core: ServiceCore, cfg: Config, duration_s: float | None = None)
         node.stop()
         if ticker is not None:
             ticker.join(1.0)
-        worker.stop()
-    return 0
+    return 0  # the readers end with the session (InboxClosedError)
+
+
+def _read_inbox(node: Node, inbox: Inbox, newest_only: bool, process) -> None:
+    while True:
+        try:
+            batch = inbox.take(newest_only)
+        except InboxClosedError:
+            return
+        for key, msg in batch:
+            try:
+                process(key, msg)
+            except Exception:
+                node.count("errors:inputs")
+                node.log.error("input failed", key=key, exc_info=True)
 
 
 def _tick_loop(core: ServiceCore, node: Node, lock: threading.Lock, publish) -> None:

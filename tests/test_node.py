@@ -55,22 +55,61 @@ def test_typed_messages_between_processes_and_malformed_payloads_dropped(router,
         assert child.wait(10) == 0
 
 
-def test_worker_keeps_callbacks_short_and_drops_oldest_when_full(router, cfg):
-    with Node("tester", cfg) as node:
-        from shared.node import Worker
+def test_inbox_hands_messages_to_the_readers_thread_in_order_and_counts_what_the_ring_dropped(router, cfg):
+    with Node("sender", cfg) as sender, Node("receiver", cfg) as receiver:
+        inbox = receiver.inbox(keys.GAIT_PERIOD, capacity=3)
+        pub = sender.publisher(keys.GAIT_PERIOD)
+        raw = sender.session.declare_publisher(keys.GAIT_PERIOD)
+        assert pub.wait_matched(5)
+        for i in range(8):
+            pub.put(period_s=1.0 + i / 10, std_s=0.05, prior_s=1.0, prior_std_s=0.05, speed_m_s=0.5)
+            if i == 0:
+                assert [msg.seq for _, msg in inbox.take()] == [0]
+        time.sleep(0.3)  # nobody read meanwhile: the ring kept the newest 3 of seq 1..7
+        taken = [msg.seq for _ in range(3) for _, msg in inbox.take()]
+        assert taken == [5, 6, 7]
+        assert receiver.counters[f"lost:{keys.GAIT_PERIOD}"] == 4
+        raw.put(b"{not json")
+        pub.put(period_s=2.0, std_s=0.05, prior_s=1.0, prior_std_s=0.05, speed_m_s=0.5)
+        assert [(key, msg.period_s) for key, msg in inbox.take()] == []  # the malformed one: dropped, counted
+        assert receiver.counters[f"malformed:{keys.GAIT_PERIOD}"] == 1
+        assert [msg.seq for _, msg in inbox.take()] == [8]
 
-        release = threading.Event()
-        done: list[int] = []
-        worker = Worker(node, "slow", maxsize=2)
-        worker.submit(lambda: release.wait(5))
-        time.sleep(0.05)
+
+def test_inbox_newest_only_reduces_a_backlog_to_the_newest_message_per_key(router, cfg):
+    with Node("sender", cfg) as sender, Node("receiver", cfg) as receiver:
+        inbox = receiver.inbox(keys.ALL_JOINT_STATES)
+        pubs = {j: sender.publisher(keys.joint_state("left", j)) for j in ("knee_flexion", "hip_flexion")}
+        assert all(p.wait_matched(5) for p in pubs.values())
         for i in range(5):
-            worker.submit(done.append, i)
-        release.set()
-        assert wait_for(lambda: len(done) == 2)
-        assert done == [3, 4]
-        assert node.counters["dropped:slow"] == 3
-        worker.stop()
+            for joint, pub in pubs.items():
+                pub.put(leg="left", joint=joint, position_rad=i / 10, velocity_rad_s=0.0)
+        time.sleep(0.3)
+        newest = inbox.take(newest_only=True)
+        assert sorted((key, msg.position_rad) for key, msg in newest) == [
+            (keys.joint_state("left", "hip_flexion"), 0.4), (keys.joint_state("left", "knee_flexion"), 0.4)]
+        assert not any(k.startswith("lost:") for k in receiver.counters)  # coalescing is not loss
+
+
+def test_a_reader_waiting_in_an_inbox_returns_when_its_session_closes(router, cfg):
+    from shared.node import InboxClosedError
+
+    ended = threading.Event()
+    with Node("receiver", cfg) as receiver:
+        inbox = receiver.inbox(keys.GAIT_PERIOD)
+
+        def read() -> None:
+            try:
+                inbox.take()
+            except InboxClosedError:
+                ended.set()
+
+        reader = threading.Thread(target=read, daemon=True)
+        reader.start()
+        time.sleep(0.2)
+        assert not ended.is_set()
+    reader.join(5)
+    assert ended.is_set()
 
 
 def test_start_up_objects_are_frozen_out_of_the_collector_when_the_process_is_ready(router, cfg):

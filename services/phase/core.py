@@ -5,8 +5,8 @@ sample per joint and steps that leg's estimator on every KNEE sample (the one jo
 sub-model needs), with the latest hip samples; a hip sample older than `phase.stale_after_ms`
 drops the leg to the knee-only sub-model. The estimate is published on the same call, stamped
 with the knee sample's `stamp_ns` as `input_stamp_ns` (the causal chain CAN frame → phase). The
-estimator's clock is the samples' own stamps (jitter of the worker queue does not enter the
-cadence); a knee sample that reached us later than `stale_after_ms` still steps the filter but is
+estimator's clock is the samples' own stamps (jitter of the input thread's wake-up does not
+enter the cadence); a knee sample that reached us later than `stale_after_ms` still steps the filter but is
 published invalid. A joint whose status reports a fault is ignored. `tick` (20 Hz) publishes an
 invalid estimate for a leg whose knee has gone silent, so consumers see the loss, not just silence.
 """
