@@ -104,6 +104,11 @@ def test_periodic_spline_equals_keypoint_spline_everywhere():
         np.testing.assert_allclose(fast(t), ref(t), atol=1e-12)
         np.testing.assert_allclose(fast.derivative(t), ref.derivative(t), atol=1e-9)
         assert float(fast(0.3)) == pytest.approx(float(ref(0.3)), abs=1e-12)
+        for phase in [*t[::7], *kp[:, 0], 1.0, 0.0, -1e-12, 2.25]:  # the scalar path, knots included
+            angle, slope = fast.at(float(phase))
+            assert isinstance(angle, float) and isinstance(slope, float)
+            assert angle == pytest.approx(float(fast(phase)), abs=1e-12)
+            assert slope == pytest.approx(float(fast.derivative(phase)), abs=1e-9)
     with pytest.raises(ValueError):
         spline.PeriodicSpline(np.full((12, 2), np.nan))
 

@@ -58,7 +58,8 @@ class Cycle:
         self.period_s = period_s
 
     def at(self, phase: float, t_ns: int) -> tuple[float, float]:
-        return float(self.spline(phase)), float(self.spline.derivative(phase)) / self.period_s
+        angle, slope = self.spline.at(phase)
+        return angle, slope / self.period_s
 
     def settled(self, t_ns: int) -> Cycle:
         return self

@@ -13,6 +13,7 @@ this module with it to round-off.
 
 from __future__ import annotations
 
+import bisect
 import threading
 from collections import OrderedDict
 
@@ -253,6 +254,18 @@ class PeriodicSpline:
         self.keypoints = kp
         self.x = x
         self.coef = np.stack([(m0 + m1 - 2 * delta) / h**2, (3 * delta - 2 * m0 - m1) / h, m0, y[:-1]])
+        self._x_list: list[float] = x.tolist()  # plain floats for `at`
+        self._rows: list[tuple[float, float, float, float]] = [tuple(r) for r in self.coef.T.tolist()]
+
+    def at(self, phase: float) -> tuple[float, float]:
+        """Value and d/dphase at one phase, in plain floats: the 200 Hz setpoint path, where numpy's
+        per-call overhead on scalars was most of the cost (the same numbers as `__call__` and
+        `derivative`, tested)."""
+        p = phase if 0.0 <= phase <= 1.0 else phase % 1.0
+        i = min(max(bisect.bisect_right(self._x_list, p) - 1, 0), _K - 1)
+        c3, c2, c1, c0 = self._rows[i]
+        s = p - self._x_list[i]
+        return ((c3 * s + c2) * s + c1) * s + c0, (3 * c3 * s + 2 * c2) * s + c1
 
     def _locate(self, phase: np.ndarray | float) -> tuple[np.ndarray, np.ndarray]:
         p = np.asarray(phase, dtype=float)
