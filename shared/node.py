@@ -134,7 +134,9 @@ class Inbox:
     blocks the reader with the GIL released until a sample is there. A Python callback handing off
     to a worker queue costs one more GIL acquisition and thread wake-up per message, on the control
     path (docs/benchmarks.md, "Inboxes"). A full ring drops its oldest sample: such losses, like any
-    other, show as gaps in a publisher's `seq` and are counted as `lost:<key>`.
+    other on the way, show as gaps in a publisher's `seq` and are counted as `lost:<key>` (per
+    source and key; a lower seq is taken as a restarted publisher). `take(newest_only=True)` skips
+    superseded samples without decoding them: there neither `lost:` nor `rx:` counts those.
 
     An inbox ends with its node's session (`take` raises InboxClosedError); it is never undeclared on
     its own, because zenoh-python aborts the process when a subscriber is undeclared while another
@@ -210,6 +212,7 @@ class Node:
         self._token = self.session.liveliness().declare_token(keys.alive(name))
         self._subscribers: list[zenoh.Subscriber] = []
         self._publishers: dict[str, TypedPublisher] = {}
+        self._publishers_lock = threading.Lock()
         self._health_pub = self.publisher(keys.health(name))
         self._fault_pub = self.publisher(keys.FAULT)
         self._health_thread: threading.Thread | None = None
@@ -222,9 +225,11 @@ class Node:
 
     # -- publishing ----------------------------------------------------------------------------
     def publisher(self, key: str) -> TypedPublisher:
-        if key not in self._publishers:
-            self._publishers[key] = TypedPublisher(self, key)
-        return self._publishers[key]
+        """The one publisher of `key` in this process (declared on first use, from any thread)."""
+        with self._publishers_lock:
+            if key not in self._publishers:
+                self._publishers[key] = TypedPublisher(self, key)
+            return self._publishers[key]
 
     def fault(
         self,
@@ -265,9 +270,9 @@ class Node:
 
         self._subscribers.append(self.session.declare_subscriber(key, handler))
 
-    def inbox(self, key: str, capacity: int = 4096) -> Inbox:
+    def inbox(self, key: str, capacity: int = 4096, cls: type[Message] | None = None) -> Inbox:
         """Messages on `key` for a thread of the caller's (see `Inbox`)."""
-        return Inbox(self, key, capacity)
+        return Inbox(self, key, capacity, cls)
 
     def decode_sample(self, sample: zenoh.Sample, cls: type[Message]) -> Message | None:
         """The typed message of a sample, counted as `rx:<key>`; None (logged, counted
@@ -301,7 +306,9 @@ class Node:
         for fn in self.health_extra:
             extra.update(fn())
         counters.update({k: int(v) for k, v in extra.pop("counters", {}).items()})
-        rates = {k: p.rate.rate(t) for k, p in self._publishers.items() if k not in (keys.health(self.name),)}
+        with self._publishers_lock:
+            publishers = list(self._publishers.items())
+        rates = {k: p.rate.rate(t) for k, p in publishers if k != keys.health(self.name)}
         return {
             "service": self.name,
             "state": extra.pop("state", self.state),

@@ -3,9 +3,11 @@
 A core declares the keys it consumes and how often it wants a tick; `run_service` gives each input
 key expression an inbox and a thread of its own that feeds every valid message to `core.handle`
 (never on Zenoh's receive thread), calls `core.tick` at `core.tick_hz`, one call at a time (a
-lock), and publishes what they return. The same cores run offline (`exo replay --offline`) by
-feeding recorded messages in order: `drive_offline`. So online and offline behaviour cannot drift
-apart.
+lock, which also covers publishing what they return, so outputs leave in the order computed).
+Messages of one key expression are handled in arrival order; between key expressions the order is
+that of the readers' wake-ups (a command and a phase sample a few µs apart may swap). The same cores
+run offline (`exo replay --offline`) on recorded messages in recorded order: `drive_offline`. So
+online and offline run the same logic.
 """
 
 from __future__ import annotations
@@ -29,8 +31,8 @@ class ServiceCore(Protocol):
     inputs: tuple[str, ...]  # key expressions (wildcards allowed) to subscribe to
     tick_hz: float | None  # call `tick` at this rate; None: never
     # Optional `latest_only: tuple[str, ...]`: input patterns of which only each key's newest
-    # message matters (a measured position). They are coalesced instead of queued, so a burst of
-    # them never delays the messages behind them (a phase sample on its way to a setpoint).
+    # message matters (a measured position). What waits in such an inbox is taken at once, reduced
+    # to the newest message per key: a burst costs one wake-up, not one per message.
 
     def handle(self, key: str, msg: Message, t_ns: int) -> list[Output]: ...
 
@@ -60,35 +62,40 @@ class LatencyStats:
 
 
 def run_service(core: ServiceCore, cfg: Config, duration_s: float | None = None) -> int:
-    """Run `core` as the process `core.name` until SIGINT/SIGTERM or `duration_s`."""
+    """Run `core` as the process `core.name` until SIGINT/SIGTERM or `duration_s`. Returns 1 if an
+    input reader ended while the service was running (its input would go unread: better restarted)."""
     with Node(core.name, cfg) as node:
+        # One lock around the core AND its publishing: outputs leave in the order they were computed
+        # (a period from the tick must not overtake the one from the command that replaced it).
         lock = threading.Lock()
         latency = LatencyStats()
-        publishers: dict[str, Any] = {}
+        reader_failed = threading.Event()
 
         def publish(outputs: list[Output]) -> None:
             for key, fields in outputs:
-                pub = publishers.get(key) or publishers.setdefault(key, node.publisher(key))
-                pub.put(**fields)
+                node.publisher(key).put(**fields)
 
         def process(key: str, msg: Message) -> None:
             with lock:
+                if node.stopping:
+                    return
                 outputs = core.handle(key, msg, now_ns())
-            publish(outputs)
+                publish(outputs)
             if outputs:
                 latency.add((now_ns() - msg.stamp_ns) / 1e3)
 
         latest_only = tuple(getattr(core, "latest_only", ()))
         readers = [threading.Thread(target=_read_inbox, name=f"{core.name}-in{i}", daemon=True,
-                                    args=(node, node.inbox(pattern), pattern in latest_only, process))
+                                    args=(node, node.inbox(pattern), pattern in latest_only, process, reader_failed))
                    for i, pattern in enumerate(core.inputs)]
         for reader in readers:
             reader.start()
             node.watchdog_checks.append(reader.is_alive)
 
         def health() -> dict[str, Any]:
-            node.latency_us.update(latency.summary("input_to_output"))
-            return core.health()
+            with lock:  # the core's counters change under it
+                node.latency_us.update(latency.summary("input_to_output"))
+                return core.health()
 
         node.health_extra.append(health)
         ticker = None
@@ -100,16 +107,22 @@ def run_service(core: ServiceCore, cfg: Config, duration_s: float | None = None)
         node.log.info("service running", inputs=",".join(core.inputs), tick_hz=core.tick_hz or 0)
         node.run_until_stopped(duration_s)
         node.stop()
+        with lock:  # from here on no reader or tick touches the core or publishes
+            pass
         if ticker is not None:
             ticker.join(1.0)
-    return 0  # the readers end with the session (InboxClosedError)
+    return 1 if reader_failed.is_set() else 0  # the readers end with the session (InboxClosedError)
 
 
-def _read_inbox(node: Node, inbox: Inbox, newest_only: bool, process) -> None:
+def _read_inbox(node: Node, inbox: Inbox, newest_only: bool, process, failed: threading.Event) -> None:
     while True:
         try:
             batch = inbox.take(newest_only)
         except InboxClosedError:
+            if not node.stopping:
+                failed.set()
+                node.log.error("input reader ended while running: stopping for a restart", key=inbox.key)
+                node.stop()
             return
         for key, msg in batch:
             try:
@@ -133,8 +146,9 @@ def _tick_loop(core: ServiceCore, node: Node, lock: threading.Lock, publish) -> 
             deadline = time.monotonic_ns()  # fell behind: skip, don't burst
         try:
             with lock:
-                outputs = core.tick(now_ns())
-            publish(outputs)
+                if node.stopping:
+                    return
+                publish(core.tick(now_ns()))
         except Exception:
             node.count("errors:tick")
             node.log.error("tick failed", exc_info=True)

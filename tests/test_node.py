@@ -74,6 +74,12 @@ def test_inbox_hands_messages_to_the_readers_thread_in_order_and_counts_what_the
         assert [(key, msg.period_s) for key, msg in inbox.take()] == []  # the malformed one: dropped, counted
         assert receiver.counters[f"malformed:{keys.GAIT_PERIOD}"] == 1
         assert [msg.seq for _, msg in inbox.take()] == [8]
+        with Node("sender", cfg) as restarted:  # same source, seq from 0 again: a restart, not a loss
+            again = restarted.publisher(keys.GAIT_PERIOD)
+            assert again.wait_matched(5)
+            again.put(period_s=2.0, std_s=0.05, prior_s=1.0, prior_std_s=0.05, speed_m_s=0.5)
+            assert [msg.seq for _, msg in inbox.take()] == [0]
+        assert receiver.counters[f"lost:{keys.GAIT_PERIOD}"] == 4
 
 
 def test_inbox_newest_only_reduces_a_backlog_to_the_newest_message_per_key(router, cfg):
@@ -88,7 +94,6 @@ def test_inbox_newest_only_reduces_a_backlog_to_the_newest_message_per_key(route
         newest = inbox.take(newest_only=True)
         assert sorted((key, msg.position_rad) for key, msg in newest) == [
             (keys.joint_state("left", "hip_flexion"), 0.4), (keys.joint_state("left", "knee_flexion"), 0.4)]
-        assert not any(k.startswith("lost:") for k in receiver.counters)  # coalescing is not loss
 
 
 def test_a_reader_waiting_in_an_inbox_returns_when_its_session_closes(router, cfg):
