@@ -123,6 +123,14 @@ class TypedPublisher:
         return True
 
 
+def subscribed_type(key: str, cls: type[Message] | None) -> type[Message]:
+    """The message type a subscription on `key` decodes: `cls`, else the contract's type of `key`."""
+    found = cls or message_type(key)
+    if found is None:
+        raise ValueError(f"no message type for {key!r}; pass cls")
+    return found
+
+
 class InboxClosedError(Exception):
     """The session of an inbox was closed: its reader should return."""
 
@@ -145,9 +153,7 @@ class Inbox:
 
     def __init__(self, node: Node, key: str, capacity: int = 4096, cls: type[Message] | None = None) -> None:
         self.node, self.key = node, key
-        self.cls = cls or message_type(key)
-        if self.cls is None:
-            raise ValueError(f"no message type for {key!r}; pass cls")
+        self.cls = subscribed_type(key, cls)
         self._sub = node.session.declare_subscriber(key, zenoh.handlers.RingChannel(capacity))
         self._last_seq: dict[tuple[str, str], int] = {}
 
@@ -253,9 +259,7 @@ class Node:
 
         Malformed or schema-violating payloads are logged, counted (`malformed:<key>`) and dropped.
         """
-        cls = cls or message_type(key)
-        if cls is None:
-            raise ValueError(f"no message type for {key!r}; pass cls")
+        cls = subscribed_type(key, cls)
 
         def handler(sample: zenoh.Sample) -> None:
             sample_key = str(sample.key_expr)
