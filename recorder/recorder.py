@@ -13,6 +13,7 @@ could not write (`lost`) and retries a new file every `RETRY_S` seconds.
 from __future__ import annotations
 
 import contextlib
+import ctypes
 import signal
 import subprocess
 import sys
@@ -37,6 +38,14 @@ REPORT_S = 1.0  # at most one drop/loss fault per this interval
 IDLE_SLEEP_S = 0.005
 GIL_SWITCH_S = 0.0005  # default 5 ms: long enough for Zenoh's buffers to overflow at 20 kmsg/s
 BATCH = 512  # messages the writer takes from the queue at once
+TRIM_BACKLOG_BYTES = 4 * 1024 * 1024  # a drained backlog above this hands its freed memory back (see _run)
+
+
+def _release_free_memory() -> None:
+    """glibc keeps the heap a drained backlog grew to (fragmented by the bytes still alive in it);
+    malloc_trim returns its free pages to the OS, so the RSS falls back after a burst."""
+    with contextlib.suppress(OSError, AttributeError):
+        ctypes.CDLL(None).malloc_trim(0)
 
 
 def git_commit() -> str:
@@ -169,12 +178,17 @@ class Recorder:
             self._io_failed("open", exc)
 
     def _run(self) -> None:
-        queue, next_check = self._queue, 0.0
+        queue, next_check, backlog = self._queue, 0.0, 0
         while True:
+            backlog = max(backlog, queue.bytes)
             batch = queue.take(BATCH)
             if not batch:
                 if self._done.is_set():
                     return
+                if backlog > TRIM_BACKLOG_BYTES:
+                    _release_free_memory()
+                    self.node.count("memory_trims")
+                    backlog = 0
                 self._housekeeping(time.monotonic())
                 time.sleep(IDLE_SLEEP_S)
                 continue

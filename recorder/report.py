@@ -416,7 +416,12 @@ def plot_tracking(rec: Recording, out_dir: Path) -> str | None:
     if not any(len(t) for t, _ in errors.values()):
         return None
     width = bin_width(rec)
+    # Only the replaying simulator publishes the true phase: there the joints play a recorded person.
+    replayed = rec.get(keys.sim_phase("left")) is not None
+    meaning = ("replay: the controller's mismatch with the recorded person" if replayed
+               else "closed loop: the drives' lag behind the setpoints")
     fig, axes = plt.subplots(len(keys.JOINTS), 1, figsize=(13, 7), sharex=True, squeeze=False, layout="constrained")
+    fig.suptitle(f"tracking error ({meaning})", fontsize=10)
     for row, joint in enumerate(keys.JOINTS):
         ax = axes[row][0]
         for leg in keys.LEGS:

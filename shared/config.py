@@ -61,6 +61,9 @@ class TrajectoryConfig(_Section):
     blend_s: float
     samples: int
     stale_after_ms: float = 50.0
+    phase_deadband: Annotated[float, msgspec.Meta(ge=0.0, le=0.25)] = 0.08
+    phase_correction_per_s: Annotated[float, msgspec.Meta(ge=0.0, le=0.5)] = 0.1
+    unlocked_max_periods: Annotated[float, msgspec.Meta(gt=0.0)] = 4.0
 
 
 class PhaseConfig(_Section):
@@ -136,6 +139,10 @@ class SimConfig(_Section):
     subject: str
     speed_m_s: float
     seed: int
+    drive_tau_s: Annotated[float, msgspec.Meta(gt=0.0, le=1.0)] = 0.03
+    encoder_noise_deg: Annotated[float, msgspec.Meta(ge=0.0)] = 0.02
+    encoder_resolution_deg: Annotated[float, msgspec.Meta(ge=0.0)] = 0.022
+    zero_offset_deg: dict[str, float] = {}
 
 
 class RecordConfig(_Section):

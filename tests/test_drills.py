@@ -2,7 +2,8 @@
 
 One `exo up --record` session (router, recorder, bridge, period, phase and trajectory as real processes,
 private Zenoh port, private udp_multicast CAN port). The six simulated PCBs run in this process
-(`PcbSimulator` replaying a real gait cycle on the same bus, announcing the pilot like `exo sim pcb`),
+(`PcbSimulator` in the closed loop — the drives follow the setpoints — on the same bus, announcing
+the pilot like `exo sim pcb`),
 so that CAN faults start and stop exactly when a drill says. A tap on the bus keeps every setpoint frame.
 The drills run one after another, each waiting for recovery before the next; then the system is stopped
 and each drill is judged from the recording (`exo/can/tx`, `exo/fault`, `exo/health/*`):
@@ -158,7 +159,9 @@ class Walk:
         sim_bus = open_bus(cfg.can)
         self.buses.append(sim_bus)
         with threads_started_realtime(cfg.scheduling.realtime_priority):  # like `exo up --sim`'s simulator
-            self.sim = PcbSimulator(cfg, sim_bus, "replay", ReplayMotion(self.cycle), [], sim_node).start()
+            # The closed loop (cfg.sim.mode, `track` by default): the drives follow what reaches them.
+            replay = ReplayMotion(self.cycle) if cfg.sim.mode == "replay" else None
+            self.sim = PcbSimulator(cfg, sim_bus, cfg.sim.mode, replay, [], sim_node).start()
         self.profile_pub = sim_node.publisher(keys.PILOT_PROFILE)
         self.command_pub = sim_node.publisher(keys.PILOT_COMMAND)
         threading.Thread(target=self._announce, daemon=True).start()

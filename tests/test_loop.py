@@ -98,8 +98,9 @@ def online_phase_rmse_pct(recorded, leg: str, period_s: float, skip_s: float = 4
 def test_up_sim_records_the_whole_loop_walking(loop_overrides, tmp_path):
     rec = tmp_path / "run.mcap"
     duration = 20.0
-    proc = subprocess.run(exo_cmd(*set_args(loop_overrides), "up", "--sim", "--duration", str(duration),
-                                  "--record", str(rec)), capture_output=True, text=True, timeout=240)
+    # replay: the phase is scored against the simulator's truth (the recorded gait's)
+    proc = subprocess.run(exo_cmd(*set_args(loop_overrides), "up", "--sim", "--sim-mode", "replay", "--duration",
+                                  str(duration), "--record", str(rec)), capture_output=True, text=True, timeout=240)
     assert proc.returncode == 0, proc.stderr[-3000:]
     messages, scan = read_all(rec)
     assert scan.complete
@@ -184,8 +185,8 @@ def timeline(mine: list[tuple[int, str]], around_ns: int, span_ms: float = 400.0
 
 def test_killed_service_is_held_restarted_and_walking_resumes(loop_overrides, tmp_path):
     rec = tmp_path / "kill.mcap"
-    up = subprocess.Popen(exo_cmd(*set_args(loop_overrides), "up", "--sim", "--record", str(rec)),
-                          stderr=subprocess.PIPE, text=True)
+    up = subprocess.Popen(exo_cmd(*set_args(loop_overrides), "up", "--sim", "--sim-mode", "replay", "--record",
+                                  str(rec)), stderr=subprocess.PIPE, text=True)
     log = StderrLog(up)
     try:
         log.wait_for("all processes alive")

@@ -12,6 +12,7 @@ import time
 
 import pytest
 from conftest import SCHREIBER, exo_cmd, needs_data, run_exo, set_args, wait_for
+from helpers.continuity import jumps, stalls
 from helpers.stderr_log import StderrLog
 
 from recorder.reader import read_all
@@ -97,3 +98,14 @@ def test_commands_stick_estop_latches_and_nothing_walks_without_a_walk_command(o
     final = bridge[-1][1]
     assert final.get("setpoint_timeouts", 0) == before.get("setpoint_timeouts", 0), "a timeout at the clean stop"
     assert final.get("setpoint_streams_ended", 0) >= 6
+    # The closed loop (the default) through every hold and release: the trajectory never jumps, the
+    # bridge limits a step only where the control process stalled (a loaded machine), no cycle fell
+    # back to the population mean, and the joints really stood still.
+    assert not jumps(messages, cfg), jumps(messages, cfg)[:5]
+    assert final.get("step_limited", 0) == 0 or stalls(messages) > 0, final
+    assert final.get("clamped", 0) == 0, final
+    cycles = [json.loads(m.data) for m in messages if m.key.startswith("exo/trajectory/")]
+    assert cycles and not [c for c in cycles if c["fallback"]], "a cycle fell back to the population mean"
+    resting = [abs(json.loads(m.data)["velocity_rad_s"]) for m in messages if m.key.endswith("/state")
+               and t_release + 1e9 < m.log_time_ns < t_walk]
+    assert resting and max(resting) < 0.05, f"joints moved while standing: {max(resting):.3f} rad/s"

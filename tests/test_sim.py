@@ -2,6 +2,7 @@
 
 import itertools
 import math
+import random
 import time
 import uuid
 
@@ -129,7 +130,7 @@ def test_track_mode_follows_setpoints_and_stops(vcfg, bus_pair):
         frozen = knee()
         obs_bus.send(protocol.encode_setpoint(node, 0.2, 0.0, "track", 40, lim))
         time.sleep(0.1)
-        assert knee() == pytest.approx(frozen, abs=1e-3)
+        assert knee() == pytest.approx(frozen, abs=3e-3)  # the same pose, two encoder readings (noise)
         assert observer.of(FrameKind.STATE, {node})[-1].frame.signals["status"] & STATUS_HOLDING
         assert observer.of(FrameKind.HEARTBEAT, {node})[-1].frame.signals["pcb_state"] == protocol.PCB_STATES["stopped"]
         obs_bus.send(protocol.encode_stop("release", 1))
@@ -192,3 +193,28 @@ def test_exo_sim_pcb_process_announces_the_replayed_pilot(router, cfg, overrides
                 child.kill()
     assert profiles and profiles[0].age_years == 54.0 and profiles[0].sex == "F" and profiles[0].source == "sim"
     assert commands and commands[0].mode == "walk" and commands[0].speed_m_s == pytest.approx(0.90, abs=0.02)
+
+
+def test_drive_saturates_velocity_and_acceleration_and_reads_through_an_offset_encoder():
+    from bridge_can.sim.motion import TrackMotion
+    from shared.config import load_config
+
+    lim = load_config(environ={}).limits("knee_flexion")
+    offset, resolution = math.radians(2.0), math.radians(0.022)
+    drive = TrackMotion(lim, 0.03, offset, math.radians(0.02), resolution, random.Random(1))
+    assert drive.position_rad == pytest.approx(offset)  # standing upright reads the zero offset
+    drive.target_rad = lim.position_max_rad + offset  # a far step: saturation, never beyond the range
+    velocities = []
+    for _ in range(1000):
+        drive.step(0.002)
+        velocities.append(drive.velocity_rad_s)
+    accel = np.diff([0.0, *velocities]) / 0.002
+    assert max(velocities) == pytest.approx(lim.velocity_max_rad_s)
+    assert accel.max() <= lim.acceleration_max_rad_s2 * (1 + 1e-9)
+    assert drive.joint_rad <= lim.position_max_rad and drive.position_rad == pytest.approx(drive.target_rad, abs=1e-6)
+    readings = np.array([drive.read() for _ in range(2000)])
+    assert np.allclose(readings / resolution, np.round(readings / resolution))  # quantised
+    assert readings.std() == pytest.approx(math.radians(0.02), rel=0.2) and readings.mean() == pytest.approx(
+        drive.position_rad, abs=resolution)
+    drive.freeze()
+    assert drive.velocity_rad_s == 0.0 and drive.target_rad == drive.position_rad

@@ -40,6 +40,10 @@ def test_up_sim_duration_exits_zero_and_leaves_no_process(overrides, tmp_path):
         capture_output=True, text=True, timeout=180,
     )
     assert proc.returncode == 0, proc.stderr[-3000:]
+    # A nominal run (the closed loop, walking from rest, a clean stop) is silent: a warning here would
+    # teach the team to ignore warnings (issue 20).
+    loud = [line for line in proc.stderr.splitlines() if "level=WARNING" in line or "level=ERROR" in line]
+    assert not loud, "\n".join(loud[:10])
     pids = started_pids(proc.stderr)
     assert pids and pids[0][0] == "router"
     time.sleep(0.2)

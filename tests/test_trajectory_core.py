@@ -43,6 +43,8 @@ class Rig:
         self.t = 10_000 * MS
         self.phase = {leg: 0.1 if leg == "left" else 0.6 for leg in LEGS}
         self.cycle = {leg: 0 for leg in LEGS}
+        self.valid = True  # what the phase messages say (False: a standing pilot, the estimator not locked)
+        self.velocity = 0.0  # what the joint states say, rad/s
         self.outputs: list[tuple[int, str, dict]] = []
 
     def send(self, key: str, msg) -> None:
@@ -65,10 +67,10 @@ class Rig:
                 for joint in JOINTS:
                     self.send(keys.joint_state(leg, joint), JointState(
                         **header(self.t), leg=leg, joint=joint, position_rad=self.angle(joint, self.phase[leg]),
-                        velocity_rad_s=0.0))
+                        velocity_rad_s=self.velocity))
             if phases:
                 self.send(keys.gait_phase(leg), GaitPhase(**header(self.t), leg=leg, phase=self.phase[leg],
-                                                          uncertainty=0.01, valid=True, cycle=self.cycle[leg]))
+                                                          uncertainty=0.01, valid=self.valid, cycle=self.cycle[leg]))
 
     def step(self, dt_ms: float = 5.0, **feed) -> list[tuple[str, dict]]:
         self.t += int(dt_ms * MS)
@@ -185,8 +187,8 @@ def test_setpoint_is_the_trajectory_at_extrapolated_phase_plus_lookahead(model_d
 
 
 def test_phase_is_extrapolated_and_aged_from_its_input_sample(model_dir):
-    """A phase published 12 ms after its knee sample arrived is the phase of that arrival: setpoints
-    extrapolate from there (no lag by the phase service's latency) and its age counts from there."""
+    """A phase published 12 ms after its knee sample arrived is the phase of that arrival: it is
+    extrapolated from there (no lag by the phase service's latency) and its age counts from there."""
     cfg = load_config(environ={})
     core = TrajectoryCore(cfg, model_dir)
     rig = Rig(core)
@@ -194,20 +196,15 @@ def test_phase_is_extrapolated_and_aged_from_its_input_sample(model_dir):
     rig.feed()
     for _ in range(220):
         rig.step()
-    key = keys.trajectory("right", "hip_flexion")
-    traj = [f for _, k, f in rig.outputs if k == key][-1]
-    spline = KeypointSpline(np.column_stack([traj["knot_phase"], traj["knot_angle_rad"]]))
     rig.t += 5 * MS
     measured_at = rig.t - 12 * MS
     phase = 0.4
-    out = setpoints(core.handle(keys.gait_phase("right"), GaitPhase(
+    core.handle(keys.gait_phase("right"), GaitPhase(
         **header(rig.t), leg="right", phase=phase, uncertainty=0.01, valid=True, cycle=rig.cycle["right"],
-        input_stamp_ns=measured_at), rig.t))
-    f = out[keys.joint_setpoint("right", "hip_flexion")]
-    expected = (phase + 0.012 / PERIOD + cfg.trajectory.lookahead_s / PERIOD) % 1.0
-    assert f["position_rad"] == pytest.approx(float(spline(expected)), abs=1e-9)
+        input_stamp_ns=measured_at), rig.t)
+    assert core._estimate_now("right", rig.t) == pytest.approx((phase + 0.012 / PERIOD) % 1.0, abs=1e-12)
     stale_at = measured_at + int(cfg.trajectory.stale_after_ms * MS) + MS  # 39 ms after it was published
-    assert core._phase_now("right", stale_at) is None
+    assert core._estimate_now("right", stale_at) is None and core._phase_now("right", stale_at) is None
 
 
 SAMPLE_SPACINGS_MS = {
@@ -374,3 +371,173 @@ def test_service_refuses_to_start_without_its_model(overrides, tmp_path):
     result = run_exo(*set_args({**overrides, "models.dir": str(tmp_path)}), "service", "trajectory", "--duration", "5")
     assert result.returncode == 2
     assert "cannot start" in result.stderr and "trajectory.pt" in result.stderr
+
+
+# --- gait initiation: the phase clock (closed loop: a pilot standing still gives no valid phase) ---
+def test_walk_from_standing_starts_on_the_phase_clock_without_a_valid_estimate(model_dir):
+    cfg = load_config(environ={})
+    core = TrajectoryCore(cfg, model_dir)
+    rig = Rig(core)
+    rig.valid = False  # standing: the estimator says invalid on every sample
+    rig.start(mode="stand")
+    rig.feed()
+    hold = setpoints(rig.step())
+    assert all(f["mode"] == "hold" for f in hold.values())
+    rig.send(keys.PILOT_COMMAND, WalkCommand(**header(rig.t), mode="walk", speed_m_s=0.8))
+    first = setpoints(rig.step())
+    t_start = rig.t  # the first phase sample after the command starts the clocks
+    assert len(first) == 6 and all(f["mode"] == "track" for f in first.values()), "walking must start at once"
+    for key, f in first.items():
+        assert abs(f["position_rad"] - hold[key]["position_rad"]) < math.radians(1.0), "walking must start smoothly"
+    assert core.legs["left"].clock == 0.0 and core.legs["right"].clock == 0.5
+    prev, wraps = first, 0
+    for _ in range(int(2.5 * PERIOD / 0.005)):  # 2.5 cycles, the estimate never valid (< unlocked_max_periods)
+        before = core.legs["left"].clock
+        out = setpoints(rig.step())
+        wraps += core.legs["left"].clock < before
+        assert len(out) == 6 and all(f["mode"] == "track" for f in out.values())
+        assert within_limits(core, list(out.items()))
+        for key, f in out.items():
+            assert abs(f["position_rad"] - prev[key]["position_rad"]) < core.limits[f["joint"]].velocity_max * 0.0075
+        prev = out
+    assert wraps == 2 and core.legs["left"].clock == pytest.approx(((rig.t - t_start) / 1e9 / PERIOD) % 1.0, abs=1e-6)
+    cycles = [k for _t, k, _f in rig.outputs if k == keys.trajectory("left", "knee_flexion")]
+    assert len(cycles) == 3, "one cycle at the start, one per clock wrap"
+
+
+def test_clock_hands_over_to_the_estimate_at_a_bounded_rate_never_backwards(model_dir):
+    cfg = load_config(environ={})
+    tc = cfg.trajectory
+    core = TrajectoryCore(cfg, model_dir)
+    rig = Rig(core)
+    rig.valid = False
+    rig.start(mode="stand")
+    rig.feed()
+    rig.step()
+    rig.send(keys.PILOT_COMMAND, WalkCommand(**header(rig.t), mode="walk", speed_m_s=0.8))
+    rig.step()
+    # the estimator locks 0.3 cycles ahead of the clock (the rig's phase: 0.1 / 0.6 at the start)
+    for leg in LEGS:
+        rig.phase[leg] = (core.legs[leg].clock + 0.3) % 1.0
+    rig.valid = True
+    errors = []
+    for _ in range(int(4.0 / 0.005)):
+        before = core.legs["left"].clock
+        out = setpoints(rig.step())
+        assert len(out) == 6 and all(f["mode"] == "track" for f in out.values())
+        advance = (core.legs["left"].clock - before) % 1.0
+        assert 0.0 <= advance <= 0.005 / PERIOD + tc.phase_correction_per_s * 0.005 + 1e-9, "bounded, forwards"
+        errors.append(((rig.phase["left"] - core.legs["left"].clock + 0.5) % 1.0) - 0.5)
+    assert errors[0] == pytest.approx(0.3, abs=0.01)
+    # corrected at the bounded rate down to the deadband, then left alone (runs free at 1 / period)
+    assert errors[int(1.0 / 0.005)] == pytest.approx(0.3 - tc.phase_correction_per_s, abs=0.01)
+    assert errors[-1] == pytest.approx(tc.phase_deadband, abs=1e-6)
+    # inside the deadband the clock ignores the estimate: a closed loop's lag does not slow it down
+    for leg in LEGS:
+        rig.phase[leg] = (core.legs[leg].clock - 0.03) % 1.0
+    clock0 = core.legs["left"].clock
+    for _ in range(100):
+        rig.step()
+    assert core.legs["left"].clock == pytest.approx((clock0 + 0.5 / PERIOD) % 1.0, abs=1e-6)
+
+
+def test_no_valid_estimate_for_too_long_holds_until_one_comes(model_dir):
+    cfg = load_config(environ={})
+    core = TrajectoryCore(cfg, model_dir)
+    rig = Rig(core)
+    rig.valid = False
+    rig.start(mode="stand")
+    rig.feed()
+    rig.step()
+    rig.send(keys.PILOT_COMMAND, WalkCommand(**header(rig.t), mode="walk", speed_m_s=0.8))
+    limit_steps = int(cfg.trajectory.unlocked_max_periods * PERIOD / 0.005)
+    for _ in range(limit_steps + 2):
+        out = setpoints(rig.step())
+    assert all(f["mode"] == "hold" for f in out.values()) and core.counters["hold:unlocked"] > 0
+    held = {k: f["position_rad"] for k, f in out.items()}
+    for _ in range(40):  # still invalid: it stays on the hold, no step
+        out = setpoints(rig.step())
+        assert all(f["mode"] == "hold" and f["position_rad"] == held.setdefault(k, f["position_rad"])
+                   for k, f in out.items())
+    rig.valid = True
+    for _ in range(3):
+        out = setpoints(rig.step())
+    assert all(f["mode"] == "track" for f in out.values()), "a valid estimate resumes walking"
+
+
+def test_stand_and_estop_from_walking_hold_where_the_setpoints_were(model_dir):
+    cfg = load_config(environ={})
+    core = TrajectoryCore(cfg, model_dir)
+    rig = Rig(core)
+    rig.start()
+    rig.feed()
+    for _ in range(200):
+        last = setpoints(rig.step())
+    rig.send(keys.PILOT_COMMAND, WalkCommand(**header(rig.t), mode="stand", speed_m_s=0.8))
+    held = setpoints(rig.step())
+    for key, f in held.items():  # the pose commanded last, not the measured one (which lags it): no step
+        assert f["mode"] == "hold"
+        assert f["position_rad"] == pytest.approx(core.limits[f["joint"]].target(last[key]["position_rad"]))
+    rig.send(keys.PILOT_COMMAND, WalkCommand(**header(rig.t), mode="estop"))
+    assert rig.step() == []
+    rig.send(keys.PILOT_COMMAND, WalkCommand(**header(rig.t), mode="stand"))
+    out = setpoints(rig.step())  # released: a hold where each joint is measured now
+    for (leg, joint) in ALL_JOINTS:
+        f = out[keys.joint_setpoint(leg, joint)]
+        assert f["mode"] == "hold"
+        assert f["position_rad"] == pytest.approx(core.limits[joint].target(rig.angle(joint, rig.phase[leg])))
+
+
+def test_a_moving_leg_without_a_valid_estimate_holds_instead_of_guessing_its_phase(model_dir):
+    """A walk command while the legs move (a pilot already walking, a phase service restarting under
+    a walking pilot) does not start the clock at 0 / 0.5 against them: it waits for the estimate."""
+    core = TrajectoryCore(load_config(environ={}), model_dir)
+    rig = Rig(core)
+    rig.valid, rig.velocity = False, 1.0
+    rig.start()
+    rig.feed()
+    for _ in range(20):
+        out = setpoints(rig.step())
+        assert all(f["mode"] == "hold" for f in out.values())
+    assert core.counters["hold:moving_without_phase"] > 0 and core.legs["left"].clock is None
+    rig.valid = True
+    for _ in range(3):
+        out = setpoints(rig.step())
+    assert all(f["mode"] == "track" for f in out.values())
+    assert core.legs["left"].clock == pytest.approx(rig.phase["left"], abs=1e-9), "the clock starts on the estimate"
+
+
+def _cycle_at(fields: dict, phase: float) -> float:
+    return float(np.interp(phase, fields["phase"], fields["position_rad"]))
+
+
+def test_cycles_after_a_start_from_rest_or_a_speed_change_anchor_to_the_gait_not_the_pose(model_dir):
+    """A held pose, or the old speed's gait, is not a point of the new gait: until the clock wraps, the
+    cycles pass through the population's gait at the clock's phase (the blend connects them); from
+    the wrap on they are anchored where the joints are."""
+    cfg = load_config(environ={})
+    core = TrajectoryCore(cfg, model_dir)
+    rig = Rig(core)
+    rig.valid = False
+    rig.start(mode="stand")
+    rig.feed()
+    rig.step()
+    rig.send(keys.PILOT_COMMAND, WalkCommand(**header(rig.t), mode="walk", speed_m_s=0.8))
+    rig.step()
+    first = {f["joint"]: f for _t, k, f in rig.outputs if k.startswith("exo/trajectory/left/")}
+    assert len(first) == 3 and core.legs["left"].gait_anchor
+    for joint, f in first.items():
+        assert _cycle_at(f, 0.0) == pytest.approx(core._gait_angle(joint, 0.8, 0.0), abs=math.radians(1.0)), joint
+
+    n = len(rig.outputs)
+    rig.send(keys.PILOT_COMMAND, WalkCommand(**header(rig.t), mode="walk", speed_m_s=1.2))
+    rig.step()
+    clock = core.legs["left"].clock
+    changed = {f["joint"]: f for _t, k, f in rig.outputs[n:] if k.startswith("exo/trajectory/left/")}
+    assert len(changed) == 3 and not any(f["fallback"] for f in changed.values())
+    for joint, f in changed.items():
+        assert _cycle_at(f, clock) == pytest.approx(core._gait_angle(joint, 1.2, clock), abs=math.radians(1.0)), joint
+
+    for _ in range(int(1.1 * PERIOD / 0.005)):  # past the wrap
+        rig.step()
+    assert not core.legs["left"].gait_anchor, "after the wrap, cycles anchor where the joints are"

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+import random
 from dataclasses import dataclass
 
 import numpy as np
@@ -123,17 +124,43 @@ class ReplayMotion:
 
 
 class TrackMotion:
-    """One joint's actuator: a first-order lag towards the commanded position, speed-limited."""
+    """One joint's drive, servoing its own encoder to the commanded position: a first-order lag of
+    `tau_s` (bandwidth 1 / (2π tau)), saturated at the joint's velocity and acceleration limits,
+    stopped by the joint's range. The encoder reads the joint plus a zero offset (the drive's zero is
+    not the anatomical one), with white noise and quantisation; positions in and out are encoder ones."""
 
-    def __init__(self, limits: JointLimits, tau_s: float = ACTUATOR_TAU_S) -> None:
-        start = min(max(0.0, limits.position_min_rad), limits.position_max_rad)
-        self.position_rad, self.velocity_rad_s, self.target_rad = start, 0.0, start
+    def __init__(self, limits: JointLimits, tau_s: float = ACTUATOR_TAU_S, zero_offset_rad: float = 0.0,
+                 noise_rad: float = 0.0, resolution_rad: float = 0.0, rng: random.Random | None = None) -> None:
+        self.joint_rad = min(max(0.0, limits.position_min_rad), limits.position_max_rad)  # standing upright
+        self.offset_rad, self.noise_rad, self.resolution_rad = zero_offset_rad, noise_rad, resolution_rad
+        self.velocity_rad_s = 0.0
+        self.target_rad = self.position_rad
         self.limits, self.tau_s = limits, tau_s
+        self.rng = rng or random.Random(0)
+
+    @property
+    def position_rad(self) -> float:
+        """Where the drive's encoder is, without noise (what a stop freezes)."""
+        return self.joint_rad + self.offset_rad
+
+    def read(self) -> float:
+        """One encoder reading."""
+        value = self.position_rad + (self.rng.gauss(0.0, self.noise_rad) if self.noise_rad > 0 else 0.0)
+        return round(value / self.resolution_rad) * self.resolution_rad if self.resolution_rad > 0 else value
 
     def step(self, dt_s: float) -> None:
+        if dt_s <= 0:
+            return
+        lim = self.limits
         alpha = 1.0 - math.exp(-dt_s / self.tau_s)
-        move = (self.target_rad - self.position_rad) * alpha
-        vmax = self.limits.velocity_max_rad_s * dt_s
-        move = min(max(move, -vmax), vmax)
-        self.position_rad += move
-        self.velocity_rad_s = move / dt_s
+        wanted = (self.target_rad - self.position_rad) * alpha / dt_s
+        wanted = min(max(wanted, -lim.velocity_max_rad_s), lim.velocity_max_rad_s)
+        dv = lim.acceleration_max_rad_s2 * dt_s
+        velocity = min(max(wanted, self.velocity_rad_s - dv), self.velocity_rad_s + dv)
+        moved = min(max(self.joint_rad + velocity * dt_s, lim.position_min_rad), lim.position_max_rad)
+        self.velocity_rad_s = (moved - self.joint_rad) / dt_s
+        self.joint_rad = moved
+
+    def freeze(self) -> None:
+        """A stop: the drive holds where it is."""
+        self.target_rad, self.velocity_rad_s = self.position_rad, 0.0

@@ -3,6 +3,7 @@ sent together: low CPU on a shared machine, no drift thanks to absolute deadline
 
 from __future__ import annotations
 
+import math
 import random
 import threading
 import time
@@ -41,6 +42,16 @@ class SimJoint:
     delayed: list[tuple[float, can.Message]] = field(default_factory=list)
 
 
+def drive(cfg: Config, leg: Leg, joint: JointName, rng: random.Random) -> TrackMotion:
+    """The joint's simulated drive as configured in [sim]."""
+    sim = cfg.sim
+    unknown = set(sim.zero_offset_deg) - {f"{lg}_{jt}" for lg, jt in keys.ALL_JOINTS}
+    if unknown:
+        raise ValueError(f"sim.zero_offset_deg: unknown joints {sorted(unknown)} (use e.g. left_knee_flexion)")
+    return TrackMotion(cfg.limits(joint), sim.drive_tau_s, math.radians(sim.zero_offset_deg.get(f"{leg}_{joint}", 0.0)),
+                       math.radians(sim.encoder_noise_deg), math.radians(sim.encoder_resolution_deg), rng)
+
+
 class SimListener(can.Listener):
     def __init__(self, sim: PcbSimulator) -> None:
         self.sim = sim
@@ -58,8 +69,9 @@ class SimListener(can.Listener):
 
 
 class PcbSimulator:
-    """`mode` replay: joints play `replay`; track: they follow setpoint frames. A stop frame freezes
-    every joint (the replay clock pauses) until a release frame."""
+    """`mode` replay: joints play `replay`; track: each joint's drive (`drive`) follows the setpoint
+    frames. A stop frame freezes every joint (the replay clock pauses, the drives hold) until a release
+    frame."""
 
     def __init__(self, cfg: Config, bus: can.BusABC, mode: str = "replay", replay: ReplayMotion | None = None,
                  faults: list[FaultSpec] | tuple[FaultSpec, ...] = (), node: Node | None = None) -> None:
@@ -68,8 +80,9 @@ class PcbSimulator:
         self.cfg, self.bus, self.mode, self.replay, self.node = cfg, bus, mode, replay, node
         self.faults = FaultInjector(faults, seed=cfg.sim.seed)
         self.rng = random.Random(cfg.sim.seed)
+        noise = random.Random(cfg.sim.seed + 1)  # the encoders' own: fault draws stay as they were
         self.joints = [SimJoint(leg, joint, cfg.limits(joint).node_id(leg), cfg.limits(joint),
-                                TrackMotion(cfg.limits(joint))) for leg, joint in keys.ALL_JOINTS]
+                                drive(cfg, leg, joint, noise)) for leg, joint in keys.ALL_JOINTS]
         self.by_node = {j.node: j for j in self.joints}
         self.counts: dict[str, int] = dict.fromkeys(
             ("frames_out", "setpoints_in", "rx_invalid", "rx_unsafe", "rx_counter_errors", "stops", "rx_errors",
@@ -125,7 +138,7 @@ class PcbSimulator:
             with self._lock:
                 self.stopped = frame.signals["command"] == protocol.STOP_COMMANDS["stop"]
                 for j in self.joints:
-                    j.actuator.target_rad = j.actuator.position_rad
+                    j.actuator.freeze()
             self.counts["stops"] += 1
         elif frame.kind is FrameKind.SETPOINT and frame.node in self.by_node:
             self._on_setpoint(self.by_node[frame.node], frame.signals)
@@ -179,7 +192,7 @@ class PcbSimulator:
             if self.stopped:
                 velocity = 0.0
         else:
-            position, velocity = j.actuator.position_rad, j.actuator.velocity_rad_s
+            position, velocity = j.actuator.read(), j.actuator.velocity_rad_s
         status = STATUS_HOLDING if (self.stopped or j.holding) else 0
         fault = self.faults.active("status", j.node, now)
         if fault is not None:

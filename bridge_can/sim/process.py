@@ -1,6 +1,9 @@
-"""The simulator process (`exo sim pcb`): PCBs on the configured bus, the replayed pilot announced.
+"""The simulator process (`exo sim pcb`): PCBs on the configured bus, the simulated pilot announced.
 
-The replayed subject's profile and speed are announced ONCE, at start (the router keeps them for the
+In both modes the simulated pilot is a subject of the stride tables (a synthetic walker where none
+exist); replay plays its gait, track only takes its profile and speed.
+
+Its profile and speed are announced ONCE, at start (the router keeps them for the
 services that start later: keys.LATCHED). A pilot command or profile given afterwards wins and stays
 until the next one; `--no-announce` leaves the pilot to the operator (the loop starts standing)."""
 
@@ -26,15 +29,13 @@ def run(cfg: Config, duration_s: float | None = None, mode: str | None = None, s
     specs = [FaultSpec.parse(f) for f in faults or []]
     with Node("sim", cfg) as node:
         node.install_signal_handlers()
-        replay = None
-        if mode == "replay":
-            df, synthetic = load_replay_table(cfg)
-            cycle = select_cycle(df, subject if subject is not None else cfg.sim.subject,
-                                 speed_m_s if speed_m_s is not None else cfg.sim.speed_m_s, synthetic)
-            replay = ReplayMotion(cycle)
-            node.log.info("replaying", subject=cycle.subject_key, speed_m_s=round(cycle.speed_m_s, 3),
-                          stride_time_s=cycle.stride_time_s, synthetic=synthetic)
-            profile = profile or cycle.profile
+        df, synthetic = load_replay_table(cfg)
+        cycle = select_cycle(df, subject if subject is not None else cfg.sim.subject,
+                             speed_m_s if speed_m_s is not None else cfg.sim.speed_m_s, synthetic)
+        replay = ReplayMotion(cycle) if mode == "replay" else None
+        node.log.info("replaying" if replay else "tracking setpoints", subject=cycle.subject_key,
+                      speed_m_s=round(cycle.speed_m_s, 3), stride_time_s=cycle.stride_time_s, synthetic=synthetic)
+        profile = profile or cycle.profile
         bus = open_bus(cfg.can)
         sim = PcbSimulator(cfg, bus, mode, replay, specs, node)
         node.health_extra.append(lambda: {"counters": dict(sim.counts, ticks=sim._timer.ticks,
@@ -45,10 +46,10 @@ def run(cfg: Config, duration_s: float | None = None, mode: str | None = None, s
         def announce_pilot() -> None:
             if profile is not None and profile_pub.wait_matched(ANNOUNCE_MATCH_S):
                 profile_pub.put(**profile)
-            if replay is not None and math.isfinite(replay.cycle.speed_m_s) and command_pub.wait_matched(
-                    ANNOUNCE_MATCH_S):
-                command_pub.put(mode="walk", speed_m_s=min(max(replay.cycle.speed_m_s, 0.0), 3.0))
-            node.log.info("pilot announced once", profile=profile is not None, walk=replay is not None)
+            walk = math.isfinite(cycle.speed_m_s)
+            if walk and command_pub.wait_matched(ANNOUNCE_MATCH_S):
+                command_pub.put(mode="walk", speed_m_s=min(max(cycle.speed_m_s, 0.0), 3.0))
+            node.log.info("pilot announced once", profile=profile is not None, walk=walk)
 
         sim.start()
         try:

@@ -14,7 +14,10 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--duration", type=float, metavar="SECONDS", help="run this long, then stop cleanly")
     p.add_argument("--record", metavar="PATH.mcap", help="record every message to this MCAP file")
     p.add_argument("--no-record", action="store_true", help="do not start the recorder")
-    p.add_argument("--subject", help="(--sim) replay this subject of the standard stride table")
+    p.add_argument("--sim-mode", choices=["track", "replay"],
+                   help="(--sim) track: closed loop, the joints follow the setpoints (default: config sim.mode);"
+                        " replay: they play the subject's recorded gait whatever is commanded (estimator evaluation)")
+    p.add_argument("--subject", help="(--sim) simulate this subject of the standard stride table")
     p.add_argument("--speed", type=float, help="(--sim) replay cycles at about this speed, m/s")
     p.add_argument("--no-announce", action="store_true",
                    help="(--sim) do not announce the simulated subject as the pilot: the loop starts standing"
@@ -45,6 +48,8 @@ def run(args: argparse.Namespace) -> int:
         sim_args += ["--speed", str(args.speed)]
     if args.no_announce:
         sim_args.append("--no-announce")
+    if args.sim_mode:
+        sim_args += ["--mode", args.sim_mode]
     child_argv = global_argv(args) + [a for key, value in can.items() for a in ("--set", f"{key}={value}")]
     specs = process_specs(cfg, args.sim, record, sim_args)
     return Supervisor(cfg, specs, child_argv).run(args.duration)

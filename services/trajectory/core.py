@@ -5,10 +5,23 @@ new cycle, the speed / profile / period changes, walking resumes), inside `handl
 only evaluates splines. Every change cross-fades from what was being commanded to the new curve over
 `trajectory.blend_s` (smoothstep weight, its derivative enters the velocity), so nothing jumps.
 
-Modes: `walk` tracks; `stand` / `stop` hold the pose latched when the hold began (mode "hold",
-velocity 0); `estop` streams nothing (the bridge holds). Freshness: a joint whose newest state is older
-than `trajectory.stale_after_ms` gets no setpoint at all (we no longer know where it is); a leg whose
-phase is stale or invalid, or no period yet, holds. Each case is counted.
+Modes: `walk` tracks; `stand` / `stop` hold the pose latched when the hold began (the last tracked
+setpoint, else where the joint is; mode "hold", velocity 0); `estop` streams nothing (the bridge holds).
+Freshness: a joint whose newest state is older than `trajectory.stale_after_ms` gets no setpoint at all
+(we no longer know where it is); a leg whose phase messages are stale, or no period yet, holds. Each case
+is counted.
+
+Phase clock: while walking, each leg's setpoints follow its own clock, which advances at 1 / period and
+starts at the walk command from the estimate where that is valid, else — only where the leg is at rest
+— at 0 (left) / 0.5 (right): a pilot standing still gives the estimator nothing (invalid), so walking
+must begin without it; a leg that moves without a valid estimate holds (its phase is not ours to guess). A valid
+estimate corrects the clock only by what lies beyond `trajectory.phase_deadband` of it, at most
+`trajectory.phase_correction_per_s` cycles per second, never backwards: the clock follows a pilot who
+walks out of step, and never jumps. Inside the deadband it runs free. This is what keeps a closed loop
+(joints that follow the setpoints) stable: the joints lag the setpoints, so the estimate of the joints
+lags the clock; a clock pulled fully onto that estimate would slow down cycle after cycle. A leg whose
+estimate has not been valid for `trajectory.unlocked_max_periods` periods since the walk began (or since
+it was last valid) holds until it is valid again or the next walk command.
 """
 
 from __future__ import annotations
@@ -93,10 +106,10 @@ class Blend:
 class JointTrack:
     reference: Any = None  # Flat | Cycle | Blend, or None: not walking
     hold_rad: float | None = None  # latched hold position
+    last_rad: float | None = None  # the last tracked setpoint: a hold from walking latches it (no step)
     state: JointState | None = None
     state_t_ns: int = 0
     fallback: bool = False
-    last_track_rad: float | None = None  # the newest tracking setpoint's position
 
 
 @dataclass
@@ -106,6 +119,11 @@ class LegPhase:
     dirty: bool = True  # regenerate at the next phase sample
     slot_ns: int = 0  # centre of this leg's next control slot, on a grid at the control rate ...
     lock_ns: float = 0.0  # ... shifted by this (within half a slot) towards the phase samples' arrivals
+    clock: float | None = None  # the phase setpoints follow while walking (see the module docstring) ...
+    clock_ns: int = 0  # ... at this time
+    valid_ns: int | None = None  # last valid estimate while walking, or the clock's start
+    unlocked: bool = False  # no valid estimate for too long: hold until one comes (or a walk command)
+    gait_anchor: bool = False  # until the clock wraps, cycles anchor to the gait, not the pose (see _generate)
 
     def due_ns(self) -> float:
         return self.slot_ns + self.lock_ns
@@ -130,6 +148,9 @@ class TrajectoryCore:
         self.control_ns = int(1e9 / cfg.rates.control_hz)
         self.tick_hz = 2 * cfg.rates.control_hz
         self.stale_ns = int(cfg.trajectory.stale_after_ms * 1e6)
+        tc = cfg.trajectory
+        self.deadband, self.correction_per_s = tc.phase_deadband, tc.phase_correction_per_s
+        self.unlocked_max_periods = tc.unlocked_max_periods
         self.limits = {j: JointLimits.from_config(cfg, j) for j in JOINTS}
         p = cfg.pilot
         self.profile = (p.age_years, p.sex, p.height_m, p.mass_kg)
@@ -159,30 +180,35 @@ class TrajectoryCore:
             profile = (msg.age_years, msg.sex, msg.height_m, msg.mass_kg)
             if profile != self.profile:
                 self.profile = profile
-                self._mark_dirty()
+                self._mark_dirty(gait_anchor=True)
         elif isinstance(msg, WalkCommand) and (msg.mode != self.mode or msg.speed_m_s != self.speed):
             self.counters[f"mode:{msg.mode}"] += msg.mode != self.mode
+            if msg.mode != self.mode:
+                for leg in self.legs.values():  # a new walk starts new clocks (and lifts an unlocked hold)
+                    leg.clock, leg.valid_ns, leg.unlocked = None, None, False
+            speed_change = msg.mode == self.mode
             self.mode, self.speed = msg.mode, msg.speed_m_s
-            self._mark_dirty()
+            self._mark_dirty(gait_anchor=speed_change)
         return []
 
-    def _mark_dirty(self) -> None:
+    def _mark_dirty(self, gait_anchor: bool = False) -> None:
         for leg in self.legs.values():
             leg.dirty = True
+            leg.gait_anchor |= gait_anchor
 
     def _on_phase(self, msg: GaitPhase, t_ns: int) -> list[Output]:
         leg = self.legs[msg.leg]
-        prev = leg.msg
         # The estimate is the phase at its input sample's arrival (`input_stamp_ns`), not at its own
         # publication: extrapolating from there covers the phase service's latency, and staleness
         # counts the age of what was measured.
         leg.msg = msg
         leg.t_ns = msg.input_stamp_ns if msg.input_stamp_ns is not None else msg.stamp_ns
-        new_cycle = prev is not None and (msg.cycle > prev.cycle or prev.phase - msg.phase > 0.5)
-        if self.mode != "walk" or not msg.valid or self.period is None:
+        if self.mode != "walk" or self.period is None:
+            return []
+        if self._phase_now(msg.leg, t_ns) is None:  # steps the clock; holding: the timer sends the holds
             return []
         cycles = []
-        if leg.dirty or new_cycle or any(self.tracks[(msg.leg, j)].reference is None for j in JOINTS):
+        if leg.dirty or any(self.tracks[(msg.leg, j)].reference is None for j in JOINTS):
             for joint in JOINTS:
                 cycles += self._generate(msg.leg, joint, t_ns)
             leg.dirty = not all(self.tracks[(msg.leg, j)].reference is not None for j in JOINTS)
@@ -213,11 +239,67 @@ class TrajectoryCore:
         leg.lock_ns = max(lock, -half)
 
     # --- generation (cycle boundaries and changes only) -----------------------------------------
-    def _phase_now(self, leg: Leg, t_ns: int) -> float | None:
+    def _estimate_now(self, leg: Leg, t_ns: int) -> float | None:
+        """The newest valid, fresh estimate, extrapolated to t_ns with the period."""
         lp = self.legs[leg]
         if lp.msg is None or not lp.msg.valid or self.period is None or t_ns - lp.t_ns > self.stale_ns:
             return None
         return (lp.msg.phase + (t_ns - lp.t_ns) / 1e9 / self.period.period_s) % 1.0
+
+    def _phase_now(self, leg: Leg, t_ns: int) -> float | None:
+        """The leg's clock at t_ns (stepped there), None where the leg must hold: not walking, no
+        period, phase messages stale (the phase service is gone), or no valid estimate for too long."""
+        lp = self.legs[leg]
+        if self.mode != "walk" or lp.msg is None or self.period is None or t_ns - lp.t_ns > self.stale_ns:
+            lp.clock = None
+            return None
+        estimate = self._estimate_now(leg, t_ns)
+        if estimate is not None:
+            lp.valid_ns, lp.unlocked = t_ns, False
+        if lp.unlocked:
+            return None
+        if lp.clock is None:
+            if estimate is None and not self._at_rest(leg, t_ns):
+                self.counters["hold:moving_without_phase"] += 1  # a moving leg's phase is not ours to guess
+                return None
+            lp.clock, lp.clock_ns = self._clock_start(leg, estimate), t_ns
+            lp.gait_anchor = estimate is None
+            lp.valid_ns = lp.valid_ns if estimate is not None else t_ns
+            return lp.clock
+        period = self.period.period_s
+        if lp.valid_ns is not None and t_ns - lp.valid_ns > self.unlocked_max_periods * period * 1e9:
+            self.counters["hold:unlocked"] += 1
+            lp.clock, lp.unlocked = None, True
+            return None
+        dt = max(t_ns - lp.clock_ns, 0) / 1e9
+        advance = dt / period
+        if estimate is not None:
+            error = ((estimate - lp.clock - advance + 0.5) % 1.0) - 0.5
+            beyond = math.copysign(max(abs(error) - self.deadband, 0.0), error)
+            bound = self.correction_per_s * dt
+            advance += min(max(beyond, -bound), bound)
+        ahead = lp.clock + max(advance, 0.0)  # never backwards
+        if ahead >= 1.0:  # a new cycle: regenerate at the next phase sample, anchored where the joints are
+            lp.dirty, lp.gait_anchor = True, False
+        lp.clock = ahead % 1.0
+        lp.clock_ns = max(lp.clock_ns, t_ns)
+        return lp.clock
+
+    def _at_rest(self, leg: Leg, t_ns: int) -> bool:
+        """Every joint of the leg measured fresh and slower than the phase service's standing threshold."""
+        rest = math.radians(self.cfg.phase.min_motion_deg_s)
+        tracks = [self.tracks[(leg, j)] for j in JOINTS]
+        return all(t.state is not None and t_ns - t.state_t_ns <= self.stale_ns and abs(t.state.velocity_rad_s) < rest
+                   for t in tracks)
+
+    def _clock_start(self, leg: Leg, estimate: float | None) -> float:
+        """The estimate where valid, else half a cycle from the other leg's clock, else 0 / 0.5."""
+        if estimate is not None:
+            return estimate
+        other = self.legs["right" if leg == "left" else "left"].clock
+        if other is not None:
+            return (other + 0.5) % 1.0
+        return 0.5 if leg == "right" else 0.0
 
     def _generate(self, leg: Leg, joint: JointName, t_ns: int) -> list[Output]:
         track = self.tracks[(leg, joint)]
@@ -228,7 +310,15 @@ class TrajectoryCore:
         period = self.period.period_s
         speed = float(np.clip(self.speed, *self.speed_range))
         current = track.state.position_rad
-        x = make_inputs(*self.profile, speed, phase, current)
+        # Starting from rest, the held pose is not a point of the gait: a cycle anchored to it would
+        # carry the pose's offset into every following cycle. Likewise, after a speed or profile
+        # change, the old gait's position is not a point of the new one: forced through it, the new
+        # cycle is bent until the safety filter falls back. Until the clock's next wrap those cycles
+        # (and any a period change regenerates meanwhile) anchor to the population's gait at the
+        # clock's phase; the blend from what was commanded connects them. At the wrap the joints are
+        # on the new gait, and cycles anchor where the joints are again.
+        anchor = self._gait_angle(joint, speed, phase) if self.legs[leg].gait_anchor else current
+        x = make_inputs(*self.profile, speed, phase, anchor)
         result = self.model.generate(joint, x, period)
         self.counters["generated"] += 1
         self.counters["repaired"] += result.repaired
@@ -244,6 +334,10 @@ class TrajectoryCore:
         track.reference = Blend(old, cycle, t_ns, self.cfg.trajectory.blend_s)
         track.hold_rad = None
         return [(keys.trajectory(leg, joint), self._trajectory_fields(leg, joint, cycle, result, speed))]
+
+    def _gait_angle(self, joint: JointName, speed: float, phase: float) -> float:
+        curve = self.model.joints[joint].population.curve(speed)
+        return float(np.interp(phase, np.linspace(0.0, 1.0, len(curve)), curve))
 
     def _trajectory_fields(self, leg: Leg, joint: JointName, cycle: Cycle, result: Any, speed: float) -> dict:
         grid = np.linspace(0.0, 1.0, self.cfg.trajectory.samples)
@@ -262,7 +356,7 @@ class TrajectoryCore:
         if self.mode == "estop":
             self.counters["estop_ticks"] += 1
             for track in self.tracks.values():
-                track.reference, track.hold_rad = None, None
+                track.reference, track.hold_rad, track.last_rad = None, None, None
             return []
         out = []
         for leg, lp in self.legs.items():
@@ -286,7 +380,7 @@ class TrajectoryCore:
     def _setpoint(self, leg: Leg, joint: JointName, track: JointTrack, t_ns: int) -> dict | None:
         if track.state is None or t_ns - track.state_t_ns > self.stale_ns:
             self.counters["stale_state"] += 1
-            track.reference, track.hold_rad = None, None  # where it is now is unknown: stream nothing
+            track.reference, track.hold_rad, track.last_rad = None, None, None  # where it is now is unknown
             return None
         phase = self._phase_now(leg, t_ns) if self.mode == "walk" else None
         if self.mode == "walk" and phase is None:
@@ -298,7 +392,7 @@ class TrajectoryCore:
         pos, vel = track.reference.at(ahead, t_ns)
         track.reference = track.reference.settled(t_ns)
         fields = self._fields(leg, joint, pos, vel, "track")
-        track.last_track_rad = fields["position_rad"]
+        track.last_rad = fields["position_rad"]
         fields["input_stamp_ns"] = self.legs[leg].msg.input_stamp_ns  # type: ignore[union-attr]
         return fields
 
@@ -308,7 +402,9 @@ class TrajectoryCore:
             self.legs[leg].dirty = True  # walking resumes with a fresh, blended cycle
         if track.hold_rad is None:
             assert track.state is not None
-            track.hold_rad = self.limits[joint].target(track.state.position_rad)
+            latch = track.last_rad if track.last_rad is not None else track.state.position_rad
+            track.hold_rad = self.limits[joint].target(latch)
+        track.last_rad = None
         return self._fields(leg, joint, track.hold_rad, 0.0, "hold")
 
     def _fields(self, leg: Leg, joint: JointName, pos: float, vel: float, mode: str) -> dict:
@@ -322,16 +418,14 @@ class TrajectoryCore:
         return {"leg": leg, "joint": joint, "position_rad": safe_pos, "velocity_rad_s": safe_vel, "mode": mode}
 
     def stop(self, t_ns: int) -> list[Output]:
-        """A clean stop ends every stream on a hold where the joint is: the bridge then holds it on
-        purpose (no setpoint timeout), as it does when a service dies without a word."""
+        """A clean stop ends every stream on a hold at the last setpoint sent (not where the joint lags
+        behind it): the bridge then holds on purpose (no setpoint timeout)."""
         if self.mode == "estop":
             return []
         out = []
         for (leg, joint), track in self.tracks.items():
             if track.state is None or t_ns - track.state_t_ns > self.stale_ns:
                 continue
-            if track.reference is not None and track.last_track_rad is not None:
-                track.hold_rad = track.last_track_rad  # where it was sent, not where it lags behind
             out.append((keys.joint_setpoint(leg, joint), self._hold(leg, joint, track)))
         return out
 

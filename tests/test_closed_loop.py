@@ -1,0 +1,99 @@
+"""The closed loop, `exo up --sim --sim-mode track` (issue 26): the simulated drives follow the
+setpoints. From standing, a walk command starts walking on the trajectory's phase clock, the phase
+service counts the cycles the controller itself produces, and stand brings every joint to rest; no
+fallback cycle and no step-limited setpoint on the way."""
+
+from __future__ import annotations
+
+import json
+import signal
+import socket
+import subprocess
+import time
+
+import numpy as np
+import pytest
+from conftest import exo_cmd, run_exo, set_args
+from helpers.continuity import jumps, stalls
+from helpers.stderr_log import StderrLog
+
+from recorder.reader import read_all
+from shared import keys
+from shared.config import load_config
+
+pytestmark = pytest.mark.slow
+
+AFTER_STAND_S = 5.0
+WALK_S = 12.0
+REST_DEG_S = 3.0  # a joint "at rest": encoder noise, quantisation and the drive settling on a hold stay below this
+
+
+def _udp_port() -> int:
+    with socket.socket(socket.AF_INET6, socket.SOCK_DGRAM) as s:
+        s.bind(("::", 0))
+        return s.getsockname()[1]
+
+
+def test_walk_from_standing_and_back_in_the_closed_loop(overrides, tmp_path):
+    argv = set_args({**overrides, "can.udp_port": _udp_port()})
+    rec = tmp_path / "closed.mcap"
+    up = subprocess.Popen(exo_cmd(*argv, "up", "--sim", "--sim-mode", "track", "--no-announce", "--record", str(rec)),
+                          stderr=subprocess.PIPE, text=True)
+    log = StderrLog(up)
+    try:
+        log.wait_for("all processes alive")
+        time.sleep(1.0)  # standing
+        done = run_exo(*argv, "pilot", "command", "--mode", "walk", "--speed", "0.6", timeout=60)
+        assert done.returncode == 0, done.stderr[-1000:]
+        time.sleep(WALK_S)
+        done = run_exo(*argv, "pilot", "command", "--mode", "stand", timeout=60)
+        assert done.returncode == 0, done.stderr[-1000:]
+        time.sleep(AFTER_STAND_S)  # a clean stop (SIGINT), not a duration: start-up time varies with load
+        up.send_signal(signal.SIGINT)
+        assert up.wait(timeout=90) == 0, log.text[-3000:]
+    finally:
+        if up.poll() is None:
+            up.kill()
+            up.wait(10)
+    messages, scan = read_all(rec)
+    assert scan.complete
+    commands = [(m.log_time_ns, json.loads(m.data)["mode"]) for m in messages if m.key == keys.PILOT_COMMAND]
+    assert [c for _t, c in commands] == ["walk", "stand"], commands
+    t_walk, t_stand = commands[0][0], commands[1][0]
+
+    speeds = {}  # per joint: (log time, |velocity| deg/s)
+    for m in messages:
+        if m.key.startswith("exo/joint/") and m.key.endswith("/state"):
+            s = json.loads(m.data)
+            speeds.setdefault((s["leg"], s["joint"]), []).append((m.log_time_ns, abs(np.degrees(s["velocity_rad_s"]))))
+    assert len(speeds) == 6
+    for lj, series in speeds.items():
+        t, v = np.array(series).T
+        before, after = v[t < t_walk], v[t > t_stand + 2e9]
+        during = v[(t > t_walk + 2e9) & (t < t_stand)]
+        assert len(before) > 100 and len(after) > 100, f"{lj}: too few states around the commands"
+        assert before.max() < REST_DEG_S, f"{lj} moved before the walk command: {before.max():.1f} deg/s"
+        assert after.max() < REST_DEG_S, f"{lj} still moving 2 s after stand: {after.max():.1f} deg/s"
+        assert np.percentile(during, 90) > 20.0, f"{lj} did not walk"
+
+    for leg in keys.LEGS:
+        phases = [json.loads(m.data) for m in messages if m.key == keys.gait_phase(leg)
+                  and t_walk < m.log_time_ns < t_stand]
+        cycles = max(p["cycle"] for p in phases) - phases[0]["cycle"]
+        assert cycles >= 6, f"{leg}: {cycles} gait cycles counted while walking"
+        valid = np.mean([p["valid"] for p in phases[len(phases) // 3:]])
+        assert valid > 0.95, f"{leg}: the estimate was valid {valid:.0%} of the walk's last two thirds"
+
+    cycles = [json.loads(m.data) for m in messages if m.key.startswith("exo/trajectory/")]
+    assert len(cycles) >= 6 * 6 and not [c for c in cycles if c["fallback"]], "a cycle fell back to the mean"
+    faults = [json.loads(m.data) for m in messages if m.key == keys.FAULT]
+    codes = {f["code"] for f in faults if f["active"]}
+    assert not codes & {"setpoint_clamped", "setpoint_timeout"}, codes
+    bridge = [json.loads(m.data) for m in messages if m.key == keys.health("bridge")][-1]["counters"]
+    # The trajectory never jumps; the bridge limits a step only where the control process stalled.
+    found = jumps(messages, load_config(overrides=overrides, environ={}))
+    assert not found, found[:5]
+    assert bridge.get("step_limited", 0) == 0 or stalls(messages) > 0, bridge
+    assert bridge.get("clamped", 0) == 0, bridge
+    trajectory = [json.loads(m.data) for m in messages if m.key == keys.health("trajectory")][-1]["counters"]
+    assert trajectory.get("fallbacks", 0) == 0 and trajectory.get("hold:unlocked", 0) == 0, trajectory
