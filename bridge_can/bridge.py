@@ -31,6 +31,7 @@ from bridge_can.safety import (
 from bridge_can.timer import PeriodicTimer
 from shared import keys
 from shared.config import Config, JointLimits
+from shared.estop_line import EstopLine, socket_path
 from shared.keys import JointName, Leg
 from shared.messages import STATUS_FAULT_MASK, JointSetpoint, RawCanFrame, WalkCommand, now_ns
 from shared.node import Node
@@ -149,6 +150,7 @@ class Bridge:
             self.by_node[ch.node] = ch
         self._lock = threading.RLock()
         self.estop_latched = False
+        self._estop_line: EstopLine | None = None
         self._stop_counter = 0
         self._last_stop_sent = 0.0
         self._tx_queue_full = False  # a `can_tx_queue_full` fault is active
@@ -185,6 +187,7 @@ class Bridge:
                             "retrying", severity="hold")
         self._reconnect_thread.start()
         self._watchdog.start()
+        self._open_estop_line()
         # A bridge restarted during an e-stop latches it again (the router keeps the last command).
         if hasattr(node, "latest"):
             for _key, cmd in node.latest(keys.PILOT_COMMAND):
@@ -192,8 +195,26 @@ class Bridge:
                     self.on_command(cmd, keys.PILOT_COMMAND)
         return self
 
+    def _open_estop_line(self) -> None:
+        path = socket_path(self.cfg.bridge.estop_socket, self.cfg.zenoh.connect)
+        try:
+            self._estop_line = EstopLine(path, self._on_line_estop, self._on_line_other).start()
+        except OSError as exc:  # the Zenoh command still stops; the line is the fast way
+            self.node.fault("estop_line_unavailable", f"cannot open the e-stop line {path}: {exc.strerror or exc}; "
+                            "`exo pilot command --mode estop` goes over Zenoh only", severity="warning")
+
+    def _on_line_estop(self) -> None:
+        self.node.count("estop_line")
+        self.on_command(WalkCommand(stamp_ns=now_ns(), source="estop-line", seq=0, mode="estop", speed_m_s=0.0),
+                        keys.PILOT_COMMAND)
+
+    def _on_line_other(self, data: bytes) -> None:
+        self.node.count("estop_line_rejected")  # only a stop is taken on this line, never a release
+
     def stop(self) -> None:
         """Last words: a hold for every joint whose position is known, then release the bus."""
+        if self._estop_line is not None:
+            self._estop_line.close()
         with self._lock:
             if not self.estop_latched:
                 for ch in self.channels.values():
@@ -410,8 +431,8 @@ class Bridge:
                 if not self.estop_latched:
                     self.estop_latched = True
                     self._send_stop("stop")
-                    self.node.fault("estop", "e-stop: stop frame broadcast, latched until a stand command",
-                                    severity="stop")
+                    self.node.fault("estop", f"e-stop ({cmd.source}): stop frame broadcast, latched until a stand"
+                                    " command", severity="stop")
                 else:
                     self._send_stop("stop")
             elif cmd.mode == "stand" and self.estop_latched:

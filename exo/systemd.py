@@ -265,6 +265,11 @@ dir = {v(str(layout.recordings))}
 # The pilot profile shared by the services and the operators' `exo pilot profile` (group exo writes it).
 state_file = {v(str(layout.pilot_state))}
 
+[bridge]
+# The e-stop line (a Unix socket the bridge takes `estop` on, shared/estop_line.py): in the state
+# directory, which the units (PrivateTmp: their /tmp is their own) and the operators' group share.
+estop_socket = {v(str(layout.state / "estop.sock"))}
+
 [zenoh]
 # Loopback only unless another host must reach the bus.
 router_listen = {v(cfg.zenoh.router_listen)}

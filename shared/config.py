@@ -85,6 +85,7 @@ class BridgeConfig(_Section):
     max_step_deg: float
     reconnect_backoff_s: list[float]
     state_publish_hz: float = 200.0
+    estop_socket: str = ""
 
 
 class CanConfig(_Section):

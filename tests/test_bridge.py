@@ -6,6 +6,7 @@ within 100 ms. Every case ends by decoding every setpoint frame seen on the bus 
 
 import itertools
 import math
+import socket
 import subprocess
 import threading
 import time
@@ -19,6 +20,7 @@ from bridge_can.protocol import FrameKind
 from bridge_can.safety import CLAMPED, NONFINITE, STALE, STEP_LIMITED, STEP_WINDOW_S, check_setpoint
 from shared import keys
 from shared.config import load_config
+from shared.estop_line import EstopLine, send_estop, socket_path
 from shared.messages import JointSetpoint, now_ns
 
 HOLD_BOUND_S = 0.150
@@ -165,6 +167,48 @@ def test_estop_broadcasts_stop_and_latches_until_stand(make_rig):
         assert wait_for(lambda: rig.faults("estop", active=False))
         assert wait_for(lambda: "track" in modes(rig.observer.of(FrameKind.SETPOINT, left, since=t_stand)), 2)
     assert rig.assert_every_setpoint_frame_safe() > 0
+
+
+def test_estop_line_stops_at_once_and_takes_nothing_else(make_rig):
+    """The bridge's e-stop line (shared/estop_line.py): a datagram `estop` latches like the Zenoh
+    command; any other word is refused and counted, so the line can never release or drive."""
+    rig = make_rig("track")
+    path = socket_path(rig.cfg.bridge.estop_socket, rig.cfg.zenoh.connect)
+    left = leg_nodes(rig.cfg, "left")
+    with Streamer(rig):
+        assert wait_for(lambda: "track" in modes(rig.observer.of(FrameKind.SETPOINT, left)))
+        with socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM) as s:
+            s.sendto(b"stand", str(path))  # not a stop: refused
+        assert wait_for(lambda: rig.bridge_health("estop_line_rejected") == 1, 3)
+        assert not rig.observer.of(FrameKind.STOP) and not rig.bridge_health("estop_latched")
+        t_estop = time.monotonic()
+        assert send_estop(path)
+        assert wait_for(lambda: rig.observer.of(FrameKind.STOP, since=t_estop), 2)
+        stop = rig.observer.of(FrameKind.STOP, since=t_estop)[0]
+        assert stop.frame.signals["command"] == protocol.STOP_COMMANDS["stop"]
+        assert stop.t - t_estop < STOP_BOUND_S, f"stop frame after {stop.t - t_estop:.3f} s"
+        assert wait_for(lambda: rig.faults("estop")) and "estop-line" in rig.faults("estop")[0].message
+        with socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM) as s:
+            s.sendto(b"release", str(path))
+        assert wait_for(lambda: rig.bridge_health("estop_line_rejected") == 2, 3)
+        assert rig.bridge_health("estop_latched") == 1, "only a stand command over Zenoh releases"
+        assert rig.bridge_health("estop_line") == 1
+        assert modes(rig.observer.of(FrameKind.SETPOINT, since=stop.t + 0.02)) == []
+
+
+def test_estop_line_end_without_a_bridge(tmp_path):
+    assert not send_estop(tmp_path / "none.sock"), "no socket: nobody to tell"
+    calls: list[str] = []
+    line = EstopLine(tmp_path / "line.sock", lambda: calls.append("estop"), lambda d: calls.append(d.decode()))
+    line.start()
+    assert send_estop(tmp_path / "line.sock")
+    assert wait_for(lambda: calls == ["estop"], 2)
+    successor = EstopLine(tmp_path / "line.sock", lambda: None, lambda d: None)  # a restarted bridge
+    line.close()
+    assert (tmp_path / "line.sock").exists(), "closing must not remove a successor's socket"
+    successor.close()
+    assert not (tmp_path / "line.sock").exists()
+    assert not send_estop(tmp_path / "line.sock")
 
 
 # Injected PCB faults, one after another, each on one node: (spec, expected fault code).

@@ -103,14 +103,24 @@ def run_command(args: argparse.Namespace) -> int:
         fields = _validated(WalkCommand, {"mode": args.mode, "speed_m_s": float(speed)})
     except PilotInputError as exc:
         return _fail(exc)
+    line = fields["mode"] == "estop" and _estop_line(cfg)
     try:
         matched = publish_once(cfg, keys.PILOT_COMMAND, fields, args.wait)
     except NoRouterError as exc:
-        print(f"exo pilot: {exc}", file=sys.stderr)
+        told = "; the bridge got the e-stop on its line, the other services did not" if line else ""
+        print(f"exo pilot: {exc}{told}", file=sys.stderr)
         return 1
     print(f"published {keys.PILOT_COMMAND}: mode={fields['mode']} speed_m_s={fields['speed_m_s']}"
-          + ("" if matched else " (no subscriber was listening)"))
+          + ("" if matched else " (no subscriber was listening)")
+          + (" (and on the bridge's e-stop line)" if line else ""))
     return 0
+
+
+def _estop_line(cfg) -> bool:
+    """First the bridge's own line (shared/estop_line.py): no Zenoh start-up between a shell and the stop."""
+    from shared.estop_line import send_estop, socket_path
+
+    return send_estop(socket_path(cfg.bridge.estop_socket, cfg.zenoh.connect))
 
 
 def run_profile(args: argparse.Namespace) -> int:
@@ -234,6 +244,8 @@ def run_console(args: argparse.Namespace) -> int:
                     continue
                 if fields is None:
                     continue
+                if fields["mode"] == "estop":
+                    _estop_line(cfg)  # also on the line: it stops even when the router does not answer
                 pub.put(**fields)
                 speed = fields["speed_m_s"] if fields["mode"] == "walk" else speed
                 print(f"  sent {fields['mode']}" + (f" {fields['speed_m_s']:.2f} m/s" if fields["mode"] == "walk"
