@@ -90,6 +90,9 @@ def arrival_ns(msg: can.Message) -> int:
     return now
 
 
+STARTUP_GRACE_S = 1.0  # see Bridge.__init__
+
+
 class FrameBatch:
     """Raw frames of one direction, published as one `CanFrames` message per watchdog cycle."""
 
@@ -168,9 +171,11 @@ class Bridge:
         self._publish_interval_ns = int(1e9 / hz) if hz > 0 else 0
         # CAN state frame arrival → the setpoint computed from it sent (via phase and trajectory).
         self._e2e_ns: collections.deque[int] = collections.deque(maxlen=2000)
-        started = now_ns()  # a PCB gets one heartbeat timeout to appear before it counts as silent
+        # A PCB gets STARTUP_GRACE_S to appear before it counts as silent (the PCBs, or a restarted
+        # bridge's bus, may come up a moment after the bridge); once heard, the heartbeat timeout holds.
+        appear_by = now_ns() + int(STARTUP_GRACE_S * 1e9 - cfg.bridge.heartbeat_timeout_ms * 1e6)
         for ch in self.channels.values():
-            ch.last_state_ns = ch.last_heartbeat_ns = started
+            ch.last_state_ns = ch.last_heartbeat_ns = max(appear_by, now_ns())
         self._watchdog = PeriodicTimer(1.0 / WATCHDOG_HZ, self.watchdog_tick, "bridge-watchdog")
         node.health_extra.append(self._health)
         if hasattr(node, "watchdog_checks"):

@@ -38,6 +38,7 @@ import jsonschema
 import pytest
 from conftest import exo_cmd, free_port, overrides_for_port, set_args
 from helpers.can_rig import free_udp_port
+from helpers.continuity import jumps, stalls
 from helpers.recording import Alive, series, wait_for
 from helpers.sched import threads_started_realtime
 from test_supervisor import pid_alive, started_pids
@@ -47,7 +48,7 @@ from bridge_can.bus import open_bus
 from bridge_can.protocol import FrameKind
 from bridge_can.sim.motion import ReplayMotion, load_replay_table, select_cycle
 from bridge_can.sim.pcb import PcbSimulator
-from recorder.reader import ScanResult, channel_schema, scan
+from recorder.reader import ScanResult, channel_schema, read_all, scan
 from shared import keys
 from shared.config import load_config
 from shared.messages import (
@@ -555,6 +556,18 @@ def test_full_recording_disk_is_survived(walk):
         during = [protocol.decode(m) for t, m in walk.tap.frames if drill.t_start_ns <= t <= drill.t_clear_ns]
     tracked = {f.node for f in during if protocol.MODE_NAMES[f.signals["mode"]] == "track"}
     assert tracked == ALL_NODES
+
+
+def test_the_trajectory_never_jumps_through_any_drill(walk):
+    """Across every hold, release, restart and stall of the drills, the trajectory's own setpoints
+    never move a joint faster than its velocity limit (tests/helpers/continuity.py); what the bridge
+    step-limited is counted, and is the stalls' doing."""
+    messages = [m for path in series(walk.record) for m in read_all(path)[0]]
+    found = jumps(messages, walk.cfg)
+    assert not found, found[:5]
+    bridge = [json.loads(m.data) for m in messages if m.key == keys.health("bridge")]
+    print(json.dumps({"step_limited": bridge[-1]["counters"].get("step_limited", 0) if bridge else None,
+                      "stalls": stalls(messages)}))
 
 
 def test_recording_is_intact(walk):

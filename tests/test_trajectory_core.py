@@ -61,10 +61,10 @@ class Rig:
                                                prior_std_s=0.05, speed_m_s=speed))
         self.send(keys.PILOT_COMMAND, WalkCommand(**header(self.t), mode=mode, speed_m_s=speed))
 
-    def feed(self, states: bool = True, phases: bool = True, legs=LEGS) -> None:
+    def feed(self, states: bool = True, phases: bool = True, legs=LEGS, silent=()) -> None:
         for leg in legs:
             if states:
-                for joint in JOINTS:
+                for joint in (j for j in JOINTS if (leg, j) not in silent):
                     self.send(keys.joint_state(leg, joint), JointState(
                         **header(self.t), leg=leg, joint=joint, position_rad=self.angle(joint, self.phase[leg]),
                         velocity_rad_s=self.velocity))
@@ -541,3 +541,28 @@ def test_cycles_after_a_start_from_rest_or_a_speed_change_anchor_to_the_gait_not
     for _ in range(int(1.1 * PERIOD / 0.005)):  # past the wrap
         rig.step()
     assert not core.legs["left"].gait_anchor, "after the wrap, cycles anchor where the joints are"
+
+
+def test_a_joint_without_fresh_states_does_not_make_its_leg_regenerate_on_every_sample(model_dir):
+    """A drill found it: left hip flexion's states stale (CAN delay) made every phase sample
+    regenerate the whole leg; the knee got a new blend each 5 ms, the chain was cut, the knee's
+    setpoint jumped 52 deg in 5 ms. Now only the joint that needs a cycle is regenerated."""
+    cfg = load_config(environ={})
+    core = TrajectoryCore(cfg, model_dir)
+    rig = Rig(core)
+    rig.start()
+    rig.feed()
+    for _ in range(int(1.2 * PERIOD / 0.005)):
+        rig.step()
+    n = len(rig.outputs)
+    silent = {("left", "hip_flexion")}
+    prev = None
+    for _ in range(int(0.6 / 0.005)):
+        out = setpoints(rig.step(silent=silent))
+        knee = out.get(keys.joint_setpoint("left", "knee_flexion"))
+        if knee and prev:
+            assert abs(knee["position_rad"] - prev["position_rad"]) < core.limits["knee_flexion"].velocity_max * 0.0075
+        prev = knee or prev
+    knee_cycles = [k for _t, k, _f in rig.outputs[n:] if k == keys.trajectory("left", "knee_flexion")]
+    assert len(knee_cycles) <= 2, f"{len(knee_cycles)} knee cycles in 0.6 s: regenerated on every sample"
+    assert keys.joint_setpoint("left", "hip_flexion") not in setpoints(rig.step(silent=silent))

@@ -28,7 +28,7 @@ from __future__ import annotations
 
 import math
 from collections import Counter
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -98,8 +98,12 @@ class Blend:
         return (1 - w) * p0 + w * p1, (1 - w) * v0 + w * v1 + dw * (p1 - p0)
 
     def settled(self, t_ns: int) -> Any:
-        """The blend itself while it runs, its target once done (keeps the chain short)."""
-        return self.new if t_ns - self.t0_ns >= self.duration_s * 1e9 else self
+        """The blend itself while it runs (finished inner blends replaced by their targets, which
+        they equal by then), its target once done: keeps the chain short."""
+        if t_ns - self.t0_ns >= self.duration_s * 1e9:
+            return self.new
+        self.old = self.old.settled(t_ns)
+        return self
 
 
 @dataclass
@@ -116,7 +120,7 @@ class JointTrack:
 class LegPhase:
     msg: GaitPhase | None = None
     t_ns: int = 0
-    dirty: bool = True  # regenerate at the next phase sample
+    dirty: set[str] = field(default_factory=lambda: set(JOINTS))  # joints to regenerate at the next phase sample
     slot_ns: int = 0  # centre of this leg's next control slot, on a grid at the control rate ...
     lock_ns: float = 0.0  # ... shifted by this (within half a slot) towards the phase samples' arrivals
     clock: float | None = None  # the phase setpoints follow while walking (see the module docstring) ...
@@ -193,7 +197,7 @@ class TrajectoryCore:
 
     def _mark_dirty(self, gait_anchor: bool = False) -> None:
         for leg in self.legs.values():
-            leg.dirty = True
+            leg.dirty = set(JOINTS)
             leg.gait_anchor |= gait_anchor
 
     def _on_phase(self, msg: GaitPhase, t_ns: int) -> list[Output]:
@@ -208,10 +212,14 @@ class TrajectoryCore:
         if self._phase_now(msg.leg, t_ns) is None:  # steps the clock; holding: the timer sends the holds
             return []
         cycles = []
-        if leg.dirty or any(self.tracks[(msg.leg, j)].reference is None for j in JOINTS):
-            for joint in JOINTS:
-                cycles += self._generate(msg.leg, joint, t_ns)
-            leg.dirty = not all(self.tracks[(msg.leg, j)].reference is not None for j in JOINTS)
+        # Only the joints that need a new cycle: a joint without one (a stale state) must not make
+        # its leg's other joints regenerate on every sample (each a new blend: a chain of blends).
+        for joint in JOINTS:
+            if joint in leg.dirty or self.tracks[(msg.leg, joint)].reference is None:
+                generated = self._generate(msg.leg, joint, t_ns)
+                if generated:
+                    leg.dirty.discard(joint)
+                cycles += generated
         setpoints = []
         # A slot spans half a control period either side of its due time. The slot grid runs at the
         # control rate; its offset drifts towards where phase samples arrive, so that with samples
@@ -280,7 +288,7 @@ class TrajectoryCore:
             advance += min(max(beyond, -bound), bound)
         ahead = lp.clock + max(advance, 0.0)  # never backwards
         if ahead >= 1.0:  # a new cycle: regenerate at the next phase sample, anchored where the joints are
-            lp.dirty, lp.gait_anchor = True, False
+            lp.dirty, lp.gait_anchor = set(JOINTS), False
         lp.clock = ahead % 1.0
         lp.clock_ns = max(lp.clock_ns, t_ns)
         return lp.clock
@@ -306,6 +314,12 @@ class TrajectoryCore:
         phase = self._phase_now(leg, t_ns)
         if phase is None or track.state is None or t_ns - track.state_t_ns > self.stale_ns:
             return []
+        old = track.reference.settled(t_ns) if track.reference is not None else None
+        if isinstance(old, Blend) and old.depth() >= MAX_BLEND_DEPTH:
+            # Changes faster than blends settle: cutting the chain would jump by the unfinished
+            # blend's remainder; wait (the joint stays dirty) until its oldest blend has settled.
+            self.counters["regenerate_deferred"] += 1
+            return []
         assert self.period is not None
         period = self.period.period_s
         speed = float(np.clip(self.speed, *self.speed_range))
@@ -325,12 +339,8 @@ class TrajectoryCore:
         self.counters["fallbacks"] += result.fallback
         track.fallback = result.fallback
         cycle = Cycle(result.keypoints, period)
-        old = track.reference
         if old is None:
             old = Flat(track.hold_rad if track.hold_rad is not None else current)
-        old = old.settled(t_ns)
-        if isinstance(old, Blend) and old.depth() >= MAX_BLEND_DEPTH:
-            old = old.new
         track.reference = Blend(old, cycle, t_ns, self.cfg.trajectory.blend_s)
         track.hold_rad = None
         return [(keys.trajectory(leg, joint), self._trajectory_fields(leg, joint, cycle, result, speed))]
@@ -399,7 +409,7 @@ class TrajectoryCore:
     def _hold(self, leg: Leg, joint: JointName, track: JointTrack) -> dict:
         if track.reference is not None:
             track.reference = None
-            self.legs[leg].dirty = True  # walking resumes with a fresh, blended cycle
+            self.legs[leg].dirty.add(joint)  # walking resumes with a fresh, blended cycle
         if track.hold_rad is None:
             assert track.state is not None
             latch = track.last_rad if track.last_rad is not None else track.state.position_rad

@@ -26,12 +26,13 @@ JITTER_S = 0.010
 
 
 def setpoint_streams(messages: Iterable[Any]) -> dict[tuple[str, str], list[dict]]:
+    """The trajectory service's setpoints per joint, in stamp order (others' are not its doing)."""
     streams: dict[tuple[str, str], list[dict]] = {}
     for m in messages:
         if m.key.startswith("exo/joint/") and m.key.endswith("/setpoint"):
             try:
                 s = json.loads(m.data)
-                if isinstance(s["position_rad"], float) and isinstance(s["stamp_ns"], int):
+                if s["source"] == "trajectory" and isinstance(s["position_rad"], float):
                     streams.setdefault((s["leg"], s["joint"]), []).append(s)
             except (ValueError, KeyError, TypeError):
                 continue  # injected garbage (drills) is not the trajectory's
