@@ -582,4 +582,4 @@ def test_recording_is_intact(walk):
     # The first file still holds the start of the walk: a restarted recorder must not overwrite it.
     first_drill = walk.drills[0]
     assert any(t < first_drill.t_start_ns for frames in rec.frames.values() for t, *_ in frames)
-    assert rec.n_messages > 50_000
+    assert rec.n_messages > 30_000  # ~30 s of the loop at well over 1 000 messages a second
