@@ -156,6 +156,12 @@ class LiveConfig(_Section):
     backlog: Annotated[int, msgspec.Meta(ge=16, le=1_000_000)] = 1024
 
 
+class SecurityConfig(_Section):
+    enabled: bool = False
+    dir: str = "~/.config/exo-hlc/certs"
+    role: str = ""
+
+
 class LogConfig(_Section):
     level: Literal["DEBUG", "INFO", "WARNING", "ERROR"]
 
@@ -179,6 +185,7 @@ class Config(_Section):
     sim: SimConfig
     record: RecordConfig
     live: LiveConfig
+    security: SecurityConfig
     log: LogConfig
     scheduling: SchedulingConfig
     source_files: list[str] = []

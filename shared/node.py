@@ -38,7 +38,7 @@ from shared.messages import (
     message_type,
     now_ns,
 )
-from shared.zenoh_session import open_session
+from shared.zenoh_session import CONNECT_TIMEOUT_MS, open_session
 
 # Log the first few malformed payloads of a key, then one in this many.
 _MALFORMED_LOG_EVERY = 100
@@ -214,8 +214,8 @@ class Node:
         self._stop = threading.Event()
         self._malformed: collections.Counter[str] = collections.Counter()
         self._rx_rates: dict[str, RateMeter] = {}
-        self.session = (open_session(cfg.zenoh, mode) if connect_timeout_ms is None
-                        else open_session(cfg.zenoh, mode, connect_timeout_ms))
+        self.session = open_session(cfg.zenoh, mode, connect_timeout_ms or CONNECT_TIMEOUT_MS,
+                                    security=cfg.security, role=name, live_commands=cfg.live.allow_commands)
         self._token = self.session.liveliness().declare_token(keys.alive(name))
         self._subscribers: list[zenoh.Subscriber] = []
         self._publishers: dict[str, TypedPublisher] = {}

@@ -1,4 +1,5 @@
-"""The one way every process opens Zenoh: from `[zenoh]` config, multicast scouting off by default."""
+"""The one way every process opens Zenoh: from `[zenoh]` config, multicast scouting off by default;
+with `[security]` on, mutual TLS as the process's role and, on the router, the access rules."""
 
 from __future__ import annotations
 
@@ -6,7 +7,7 @@ import json
 
 import zenoh
 
-from shared.config import ZenohConfig
+from shared.config import SecurityConfig, ZenohConfig
 
 # A client keeps retrying the router this long at start-up instead of failing at once: systemd and
 # the supervisor may start a service a moment before the router listens.
@@ -15,22 +16,42 @@ CONNECT_TIMEOUT_MS = 10_000
 TOOL_CONNECT_TIMEOUT_MS = 1_500
 
 
-def zenoh_config(cfg: ZenohConfig, mode: str = "client", connect_timeout_ms: int = CONNECT_TIMEOUT_MS) -> zenoh.Config:
+def zenoh_config(cfg: ZenohConfig, mode: str = "client", connect_timeout_ms: int = CONNECT_TIMEOUT_MS,
+                 security: SecurityConfig | None = None, role: str = "", live_commands: bool = False) -> zenoh.Config:
     """A Zenoh config for `mode` ("router" or "client") on the configured endpoints."""
     zc = zenoh.Config()
     zc.insert_json5("mode", json.dumps(mode))
     zc.insert_json5("scouting/multicast/enabled", json.dumps(cfg.multicast_scouting))
+    listen, connect = cfg.router_listen, cfg.connect
+    if security is not None and security.enabled:
+        from shared import security as sec
+
+        directory = sec.security_dir(security.dir)
+        role = "router" if mode == "router" else sec.role_of(role, security.role)
+        sec.check_credentials(directory, role)
+        listen, connect = sec.secure_endpoints(listen), sec.secure_endpoints(connect)
+        zc.insert_json5("transport/link/protocols", json.dumps(["tls"]))  # nothing in clear, nothing else
+        zc.insert_json5("transport/link/tls", json.dumps(sec.tls_config(directory, role, mode == "router")))
+        if mode == "router":
+            zc.insert_json5("access_control", json.dumps(sec.access_control(live_commands)))
     if mode == "router":
-        zc.insert_json5("listen/endpoints", json.dumps(cfg.router_listen))
+        zc.insert_json5("listen/endpoints", json.dumps(listen))
     else:
-        zc.insert_json5("connect/endpoints", json.dumps(cfg.connect))
+        zc.insert_json5("connect/endpoints", json.dumps(connect))
         zc.insert_json5("connect/timeout_ms", json.dumps(connect_timeout_ms))
     return zc
 
 
-def open_session(cfg: ZenohConfig, mode: str = "client", connect_timeout_ms: int = CONNECT_TIMEOUT_MS) -> zenoh.Session:
+def open_session(cfg: ZenohConfig, mode: str = "client", connect_timeout_ms: int = CONNECT_TIMEOUT_MS,
+                 security: SecurityConfig | None = None, role: str = "", live_commands: bool = False) -> zenoh.Session:
+    """`role`: the process name (its certificate's role, shared/security.py) when security is on."""
+    conf = zenoh_config(cfg, mode, connect_timeout_ms, security, role, live_commands)
     try:
-        return zenoh.open(zenoh_config(cfg, mode, connect_timeout_ms))
+        return zenoh.open(conf)
     except zenoh.ZError as exc:
         where = cfg.router_listen if mode == "router" else cfg.connect
+        if security is not None and security.enabled:
+            from shared.security import secure_endpoints
+
+            where = secure_endpoints(where)
         raise ConnectionError(f"cannot open Zenoh {mode} session on {where}: {exc}") from exc

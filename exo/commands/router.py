@@ -12,14 +12,20 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    from exo.acl_log import AclDenials
     from exo.bus_memory import BusMemory
     from exo.cli import config_from_args
     from shared.node import Node
+    from shared.security import secure_endpoints
 
     cfg = config_from_args(args)
+    denials = AclDenials() if cfg.security.enabled else None
     with Node("router", cfg, mode="router") as node:
+        if denials is not None:
+            denials.attach(node)
         _memory = BusMemory(node)
         node.install_signal_handlers()
-        node.log.info("router listening", endpoints=",".join(cfg.zenoh.router_listen))
+        listen = secure_endpoints(cfg.zenoh.router_listen) if denials else cfg.zenoh.router_listen
+        node.log.info("router listening", endpoints=",".join(listen), secure=cfg.security.enabled)
         node.run_until_stopped(args.duration)
     return 0

@@ -49,7 +49,8 @@ def collect(cfg, window_s: float) -> dict:
                 health[msg.service] = {"state": msg.state, "uptime_s": round(msg.uptime_s, 1),
                                        "counters": msg.counters, "latency_us": msg.latency_us}
 
-    session = open_session(cfg.zenoh, connect_timeout_ms=TOOL_CONNECT_TIMEOUT_MS)
+    session = open_session(cfg.zenoh, connect_timeout_ms=TOOL_CONNECT_TIMEOUT_MS, security=cfg.security,
+                           role="status")
     try:
         sub = session.declare_subscriber(keys.EVERYTHING, on_sample)
         alive = sorted(str(r.ok.key_expr).rsplit("/", 1)[-1]

@@ -19,6 +19,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--no-announce", action="store_true",
                    help="(--sim) do not announce the simulated subject as the pilot: the loop starts standing"
                         " until `exo pilot command --mode walk`")
+    p.add_argument("--secure", action="store_true",
+                   help="mutual TLS and the access rules on the bus (security.enabled; docs/security.md)")
     p.set_defaults(func=run)
 
 
@@ -28,7 +30,8 @@ def run(args: argparse.Namespace) -> int:
     from exo.cli import config_from_args, global_argv
     from exo.supervisor import Supervisor, default_recording_path, process_specs
 
-    cfg = config_from_args(args)
+    secure = {"security.enabled": True} if args.secure else {}
+    cfg = config_from_args(args, secure)
     if args.record and not args.no_record:  # an explicit path must be writable; record.dir may appear later
         output_file(args.record, "--record")
     can = can_overrides(args.can, cfg.can) if args.can else {}
@@ -36,7 +39,7 @@ def run(args: argparse.Namespace) -> int:
         # Separate processes cannot share python-can's in-process `virtual` bus: the simulated PCBs
         # and the bridge meet on an interface-local IPv6 multicast group that never leaves the host.
         can = {"can.interface": "udp_multicast", "can.channel": cfg.can.udp_channel}
-    cfg = config_from_args(args, can)
+    cfg = config_from_args(args, {**secure, **can})
     record = None if args.no_record else (args.record or default_recording_path(cfg))
     sim_args = []
     if args.subject:
@@ -46,5 +49,12 @@ def run(args: argparse.Namespace) -> int:
     if args.no_announce:
         sim_args.append("--no-announce")
     child_argv = global_argv(args) + [a for key, value in can.items() for a in ("--set", f"{key}={value}")]
+    if args.secure:
+        child_argv += ["--set", "security.enabled=true"]
     specs = process_specs(cfg, args.sim, record, sim_args)
+    if cfg.security.enabled:  # every identity checked before anything starts: one clear line, exit 2
+        from shared.security import check_credentials, role_of, security_dir
+
+        for name in ["supervisor", *(s.name for s in specs)]:
+            check_credentials(security_dir(cfg.security.dir), role_of(name, cfg.security.role))
     return Supervisor(cfg, specs, child_argv).run(args.duration)
