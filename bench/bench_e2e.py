@@ -36,18 +36,35 @@ def _stats(values_us: list[float]) -> dict[str, float]:
     return {"p50": float(np.percentile(arr, 50)), "p99": float(np.percentile(arr, 99)), "n": len(arr)}
 
 
-def bench_e2e(seconds: float = 20.0, warmup_s: float = 5.0, live_client: bool = True) -> dict[str, Any]:
+def bench_e2e(seconds: float = 20.0, warmup_s: float = 5.0, live_client: bool = True,
+              secure: bool = False) -> dict[str, Any]:
     """The `latency` section of `exo bench --json`: the loop with no Foxglove client, then (in the same
-    run, `live_client`) with one client of `exo live` subscribed to every channel and reading it."""
+    run, `live_client`) with one client of `exo live` subscribed to every channel and reading it.
+    `secure`: `exo up --secure` (mutual TLS and the access rules) on certificates made for the run."""
+    if secure:
+        import tempfile
+        from pathlib import Path
+
+        from exo.certs import DEFAULT_HOSTS, init
+
+        with tempfile.TemporaryDirectory() as pki:
+            init(Path(pki), list(DEFAULT_HOSTS), days=1)
+            return _bench_e2e(seconds, warmup_s, live_client, {"security.dir": pki})
+    return _bench_e2e(seconds, warmup_s, live_client, {})
+
+
+def _bench_e2e(seconds: float, warmup_s: float, live_client: bool, security: dict[str, Any]) -> dict[str, Any]:
     port = _free_port()
     endpoint = f"tcp/127.0.0.1:{port}"
     overrides: dict[str, Any] = {
         "zenoh.router_listen": [endpoint], "zenoh.connect": [endpoint], "rates.health_hz": 2.0,
-        "can.udp_port": _free_port(socket.AF_INET6, socket.SOCK_DGRAM), "live.port": _free_port(),
+        "can.udp_port": _free_port(socket.AF_INET6, socket.SOCK_DGRAM), "live.port": _free_port(), **security,
     }
     cfg = load_config(overrides=overrides, environ={})
-    cmd = [sys.executable, "-m", "exo", *_set_args(overrides), "up", "--sim",
-           "--no-record"]
+    cmd = [sys.executable, "-m", "exo", *_set_args(overrides), "up", "--sim", "--no-record",
+           *(["--secure"] if security else [])]
+    if security:  # this process's own session: a reader's role
+        overrides |= {"security.enabled": True, "security.role": "recorder"}
     up = subprocess.Popen(cmd, stderr=subprocess.PIPE, text=True)
     phases: dict[str, dict[str, Any]] = {}
     try:
@@ -65,7 +82,7 @@ def bench_e2e(seconds: float = 20.0, warmup_s: float = 5.0, live_client: bool = 
     finally:
         up.terminate()
         up.wait(60)
-    out = phases["none"] | {"seconds": seconds, "endpoint": cfg.zenoh.connect[0]}
+    out = phases["none"] | {"seconds": seconds, "endpoint": cfg.zenoh.connect[0], "secure": bool(security)}
     if "live" in phases:
         out["with_live_client"] = phases["live"]
     return out
@@ -175,8 +192,12 @@ def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--seconds", type=float, default=20.0)
     parser.add_argument("--json", help="write {'latency': ...} here")
+    parser.add_argument("--secure", action="store_true", help="also the loop with security on, after it")
     args = parser.parse_args()
-    print_and_save({"latency": bench_e2e(args.seconds)}, args.json)
+    out = {"latency": bench_e2e(args.seconds)}
+    if args.secure:
+        out["latency_secure"] = bench_e2e(args.seconds, live_client=False, secure=True)
+    print_and_save(out, args.json)
     return 0
 
 

@@ -14,6 +14,7 @@ from shared.config import SecurityConfig, ZenohConfig
 CONNECT_TIMEOUT_MS = 10_000
 # An operator's one-shot tool (`exo pilot`, `exo status`) must say at once that no loop is running.
 TOOL_CONNECT_TIMEOUT_MS = 1_500
+ROUTER_DROP_WAIT_US = 50
 
 
 def zenoh_config(cfg: ZenohConfig, mode: str = "client", connect_timeout_ms: int = CONNECT_TIMEOUT_MS,
@@ -34,6 +35,11 @@ def zenoh_config(cfg: ZenohConfig, mode: str = "client", connect_timeout_ms: int
         zc.insert_json5("transport/link/tls", json.dumps(sec.tls_config(directory, role, mode == "router")))
         if mode == "router":
             zc.insert_json5("access_control", json.dumps(sec.access_control(live_commands)))
+            # A remote station's stalled link fills its queue; each dropped sample for it then waits
+            # this long (default 1 ms) in the thread routing the publisher's samples to everyone:
+            # at the loop's ~2 kHz that stalled the local streams for seconds (docs/security.md).
+            zc.insert_json5("transport/link/tx/queue/congestion_control/drop/wait_before_drop",
+                            json.dumps(ROUTER_DROP_WAIT_US))
     if mode == "router":
         zc.insert_json5("listen/endpoints", json.dumps(listen))
     else:

@@ -28,6 +28,7 @@ def run(args: argparse.Namespace) -> int:
     from bench.bench_e2e import bench_e2e
     from bench.bench_models import bench_models
     from bench.bench_recorder import bench_recorder
+    from bench.bench_secure import bench_secure
     from bench.env import environment, print_and_save
     from exo import boundary
     from exo.cli import config_from_args
@@ -47,6 +48,8 @@ def run(args: argparse.Namespace) -> int:
     steps = (
         ("models", lambda: bench_models(args.models)),
         ("latency", lambda: bench_e2e(args.e2e_seconds)),
+        ("latency_secure", lambda: bench_e2e(args.e2e_seconds, live_client=False, secure=True)),
+        ("auth_round_trip", lambda: bench_secure()),
         ("bridge", lambda: bench_bridge(args.bridge_seconds, args.can)),
         ("recorder", lambda: bench_recorder(args.recorder_seconds)),
     )
