@@ -21,7 +21,7 @@ from shared.security import is_attempt
 
 ACL_TARGET = "zenoh::net::routing::interceptor::access_control"
 _ANSI = re.compile(r"\x1b\[[0-9;]*m")
-_DENIED = re.compile(r"(?P<zid>[0-9a-f]+) on .*CertCommonName\((?P<role>[^)]*)\).* is unauthorized to"
+_DENIED = re.compile(r"(?P<zid>[0-9a-f]+) on .*(?:CertCommonName|Username)\((?P<role>[^)]*)\).* is unauthorized to"
                      r" (?P<action>Put|Delete) \(ingress\) on (?P<key>\S+)")
 
 

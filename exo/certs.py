@@ -1,6 +1,7 @@
 """`exo certs`: the local CA and one certificate + key per role (shared/security.py), for mutual TLS.
 
-EC P-256 keys, written 0600 (the CA key too: it mints identities; keep it off the exoskeleton where
+EC P-256 keys and, per role, a random password (`ROLE.password`; the router's dictionary `users.txt`)
+for the sessions on loopback, all written 0600 (the CA key too: it mints identities; keep it off the exoskeleton where
 you can). The router's certificate names every address clients connect to (`--host`): with name
 verification on, a client refuses a router whose certificate does not name the address it dialled.
 """
@@ -10,9 +11,20 @@ from __future__ import annotations
 import datetime
 import ipaddress
 import os
+import secrets
 from pathlib import Path
 
-from shared.security import CA_CERT, CA_KEY, ROLES, SecurityError, cert_path, check_credentials, key_path
+from shared.security import (
+    CA_CERT,
+    CA_KEY,
+    ROLES,
+    USERS_FILE,
+    SecurityError,
+    cert_path,
+    check_credentials,
+    key_path,
+    password_path,
+)
 
 DEFAULT_HOSTS = ("localhost", "127.0.0.1", "::1")
 
@@ -84,7 +96,12 @@ def init(directory: Path, hosts: list[str], days: int = 365, force: bool = False
         _write(key_path(directory, role), pem_key(key), 0o600)
         _write(cert_path(directory, role), cert.public_bytes(serialization.Encoding.PEM), 0o644)
         written += [cert_path(directory, role), key_path(directory, role)]
-    return written
+    passwords = {role: secrets.token_urlsafe(24) for role in ROLES if role != "router"}
+    for role, password in passwords.items():
+        _write(password_path(directory, role), f"{password}\n".encode(), 0o600)
+        written.append(password_path(directory, role))
+    _write(directory / USERS_FILE, "".join(f"{r}:{p}\n" for r, p in passwords.items()).encode(), 0o600)
+    return [*written, directory / USERS_FILE]
 
 
 def show(directory: Path) -> list[dict[str, str]]:

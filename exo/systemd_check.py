@@ -246,6 +246,25 @@ def check_router(cfg: Config) -> list[Finding]:
     return out
 
 
+def check_security(cfg: Config) -> list[Finding]:
+    """With security on, every unit's role has a usable certificate in security.dir (readable by the
+    service user through file ownership: `chown -R exo: DIR`, keys 0600)."""
+    from exo.systemd import UNITS
+    from shared.security import SecurityError, check_credentials, role_of, security_dir
+
+    if not cfg.security.enabled:
+        return [Finding("OK", "security", "off: the bus is loopback only (docs/security.md)")]
+    out, directory = [], security_dir(cfg.security.dir)
+    for spec in UNITS:
+        try:
+            expires = check_credentials(directory, role_of(spec.name))
+        except SecurityError as exc:
+            out.append(Finding("FAIL", "security", str(exc)))
+        else:
+            out.append(Finding("OK", "security", f"{spec.name}: certificate valid until {expires:%Y-%m-%d}"))
+    return out
+
+
 def _unit_paths(text: str) -> Iterator[tuple[str, Path]]:
     for key in ("ExecStart", "WorkingDirectory", "Environment=EXO_CONFIG"):
         match = re.search(rf"^{key}=(\S+)", text, re.MULTILINE)
@@ -278,7 +297,7 @@ def run_checks(layout: Layout, config_path: Path | None = None) -> list[Finding]
         return findings
     checks: list[Callable[[], list[Finding]]] = [
         lambda: check_can(cfg), lambda: check_models(cfg), lambda: check_state(cfg),
-        lambda: check_realtime(cfg, layout), lambda: check_router(cfg),
+        lambda: check_realtime(cfg, layout), lambda: check_router(cfg), lambda: check_security(cfg),
     ]
     for check in checks:
         findings += check()

@@ -1,8 +1,9 @@
 """Who may connect to the bus and what each may do: Zenoh's own mutual TLS and access control.
 
 Every process authenticates with the certificate of its role (`exo certs init DIR` makes them: a
-local CA, one certificate + key per role, the common name = the role). The router listens on TLS
-only and renders `RULES` into Zenoh's `access_control` block, default deny: a message no rule allows
+local CA, one certificate + key per role, the common name = the role). Remote sessions use TLS
+(mutual), local ones on loopback the role's password; the router renders `RULES` into Zenoh's
+`access_control` block, default deny: a message no rule allows
 is dropped by the router. docs/security.md has the table, the threat model and what it leaves open.
 """
 
@@ -19,6 +20,8 @@ from shared.config import ConfigError
 # One certificate per role. `router` is the server side of every TLS link; the rest are clients.
 ROLES = ("router", "bridge", "phase", "period", "trajectory", "recorder", "live", "pilot", "sim", "supervisor")
 CA_CERT, CA_KEY = "ca.pem", "ca.key"
+USERS_FILE = "users.txt"  # the router's dictionary of every role's password (0600)
+LOOPBACK_INTERFACE = "lo"
 
 # Process (liveliness) names that authenticate as another role: the operator's tools are the pilot
 # interface (`exo pilot`, `exo status`, `exo replay`).
@@ -43,6 +46,10 @@ def cert_path(directory: Path, role: str) -> Path:
 
 def key_path(directory: Path, role: str) -> Path:
     return directory / f"{role}.key"
+
+
+def password_path(directory: Path, role: str) -> Path:
+    return directory / f"{role}.password"
 
 
 # -- the rules ---------------------------------------------------------------------------------
@@ -91,8 +98,9 @@ def access_control(live_commands: bool = False) -> dict[str, Any]:
         {"id": "deliver", "permission": "allow", "flows": ["egress"], "key_exprs": list(READABLE),
          "messages": ["put", "delete", "reply", "liveliness_token", "declare_queryable"]},
     ]
-    subjects = [{"id": "any-role", "cert_common_names": [r.role for r in RULES]}]
-    policies = [{"id": "any-role", "rules": ["read", "deliver"], "subjects": ["any-role"]}]
+    every = [r.role for r in RULES]
+    subjects = [{"id": "any-role", "cert_common_names": every}, {"id": "any-role-local", **_local(every)}]
+    policies = [{"id": "any-role", "rules": ["read", "deliver"], "subjects": ["any-role", "any-role-local"]}]
     for rule in RULES:
         puts = list(_own(rule)) + list(rule.puts) + (list(PILOT_KEYS) if rule.role == "live" and live_commands
                                                       else [])
@@ -104,9 +112,10 @@ def access_control(live_commands: bool = False) -> dict[str, Any]:
             {"id": f"{rule.role}-history", "permission": "allow", "flows": ["ingress"],
              "key_exprs": [k + _ADV for k in puts], "messages": ["declare_queryable"]},
         ]
-        subjects.append({"id": rule.role, "cert_common_names": [rule.role]})
+        subjects += [{"id": rule.role, "cert_common_names": [rule.role]},
+                     {"id": f"{rule.role}-local", **_local([rule.role])}]
         policies.append({"id": rule.role, "rules": [f"{rule.role}-{p}" for p in ("put", "announce", "history")],
-                         "subjects": [rule.role]})
+                         "subjects": [rule.role, f"{rule.role}-local"]})
     return {"enabled": True, "default_permission": "deny", "rules": rules, "subjects": subjects,
             "policies": policies}
 
@@ -135,9 +144,27 @@ def is_attempt(role: str, key: str) -> bool:
 
 
 # -- endpoints and TLS -------------------------------------------------------------------------
+def _local(roles: list[str]) -> dict[str, Any]:
+    """A session on the loopback interface authenticated by a role's password (never one from outside)."""
+    return {"usernames": roles, "interfaces": [LOOPBACK_INTERFACE]}
+
+
+def is_loopback(endpoint: str) -> bool:
+    host = endpoint.split("/", 1)[-1].rsplit(":", 1)[0].strip("[]").split("#")[0]
+    return host in ("127.0.0.1", "::1", "localhost")
+
+
 def secure_endpoints(endpoints: list[str]) -> list[str]:
-    """With security on, a `tcp/` endpoint is served as `tls/` on the same address and port."""
-    return ["tls/" + e[4:] if e.startswith("tcp/") else e for e in endpoints]
+    """With security on, a `tcp/` endpoint off loopback is served as `tls/` on the same address and
+    port; on loopback it stays TCP, with the role's password (docs/security.md: why)."""
+    return ["tls/" + e[4:] if e.startswith("tcp/") and not is_loopback(e) else e for e in endpoints]
+
+
+def usrpwd_config(directory: Path, role: str, router: bool) -> dict[str, Any]:
+    """Zenoh's `transport/auth/usrpwd`: the router's dictionary of every role, or this role's own."""
+    if router:
+        return {"dictionary_file": str(directory / USERS_FILE)}
+    return {"user": role, "password": password_path(directory, role).read_text().strip()}
 
 
 def tls_config(directory: Path, role: str, listen: bool) -> dict[str, Any]:
@@ -175,16 +202,8 @@ def check_credentials(directory: Path, role: str, now: datetime.datetime | None 
         raise SecurityError(f"security: certificate of role {role!r} not valid before"
                             f" {cert.not_valid_before_utc:%Y-%m-%d} ({path})")
     key = key_path(directory, role)
-    try:
-        mode = key.stat().st_mode
-        data = key.read_bytes()
-    except FileNotFoundError as exc:
-        raise SecurityError(f"security: key of role {role!r}: no such file ({key})") from exc
-    except OSError as exc:
-        raise SecurityError(f"security: key of role {role!r}: cannot read: {exc.strerror} ({key})") from exc
-    if mode & 0o077:
-        raise SecurityError(f"security: key of role {role!r} is readable by others (mode {mode & 0o777:o},"
-                            f" expected 600) ({key})")
+    data = _secret(key, "key", role)
+    _secret(directory / USERS_FILE if role == "router" else password_path(directory, role), "password", role)
     try:
         private = serialization.load_pem_private_key(data, password=None)
     except (ValueError, TypeError) as exc:
@@ -193,6 +212,21 @@ def check_credentials(directory: Path, role: str, now: datetime.datetime | None 
     if private.public_key().public_bytes(der, spki) != cert.public_key().public_bytes(der, spki):
         raise SecurityError(f"security: key of role {role!r} does not match its certificate ({key})")
     return cert.not_valid_after_utc
+
+
+def _secret(path: Path, what: str, role: str) -> bytes:
+    """A file only its owner may read."""
+    try:
+        mode = path.stat().st_mode
+        data = path.read_bytes()
+    except FileNotFoundError as exc:
+        raise SecurityError(f"security: {what} of role {role!r}: no such file ({path})") from exc
+    except OSError as exc:
+        raise SecurityError(f"security: {what} of role {role!r}: cannot read: {exc.strerror} ({path})") from exc
+    if mode & 0o077:
+        raise SecurityError(f"security: {what} of role {role!r} is readable by others (mode {mode & 0o777:o},"
+                            f" expected 600) ({path})")
+    return data
 
 
 def _load_cert(path: Path, role: str) -> Any:

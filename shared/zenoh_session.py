@@ -31,8 +31,9 @@ def zenoh_config(cfg: ZenohConfig, mode: str = "client", connect_timeout_ms: int
         role = "router" if mode == "router" else sec.role_of(role, security.role)
         sec.check_credentials(directory, role)
         listen, connect = sec.secure_endpoints(listen), sec.secure_endpoints(connect)
-        zc.insert_json5("transport/link/protocols", json.dumps(["tls"]))  # nothing in clear, nothing else
+        zc.insert_json5("transport/link/protocols", json.dumps(["tls", "tcp"]))  # tcp: loopback only
         zc.insert_json5("transport/link/tls", json.dumps(sec.tls_config(directory, role, mode == "router")))
+        zc.insert_json5("transport/auth/usrpwd", json.dumps(sec.usrpwd_config(directory, role, mode == "router")))
         if mode == "router":
             zc.insert_json5("access_control", json.dumps(sec.access_control(live_commands)))
             # A remote station's stalled link fills its queue; each dropped sample for it then waits

@@ -18,7 +18,7 @@ from pathlib import Path
 
 import pytest
 import zenoh
-from conftest import PROJECT_ROOT, exo_cmd, run_exo, set_args, wait_for
+from conftest import PROJECT_ROOT, exo_cmd, free_port, run_exo, set_args, wait_for
 from helpers.stderr_log import StderrLog
 
 from shared import keys
@@ -42,10 +42,11 @@ def _secure(overrides: dict, certs: Path) -> dict:
 
 
 def test_certs_init_writes_a_ca_and_one_private_key_per_role(certs):
+    secrets = [certs / "ca.key", certs / "users.txt", *(certs / f"{r}.password" for r in ROLES if r != "router")]
+    for path in [*secrets, *(certs / f"{r}.key" for r in ROLES)]:
+        assert stat.S_IMODE(path.stat().st_mode) == 0o600, path
     for role in ROLES:
-        assert stat.S_IMODE((certs / f"{role}.key").stat().st_mode) == 0o600
         assert check_credentials(certs, role) > datetime.datetime.now(datetime.UTC) + datetime.timedelta(days=360)
-    assert stat.S_IMODE((certs / "ca.key").stat().st_mode) == 0o600
     shown = run_exo("certs", "show", str(certs), timeout=60)
     assert shown.returncode == 0 and shown.stdout.count(" ok") == len(ROLES), shown.stdout
     again = run_exo("certs", "init", str(certs), timeout=60)
@@ -113,16 +114,18 @@ def _plain_tls_client(endpoint: str, ca: Path) -> zenoh.Config:
     return conf
 
 
-def test_router_lets_no_one_in_without_a_certificate_and_drops_wrong_role_puts(certs, overrides, port):
-    secure = _secure({**overrides, "rates.health_hz": 10.0}, certs)
+def test_router_lets_no_one_in_without_credentials_and_drops_wrong_role_puts(certs, overrides, port):
+    tls = f"tls/127.0.0.1:{free_port()}"  # as a remote station reaches it (loopback stands in for the network)
+    secure = _secure({**overrides, "rates.health_hz": 10.0,
+                      "zenoh.router_listen": [f"tcp/127.0.0.1:{port}", tls]}, certs)
     proc, log = _router(secure)
     cfg = load_config(overrides=secure, environ={})
     try:
-        plain = load_config(overrides=overrides, environ={})  # security off: plain TCP to the same port
+        plain = load_config(overrides=overrides, environ={})  # security off: TCP without a password
         with pytest.raises(ConnectionError):
             Node("nobody", plain, connect_timeout_ms=1500)
         with pytest.raises(zenoh.ZError):
-            zenoh.open(_plain_tls_client(f"tls/127.0.0.1:{port}", certs / "ca.pem"))
+            zenoh.open(_plain_tls_client(tls, certs / "ca.pem"))
         got: list[str] = []
         lock = threading.Lock()
         health: dict = {}
@@ -134,7 +137,8 @@ def test_router_lets_no_one_in_without_a_certificate_and_drops_wrong_role_puts(c
             bridge.subscribe_raw(keys.ALL_JOINT_SETPOINTS, on)
             bridge.subscribe(keys.health("router"), lambda m, _k: health.update(m.counters))
             time.sleep(0.3)
-            done = subprocess.run([sys.executable, INTRUDER, "recorder", "100", *set_args(secure)],
+            over_tls = set_args({**secure, "zenoh.connect": [tls]})  # its certificate says recorder
+            done = subprocess.run([sys.executable, INTRUDER, "recorder", "100", *over_tls],
                                   capture_output=True, text=True, timeout=60, cwd=PROJECT_ROOT)
             assert done.returncode == 0 and "sent 100" in done.stdout, done.stderr[-2000:]
             assert got == [], f"the router let a recorder's puts through: {got[:5]}"
@@ -214,3 +218,13 @@ def test_secure_loop_walks_refuses_an_intruder_and_obeys_the_pilot(certs, overri
                    if m.key == keys.CAN_TX and a <= m.log_time_ns < b) / ((b - a) / 1e9)
     during, before = tx_rate(t0, t1), tx_rate(t0 - (t1 - t0), t0)
     assert during > 0.8 * before > 0, (during, before)
+
+
+def test_systemd_check_reports_every_units_certificate(certs, tmp_path):
+    from exo.systemd_check import check_security
+
+    cfg = load_config(overrides={"security.enabled": True, "security.dir": str(certs)}, environ={})
+    found = check_security(cfg)
+    assert found and all(f.level == "OK" for f in found), [f.line() for f in found]
+    cfg = load_config(overrides={"security.enabled": True, "security.dir": str(tmp_path / "none")}, environ={})
+    assert all(f.level == "FAIL" and "no such file" in f.message for f in check_security(cfg))
