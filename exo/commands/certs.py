@@ -22,16 +22,13 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def run_init(args: argparse.Namespace) -> int:
-    from pathlib import Path
 
-    from exo.boundary import UserError
+    from exo.boundary import UserError, output_dir
     from exo.certs import DEFAULT_HOSTS, init
 
     if args.days < 1:
         raise UserError("--days must be >= 1", args.days)
-    directory = Path(args.dir)
-    if directory.exists() and not directory.is_dir():
-        raise UserError("certs: not a folder", directory)
+    directory = output_dir(args.dir, "certs folder")
     written = init(directory, [*DEFAULT_HOSTS, *args.host], args.days, args.force)
     print(f"{len(written)} files in {directory} (keys 0600); `exo certs show {directory}`;"
           f" turn it on with `exo up --secure --set security.dir={directory}`")
@@ -39,14 +36,10 @@ def run_init(args: argparse.Namespace) -> int:
 
 
 def run_show(args: argparse.Namespace) -> int:
-    from pathlib import Path
-
-    from exo.boundary import UserError
+    from exo.boundary import input_dir
     from exo.certs import show
 
-    directory = Path(args.dir)
-    if not directory.is_dir():
-        raise UserError("certs: no such folder", directory)
+    directory = input_dir(args.dir, "certs folder")
     rows = show(directory)
     print(f"{'role':<11} {'expires':<18} {'days':>5}  status")
     for r in rows:
