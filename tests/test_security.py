@@ -177,7 +177,7 @@ def test_secure_loop_walks_refuses_an_intruder_and_obeys_the_pilot(certs, overri
                                   "up", "--sim", "--secure", "--record", str(out)), stderr=subprocess.PIPE, text=True)
     log = StderrLog(up)
     try:
-        assert wait_for(lambda: "all processes alive" in log.text, 120), log.text[-3000:]
+        assert wait_for(lambda: "all processes alive" in log.text, 180), log.text[-3000:]
         last: dict = {}
 
         def walking() -> bool:

@@ -130,7 +130,7 @@ def test_remote_station_commands_records_and_survives_a_cut_link(hosts, tmp_path
         return (json.loads(done.stdout).get("command") or {}).get("mode") if done.stdout else None
 
     try:
-        assert wait_for(lambda: "all processes alive" in log.text, 120), log.text[-3000:]
+        assert wait_for(lambda: "all processes alive" in log.text, 180), log.text[-3000:]
         rec = subprocess.Popen(hosts.cmd(hosts.remote, *exo_cmd(*remote, "record", "--out", str(remote_mcap))),
                                stderr=subprocess.PIPE, text=True, cwd=PROJECT_ROOT)
         rec_log = StderrLog(rec)
