@@ -8,7 +8,7 @@ import argparse
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("certs", help="local CA and one certificate per role, for `exo up --secure`")
     verbs = p.add_subparsers(dest="verb", metavar="VERB", required=True)
-    init = verbs.add_parser("init", help="create a CA and a certificate + key (0600) per role in DIR")
+    init = verbs.add_parser("init", help="a CA and, per role, a certificate, key, password (0600) in DIR")
     init.add_argument("dir", metavar="DIR")
     init.add_argument("--host", action="append", default=[], metavar="ADDR",
                       help="another address clients reach the router on (repeatable; localhost, 127.0.0.1 and"
