@@ -2,7 +2,8 @@
 
 import sys as _sys
 
-if _sys.argv and _sys.argv[0].endswith(("exo", "__main__.py")):
+# `exo ...` (the console script), or `python -m exo ...`, where argv[0] is "-m" while the package loads.
+if _sys.argv and (_sys.argv[0] == "-m" or _sys.argv[0].endswith(("exo", "__main__.py"))):
     from exo.urgent import is_estop as _is_estop
     from exo.urgent import run_ahead as _run_ahead
 
