@@ -40,7 +40,7 @@ import msgspec
 import numpy as np
 from tqdm import tqdm
 
-from recorder.reader import ScanResult, metadata_dict, scan, wall_minus_monotonic_ns
+from recorder.reader import ScanResult, SeqCheck, metadata_dict, scan, wall_minus_monotonic_ns
 from recorder.recorder import model_versions
 from recorder.writer import RecordingWriter
 from shared import keys
@@ -138,6 +138,7 @@ def load_inputs(paths: Iterable[str | Path]) -> tuple[list[Recorded], int, ScanR
     types: dict[str, type[Message] | None] = {}
     offset: int | None = None
     first = ScanResult()
+    check = SeqCheck()
     for i, path in enumerate(paths):
         found = first if i == 0 else ScanResult()
         file_offset: int | None = None
@@ -154,6 +155,8 @@ def load_inputs(paths: Iterable[str | Path]) -> tuple[list[Recorded], int, ScanR
                     msg = decode(cls, m.data)
                 except PayloadError:
                     continue  # online, the services drop it as well
+            if msg is not None and not check.keep(channel.topic, msg.source, msg.seq, msg.stamp_ns):
+                continue  # written twice by a restarted recorder
             t = m.log_time - file_offset if file_offset is not None else (msg.stamp_ns if msg else m.log_time)
             out.append(Recorded(t, channel.topic, m.data, msg))
     out.sort(key=lambda r: r.t_ns)

@@ -7,6 +7,7 @@ every tool (replay, report, offline re-run, recover): one code path for finished
 
 from __future__ import annotations
 
+import collections
 import io
 import json
 import struct
@@ -16,6 +17,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import lz4.frame
+import msgspec
 import zstandard
 from mcap.data_stream import ReadDataStream
 from mcap.exceptions import McapError
@@ -153,3 +155,96 @@ def wall_minus_monotonic_ns(result: ScanResult) -> int | None:
 def channel_schema(result: ScanResult, channel: Channel) -> dict | None:
     schema = result.schemas.get(channel.schema_id)
     return json.loads(schema.data) if schema is not None and schema.data else None
+
+
+class _Identity(msgspec.Struct):
+    """The header fields that identify a message (unknown fields ignored)."""
+
+    source: str = ""
+    seq: int | None = None
+    stamp_ns: int | None = None
+
+
+_identity = msgspec.json.Decoder(_Identity)
+
+
+@dataclass
+class SeqGap:
+    """Messages of one publisher missing from a recording: seq `first`..`last` on `key`."""
+
+    key: str
+    source: str
+    first: int
+    last: int
+
+    @property
+    def count(self) -> int:
+        return self.last - self.first + 1
+
+
+@dataclass
+class SeqCheck:
+    """One pass over the messages of a recording in file order (the files of a series one after the
+    other): which are copies and which `seq` are missing, per key and publisher (`source`).
+
+    A recorder that restarts writes again what the publishers' caches still held, part of which its
+    predecessor had written: a message whose seq and stamp are both not newer than the newest of its
+    publisher already seen is such a copy. A lower seq with a newer stamp is a restarted publisher
+    (its numbering starts again at 0). Messages without a seq are never copies."""
+
+    copies: collections.Counter[str] = field(default_factory=collections.Counter)
+    gaps: list[SeqGap] = field(default_factory=list)
+    _newest: dict[tuple[str, str], tuple[int, int]] = field(default_factory=dict)
+
+    def keep(self, key: str, source: str, seq: int | None, stamp_ns: int | None) -> bool:
+        """Whether to keep this message (False: a copy of one already seen)."""
+        if not isinstance(seq, int) or not isinstance(stamp_ns, int):
+            return True
+        newest = self._newest.get((key, source))
+        if newest is not None:
+            last_seq, last_stamp = newest
+            if seq <= last_seq and stamp_ns <= last_stamp:
+                self.copies[key] += 1
+                return False
+            if seq > last_seq + 1:
+                self.gaps.append(SeqGap(key, source, last_seq + 1, seq - 1))
+            elif seq <= last_seq and seq > 0:  # restarted publisher: its first messages are missing
+                self.gaps.append(SeqGap(key, source, 0, seq - 1))
+        self._newest[(key, source)] = (seq, stamp_ns)
+        return True
+
+    def keep_payload(self, key: str, data: bytes) -> bool:
+        try:
+            head = _identity.decode(data)
+        except (msgspec.DecodeError, msgspec.ValidationError):
+            return True
+        return self.keep(key, head.source, head.seq, head.stamp_ns)
+
+    def gaps_by_key(self) -> dict[str, int]:
+        out: collections.Counter[str] = collections.Counter()
+        for gap in self.gaps:
+            out[gap.key] += gap.count
+        return dict(sorted(out.items()))
+
+
+def read_series(paths: list[str | Path]) -> tuple[list[RecordedMessage], SeqCheck]:
+    """The messages of one recording's files (a series: rotations and restarts), without copies,
+    in receive-time order (stable), and what the seq check found."""
+    check = SeqCheck()
+    messages: list[RecordedMessage] = []
+    for path in paths:
+        for ch, m in scan(path):
+            if check.keep_payload(ch.topic, m.data):
+                messages.append(RecordedMessage(m.log_time, m.publish_time, ch.topic, m.data, m.sequence))
+    messages.sort(key=lambda m: m.log_time_ns)
+    return messages, check
+
+
+def lost_in_recorder(results: list[ScanResult]) -> dict[str, int]:
+    """Per key, what the recorder could not record (its `record_lost` metadata records, all files)."""
+    out: collections.Counter[str] = collections.Counter()
+    for result in results:
+        for record in result.metadata:
+            if record.name == "record_lost":
+                out.update({k: int(v) for k, v in record.metadata.items() if not k.startswith("@")})
+    return dict(sorted(out.items()))

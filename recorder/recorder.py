@@ -5,13 +5,20 @@ the wall clock and offers them to a `RecordQueue` (bounded in messages and bytes
 falls behind, raw CAN frames and health are thinned first and the keys that record what was
 commanded are kept: recorder/queue.py). A writer thread does the rest, in batches. So the recorder
 never slows the control path, and owns every byte it writes: what is refused is counted per key
-(`drops`, `drops:<key>`) and reported (log warning + `exo/fault`). I/O errors (disk full,
-unwritable directory) raise a fault too; the recorder keeps draining its queue, counts what it
-could not write (`lost`) and retries a new file every `RETRY_S` seconds.
+(`drops`, `drops:<key>`) and reported (log warning + `exo/fault`).
+
+Nothing lost (docs/recording.md): the subscription is Zenoh's advanced subscriber, with history and
+sample-miss recovery from the caches of the publishers of `keys.RECOVERED`, so a recorder that
+restarts (or starts late) first writes what it missed, and a sample shed in transport is fetched
+again. I/O errors (disk full, unwritable directory) raise a fault; the queue is then the buffer: the
+writer stops taking from it, keeps the messages of the chunk that failed, tries a new file every
+`RETRY_S` and writes them all there, in receive order. Only what the queue refuses meanwhile is
+lost; every file after such a loss holds a `record_lost` metadata record with the counts per key.
 """
 
 from __future__ import annotations
 
+import collections
 import contextlib
 import signal
 import subprocess
@@ -22,6 +29,7 @@ from pathlib import Path
 from typing import Any
 
 import msgspec
+import zenoh.ext
 
 import shared
 from recorder.queue import RecordQueue
@@ -32,7 +40,7 @@ from shared.config import PROJECT_ROOT, Config, default_config_text
 from shared.node import Node
 
 FLUSH_S = 1.0  # longest time a message waits in an open chunk (bounds what a SIGKILL loses)
-RETRY_S = 5.0  # after an I/O error, try a new file this often
+RETRY_S = 1.0  # after an I/O error, try a new file this often (the queue buffers meanwhile)
 REPORT_S = 1.0  # at most one drop/loss fault per this interval
 IDLE_SLEEP_S = 0.005
 GIL_SWITCH_S = 0.0005  # default 5 ms: long enough for Zenoh's buffers to overflow at 20 kmsg/s
@@ -109,9 +117,16 @@ class Recorder:
         self._done = threading.Event()
         self._thread = threading.Thread(target=self._run, name="recorder-writer", daemon=True)
         self.written = 0
-        self.lost = 0  # accepted but not written because of an I/O error
+        self.lost = 0  # accepted but not written: still buffered when the recorder stopped on a failed disk
+        self.lost_by_key: collections.Counter[str] = collections.Counter()
+        self.missed = 0  # samples Zenoh reports as missed for good (beyond the publishers' caches)
         self.failing = False
-        self._reported = {"drops": 0, "lost": 0, "gaps": 0}
+        self._retry: list[tuple[int, str, bytes]] = []  # the failed chunk's messages, then the rest of a batch
+        self._subscribers: list[Any] = []  # held: undeclared with the session
+        self._miss_listeners: list[Any] = []
+        self._noted: dict[str, int] = {}  # losses per key already in a `record_lost` metadata record
+        self._noted_since_ns = time.time_ns()
+        self._reported = {"drops": 0, "lost": 0, "gaps": 0, "missed": 0}
         self._next_report = 0.0
         self._next_retry = 0.0
         self._last_flush = time.monotonic()
@@ -126,12 +141,33 @@ class Recorder:
         if not self._queue.offer(time.time_ns(), key, payload):
             self.node.count("drops")
 
+    def _on_other_sample(self, sample: Any) -> None:
+        if not str(sample.key_expr).startswith(keys.RECOVERED_PREFIXES):
+            self.on_sample(sample)
+
     # -- lifecycle -----------------------------------------------------------------------------
     def start(self) -> None:
         self._open_first()
         self._accepting = True
-        self.node.subscribe_raw(keys.EVERYTHING, self.on_sample)
+        # The keys that matter through Zenoh's advanced subscriber. History: on declaration, and for
+        # every publisher that appears later, whatever its cache holds; recovery: a gap in a
+        # publisher's numbering (or its heartbeat) fetches the missing samples from that cache. The
+        # samples of each publisher come in order, each once. Everything else (raw CAN, health,
+        # simulator) through a plain subscriber: the advanced one orders samples without a
+        # publisher's numbering by their timestamps, per session, and drops those that arrive late
+        # (a health message behind a joint state of higher priority).
+        for key in keys.RECOVERED:
+            sub = zenoh.ext.declare_advanced_subscriber(
+                self.node.session, key, self.on_sample,
+                history=zenoh.ext.HistoryConfig(detect_late_publishers=True),
+                recovery=zenoh.ext.RecoveryConfig(heartbeat=True))
+            self._subscribers.append(sub)
+            self._miss_listeners.append(sub.sample_miss_listener(self._on_miss))
+        self.node.subscribe_raw(keys.EVERYTHING, self._on_other_sample)
         self._thread.start()
+
+    def _on_miss(self, miss: Any) -> None:
+        self.missed += miss.nb  # also a `seq` gap of that key in the recording (counted per key there)
 
     def stop(self) -> None:
         """Stop accepting, write what is queued, finish the file (summary + footer)."""
@@ -139,16 +175,21 @@ class Recorder:
         self._done.set()
         self._thread.join()
         try:
+            self._note_losses()
+            self.writer.flush()
             self.writer.close()
         except OSError as exc:
-            self._io_failed("finish", exc)
+            self._io_failed("finish", exc)  # the chunk that failed is in _retry now
+        self._count_lost(self._retry)
+        self._retry = []
         self._report()
         self.node.log.info("recording finished", files=len(self.writer.paths), written=self.written,
                            drops=self.node.counters["drops"], lost=self.lost, bytes=self.writer.bytes_written)
 
     def health(self) -> dict[str, Any]:
         queue = self._queue
-        counters = {"written": self.written, "lost": self.lost, "bytes": self.writer.bytes_written,
+        counters = {"written": self.written, "lost": self.lost, "missed": self.missed,
+                    "bytes": self.writer.bytes_written,
                     "files": len(self.writer.paths), "queued": len(queue), "queued_bytes": queue.bytes,
                     "queue_high_water": queue.high_water_messages,
                     "queue_high_water_bytes": queue.high_water_bytes,
@@ -171,36 +212,70 @@ class Recorder:
     def _run(self) -> None:
         queue, next_check = self._queue, 0.0
         while True:
-            batch = queue.take(BATCH)
+            if not self.writer.is_open:
+                # Failing: everything waits in the queue (the buffer) until a file opens again.
+                if self._done.is_set():
+                    self._last_try()
+                    return
+                self._housekeeping(time.monotonic())
+                time.sleep(IDLE_SLEEP_S)
+                continue
+            batch, self._retry = (self._retry or queue.take(BATCH)), []
             if not batch:
                 if self._done.is_set():
                     return
                 self._housekeeping(time.monotonic())
                 time.sleep(IDLE_SLEEP_S)
                 continue
-            for log_time_ns, key, payload in batch:
-                self._write(log_time_ns, key, payload)
+            for i, (log_time_ns, key, payload) in enumerate(batch):
+                if not self._write(log_time_ns, key, payload):
+                    # The failed chunk's messages (this one included), then the rest, go to the next file.
+                    self._retry = self.writer.take_unpersisted() + batch[i + 1:]
+                    self.writer.abandon()
+                    break
             now = time.monotonic()
             if now >= next_check:
                 next_check = now + 0.1
                 self._housekeeping(now)
 
-    def _write(self, log_time_ns: int, key: str, payload: bytes) -> None:
-        if not self.writer.is_open:
-            self.lost += 1
-            return
+    def _last_try(self) -> None:
+        """Stopping while the disk fails: one more file; what still cannot be written is lost."""
+        self._next_retry = 0.0
+        self._reopen(time.monotonic())
+        pending, self._retry = self._retry + self._queue.take(self._queue.max_messages), []
+        unwritten: list[tuple[int, str, bytes]] = []
+        for i, entry in enumerate(pending):
+            if not self.writer.is_open:
+                unwritten = pending[i:]
+                break
+            if not self._write(*entry):
+                unwritten = self.writer.take_unpersisted() + pending[i + 1:]
+                self.writer.abandon()
+                break
+        self._count_lost(unwritten + self._retry)
+        self._retry = []
+
+    def _count_lost(self, entries: list[tuple[int, str, bytes]]) -> None:
+        for _t, key, _p in entries:
+            self.lost_by_key[key] += 1
+        self.lost += len(entries)
+
+    def _write(self, log_time_ns: int, key: str, payload: bytes) -> bool:
+        """Write one message; False after an I/O error (the writer keeps its unpersisted messages)."""
         try:
             self.writer.write(log_time_ns, key, payload)
         except OSError as exc:
-            self.lost += 1
             self._io_failed("write", exc)
-            return
+            return False
         self.written += 1
         if self.writer.rotate_due():
             try:
+                self._note_losses()
+                self.writer.flush()
                 self.node.log.info("rotated", path=str(self.writer.rotate()))
             except OSError as exc:
                 self._io_failed("rotate", exc)
+        return True
 
     def _housekeeping(self, now: float) -> None:
         if self.writer.is_open and now - self._last_flush >= FLUSH_S:
@@ -209,27 +284,48 @@ class Recorder:
                 self.writer.flush()
             except OSError as exc:
                 self._io_failed("flush", exc)
-        if not self.writer.is_open and now >= self._next_retry and not self._done.is_set():
-            self._next_retry = now + RETRY_S
-            try:
-                path = self.writer.open_next()
-                self.failing = False
-                self.node.fault("record_write_failed", f"recording again to {path}", severity="warning",
-                                active=False)
-            except OSError as exc:
-                self._io_failed("open", exc)
+        self._reopen(now)
         if now >= self._next_report:
             self._report()
 
+    def _reopen(self, now: float) -> None:
+        if self.writer.is_open or now < self._next_retry:
+            return
+        self._next_retry = now + RETRY_S
+        try:
+            path = self.writer.open_next()
+            self._note_losses()
+        except OSError as exc:
+            self._io_failed("open", exc)
+            return
+        self.failing = False
+        self.node.fault("record_write_failed", f"recording again to {path} ({len(self._queue)} buffered messages"
+                        " first)", severity="warning", active=False)
+
+    def _note_losses(self) -> None:
+        """A `record_lost` metadata record in the open file with the messages per key lost since the
+        last one (refused by the full queue, or left unwritten by a failed disk), if any."""
+        lost = collections.Counter(self._queue.refused_by_key()) + self.lost_by_key
+        new = {k: n - self._noted.get(k, 0) for k, n in lost.items() if n > self._noted.get(k, 0)}
+        if not new or not self.writer.is_open:
+            return
+        now_ns = time.time_ns()
+        self.writer.add_metadata("record_lost", {k: str(n) for k, n in sorted(new.items())}
+                                 | {"@since_wall_ns": str(self._noted_since_ns), "@until_wall_ns": str(now_ns)})
+        self._noted, self._noted_since_ns = dict(lost), now_ns
+
     def _io_failed(self, action: str, exc: OSError) -> None:
         path = self.writer.current_path or (self.writer.paths[-1] if self.writer.paths else self.writer.first_path)
-        self.writer.abandon()
+        if action != "write":  # after a failed write the caller first takes the unpersisted messages
+            self._retry = self.writer.take_unpersisted() + self._retry
+            self.writer.abandon()
         self.failing = True
         self._next_retry = time.monotonic() + RETRY_S
         self.node.count("io_errors")
         self.node.fault(
             "record_write_failed",
-            f"cannot {action} {path}: {exc.strerror or exc}; messages are being lost, retrying every {RETRY_S:.0f} s",
+            f"cannot {action} {path}: {exc.strerror or exc}; buffering in memory (record.queue_size / queue_mb),"
+            f" a new file every {RETRY_S:.0f} s",
             severity="warning",
         )
 
@@ -240,8 +336,10 @@ class Recorder:
     def _report(self) -> None:
         """New drops and losses, loudly, at most once per REPORT_S."""
         self._next_report = time.monotonic() + REPORT_S
+        with contextlib.suppress(OSError):  # a failing disk is handled by the next write
+            self._note_losses()
         for what, total, why in (("drops", self.node.counters["drops"], "queue full: " + self._thinned_summary()),
-                                 ("lost", self.lost, "write failed")):
+                                 ("lost", self.lost, "disk failing until the recorder stopped")):
             new = total - self._reported[what]
             if new > 0:
                 self._reported[what] = total

@@ -19,7 +19,7 @@ import msgspec
 import zenoh
 from tqdm import tqdm
 
-from recorder.reader import RecordedMessage, read_all
+from recorder.reader import RecordedMessage, read_series
 from shared import keys
 from shared.messages import matches, now_ns
 
@@ -40,12 +40,9 @@ def select(messages: Iterable[RecordedMessage], pattern: str | None) -> list[Rec
 
 
 def load(paths: Iterable[str | Path]) -> list[RecordedMessage]:
-    """The messages of one or more files (e.g. a rotated series), in receive-time order."""
-    messages: list[RecordedMessage] = []
-    for path in paths:
-        messages.extend(read_all(path)[0])
-    messages.sort(key=lambda m: m.log_time_ns)
-    return messages
+    """The messages of one or more files (a series: rotations, restarts), in receive-time order; a
+    message written twice by a restarted recorder once (`reader.read_series`)."""
+    return read_series(list(paths))[0]
 
 
 def restamped(payload: bytes) -> bytes:

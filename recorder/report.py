@@ -37,7 +37,7 @@ import msgspec
 import numpy as np
 from matplotlib.lines import Line2D
 
-from recorder.reader import ScanResult, metadata_dict, scan, wall_minus_monotonic_ns
+from recorder.reader import ScanResult, SeqCheck, SeqGap, lost_in_recorder, metadata_dict, scan, wall_minus_monotonic_ns
 from shared import keys
 from shared.messages import STATUS_HOLDING
 
@@ -46,6 +46,7 @@ LEG_COLORS = {"left": "tab:blue", "right": "tab:orange"}
 WINDOW_S = 4.0  # zoomed windows: every sample of a few gait cycles
 MAX_FAULT_WINDOWS = 4
 FULL_DETAIL_S = 60.0  # up to this duration the overview draws every sample; longer runs get envelopes
+MAX_GAPS_LISTED = 200
 SEVERITY_RANK = {"info": 0, "warning": 1, "hold": 2, "stop": 3}
 
 EXPLAIN = {
@@ -67,6 +68,7 @@ class Series:
     lag_ms: Any = field(default_factory=list)
     bodies: list[dict[str, Any]] = field(default_factory=list)
     gaps: int = 0
+    copies: int = 0  # written twice (by a restarted recorder), counted once
     malformed: int = 0
 
     def column(self, name: str) -> np.ndarray:
@@ -85,6 +87,8 @@ class Recording:
     metadata: dict[str, dict[str, str]]
     complete: bool
     files: list[str]
+    gaps: list[SeqGap] = field(default_factory=list)  # what the files lack, per publisher (from seq)
+    lost: dict[str, int] = field(default_factory=dict)  # per key, what the recorder could not record
 
     def get(self, key: str) -> Series | None:
         return self.series.get(key)
@@ -169,7 +173,8 @@ def load_recording(paths: Iterable[str | Path]) -> Recording:
     series: dict[str, Series] = collections.defaultdict(Series)
     wall: dict[str, list[int]] = collections.defaultdict(list)
     slim: dict[str, bool] = {}
-    last_seq: dict[tuple[str, str], int] = {}
+    check = SeqCheck()
+    results: list[ScanResult] = []
     first_offset: int | None = None
     for path in paths:
         found = ScanResult()
@@ -189,17 +194,15 @@ def load_recording(paths: Iterable[str | Path]) -> Recording:
             if body is None:
                 continue
             stamp, seq, source = body.get("stamp_ns"), body.get("seq"), str(body.get("source"))
+            if not check.keep(key, source, seq, stamp):
+                continue  # written again by a restarted recorder
             known = isinstance(stamp, int) and offset is not None
             t_wall = stamp + offset if known else m.log_time
-            if isinstance(seq, int):
-                previous = last_seq.get((key, source))
-                if previous is not None and seq > previous + 1:
-                    s.gaps += seq - previous - 1
-                last_seq[(key, source)] = seq
             wall[key].append(t_wall)
             s.lag_ms.append((m.log_time - t_wall) / 1e6 if known else math.nan)
             s.bodies.append(body)
         meta = meta or metadata_dict(found)
+        results.append(found)
         complete = complete and found.complete
         files.append(str(path))
     starts = [min(w) for w in wall.values() if w]
@@ -212,7 +215,12 @@ def load_recording(paths: Iterable[str | Path]) -> Recording:
         s.t_s = t[order]  # arrays from here on: a third of the memory of lists of floats
         s.lag_ms = np.asarray(s.lag_ms, dtype=float)[order]
         s.bodies = [s.bodies[i] for i in order]
-    return Recording(dict(series), start, first_offset, (end - start) / 1e9, meta, complete, files)
+    for key, n in check.gaps_by_key().items():
+        series[key].gaps = n
+    for key, n in check.copies.items():
+        series[key].copies = n
+    return Recording(dict(series), start, first_offset, (end - start) / 1e9, meta, complete, files,
+                     check.gaps, lost_in_recorder(results))
 
 
 # -- derived --------------------------------------------------------------------------------------
@@ -728,7 +736,7 @@ def summarize(rec: Recording) -> dict[str, Any]:
         per_key[key] = {
             "messages": len(s.bodies),
             "rate_hz": len(s.bodies) / rec.duration_s if rec.duration_s > 0 else 0.0,
-            "gaps": s.gaps, "malformed": s.malformed,
+            "gaps": s.gaps, "copies": s.copies, "malformed": s.malformed,
             "recorder_lag_p50_ms": float(np.percentile(lag, 50)) if len(lag) else None,
             "recorder_lag_p99_ms": float(np.percentile(lag, 99)) if len(lag) else None,
         }
@@ -770,6 +778,12 @@ def summarize(rec: Recording) -> dict[str, Any]:
         "keys": per_key,
         "recorder": {k: counters.get(k, 0) for k in ("written", "drops", "lost", "gaps", "malformed", "files")},
         "gaps_seen": sum(v["gaps"] for v in per_key.values()),
+        # Where the files lack messages, per publisher, exactly (from seq); empty: nothing missing.
+        "seq_gaps": [{"key": g.key, "source": g.source, "first": g.first, "last": g.last, "count": g.count}
+                     for g in rec.gaps[:MAX_GAPS_LISTED]],
+        "seq_gaps_listed_of": len(rec.gaps),
+        "copies": sum(v["copies"] for v in per_key.values()),
+        "record_lost": rec.lost,
         "malformed_seen": sum(v["malformed"] for v in per_key.values()),
         "faults": dict(fault_counts),
         "loop_latency": loop,
@@ -835,6 +849,7 @@ def _header_html(summary: dict[str, Any]) -> list[str]:
         f"{rec.get('files', 0)}; this report counts gaps from each publisher's seq and malformed from the "
         "channels.</p>",
         _table(["what", "count", "meaning"], completeness),
+        *_gaps_html(summary),
         "<h2>Pilot</h2>",
         _table(["t (s)", "age", "sex", "height (m)", "mass (kg)", "source"],
                [[p["t"], p["age_years"], p["sex"], p["height_m"], p["mass_kg"], p["source"]]
@@ -846,6 +861,24 @@ def _header_html(summary: dict[str, Any]) -> list[str]:
         _table(["model", "format", "created", "sha256", "file"], _models_rows(summary["models"]))
         if summary["models"] else "<p>not recorded</p>",
     ]
+
+
+def _gaps_html(summary: dict[str, Any]) -> list[str]:
+    """Whether every publisher's seq is complete across the files, else exactly where it is not."""
+    lost = summary["record_lost"]
+    out = [f"<p class='note'>{summary['copies']} messages written twice (a restarted recorder fetched them "
+           "again from the publishers' caches) are counted once.</p>"]
+    if lost:
+        out.append(_table(["key", "lost in the recorder (record_lost metadata)"], [[k, n] for k, n in lost.items()]))
+    if not summary["seq_gaps"]:
+        out.append("<p><b>No gap in any publisher's seq</b> from its first recorded message to its last: nothing "
+                   "is missing in between.</p>")
+        return out
+    rows = [[g["key"], g["source"], g["first"], g["last"], g["count"]] for g in summary["seq_gaps"]]
+    more = summary["seq_gaps_listed_of"] - len(rows)
+    return [*out, "<p><b>Missing messages</b> (seq ranges per publisher):</p>",
+            _table(["key", "source", "first seq missing", "last seq missing", "count"], rows),
+            f"<p class='note'>… and {more} more gaps (see --json)</p>" if more > 0 else ""]
 
 
 def _results_html(summary: dict[str, Any]) -> list[str]:
@@ -896,8 +929,9 @@ def write_html(summary: dict[str, Any], plots: list[tuple[str, str]], out_dir: P
         "<h2>Keys</h2>",
         "<p class='note'>recorder lag = receive time at the recorder − the message's stamp: how far behind the "
         "recorder was, not the loop's latency (see Control loop).</p>",
-        _table(["key", "messages", "rate (Hz)", "gaps", "malformed", "recorder lag p50 (ms)", "recorder lag p99 (ms)"],
-               [[k, v["messages"], v["rate_hz"], v["gaps"], v["malformed"], v["recorder_lag_p50_ms"],
+        _table(["key", "messages", "rate (Hz)", "gaps", "copies", "malformed", "recorder lag p50 (ms)",
+                "recorder lag p99 (ms)"],
+               [[k, v["messages"], v["rate_hz"], v["gaps"], v["copies"], v["malformed"], v["recorder_lag_p50_ms"],
                  v["recorder_lag_p99_ms"]] for k, v in summary["keys"].items()]),
         "</body></html>",
     ]

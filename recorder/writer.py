@@ -5,7 +5,12 @@ Crash safety: the mcap `Writer` only touches the stream when a chunk is complete
 attachments and the summary), and `_DirectFile` hands every such write straight to the OS (no
 user-space buffer), so a process killed at any moment leaves a file that is valid up to its last
 completed chunk. `flush()` closes the chunk in progress; the recorder calls it every second, so at
-most about a second of messages is lost to a SIGKILL.
+most about a second of messages is lost to a SIGKILL (and fetched again from the publishers' caches by
+the restarted recorder: docs/recording.md, "Nothing lost").
+
+A failed write loses the whole chunk in progress (the reader stops at its incomplete record): the
+writer keeps every message it has not yet seen reach the OS in a completed chunk (`unpersisted`), so
+the recorder writes them again into the next file.
 """
 
 from __future__ import annotations
@@ -169,6 +174,7 @@ class RecordingWriter:
         self._channels: _Channels | None = None
         self._opened_at = 0.0
         self._unflushed = 0
+        self._unpersisted: list[tuple[int, str, bytes]] = []
         self._next_index = 0
 
     # -- files ---------------------------------------------------------------------------------
@@ -196,6 +202,20 @@ class RecordingWriter:
         path.parent.mkdir(parents=True, exist_ok=True)
         self._file = _DirectFile(path)
         self.paths.append(path)
+        try:
+            self._start(path)
+        except OSError:
+            # Nothing of this file is usable (no message yet): leave no stub in the series.
+            self._file.close()
+            self._writer = self._file = self._channels = None
+            self.paths.pop()
+            self._next_index -= 1
+            with contextlib.suppress(OSError):
+                path.unlink()
+            raise
+        return path
+
+    def _start(self, path: Path) -> None:
         self._writer = Writer(
             self._file,  # type: ignore[arg-type]
             chunk_size=self.cfg.chunk_size_kb * 1024,
@@ -222,7 +242,7 @@ class RecordingWriter:
         for name, media_type, data in self.attachments:
             self._writer.add_attachment(wall_ns, wall_ns, name, media_type, data)
         self._unflushed = 0
-        return path
+        self._unpersisted = []
 
     def close(self) -> None:
         """Finish the open file (summary, footer), if any."""
@@ -244,6 +264,16 @@ class RecordingWriter:
             with contextlib.suppress(OSError):
                 self._file.close()
         self._writer = self._file = self._channels = None
+
+    def take_unpersisted(self) -> list[tuple[int, str, bytes]]:
+        """The messages given to `write` since the last chunk reached the OS, oldest first (after an
+        I/O error: what the failed file does not hold), and forget them."""
+        out, self._unpersisted = self._unpersisted, []
+        return out
+
+    def add_metadata(self, name: str, data: dict[str, str]) -> None:
+        assert self._writer is not None, "no open file"
+        self._writer.add_metadata(name, data)
 
     def rotate_due(self) -> bool:
         if self._file is None:
@@ -279,6 +309,8 @@ class RecordingWriter:
             except (msgspec.DecodeError, msgspec.ValidationError):
                 self.counts["unparsed"] += 1
                 header = _Header()
+        self._unpersisted.append((log_time_ns, key, payload))
+        written = self._file.tell()  # type: ignore[union-attr]
         self._writer.add_message(
             channel_id,
             log_time=log_time_ns,
@@ -286,6 +318,8 @@ class RecordingWriter:
             publish_time=max(0, header.stamp_ns),
             sequence=header.seq & 0xFFFFFFFF,
         )
+        if self._file.tell() != written:  # type: ignore[union-attr]
+            self._unpersisted = []  # a chunk with every message so far reached the OS
         self._unflushed += 1
 
     def _check_sequence(self, key: str, source: str, seq: int) -> None:
@@ -299,3 +333,4 @@ class RecordingWriter:
         if self._writer is not None and self._unflushed:
             self._writer.flush()
             self._unflushed = 0
+            self._unpersisted = []

@@ -146,6 +146,8 @@ class RecordConfig(_Section):
     rotate_minutes: float
     queue_size: int
     queue_mb: float
+    # Seconds of the recorded keys each publisher keeps for a (re)starting recorder; 0 = plain publishers.
+    cache_s: Annotated[float, msgspec.Meta(ge=0.0, le=600.0)] = 10.0
 
 
 class LiveConfig(_Section):

@@ -62,6 +62,13 @@ ALL_PILOT = "exo/pilot/*"
 CONTROL = ("exo/pilot/*", "exo/joint/*/*/setpoint")
 REPLAY_PREFIX = "replay"  # where `exo replay` publishes by default, out of every live subscriber's way
 
+# What a recording must never miss (docs/recording.md, "Nothing lost"): every publisher under these
+# keeps a bounded cache (`record.cache_s`) that a recorder which restarts or starts late queries:
+# joint states and setpoints, gait phases and period, trajectories, pilot command and profile, faults.
+# Raw CAN frames (which repeat the states and setpoints), health and simulator truth are not cached.
+RECOVERED = ("exo/joint/**", "exo/gait/**", "exo/trajectory/**", "exo/pilot/**", "exo/fault")
+RECOVERED_PREFIXES = tuple(k.removesuffix("**") for k in RECOVERED)  # for a quick test on a concrete key
+
 # Wildcard forms, for subscribers that want a family of keys.
 ALL_JOINT_STATES = "exo/joint/*/*/state"
 ALL_JOINT_SETPOINTS = "exo/joint/*/*/setpoint"

@@ -19,6 +19,7 @@ from collections.abc import Callable
 from typing import Any
 
 import zenoh
+import zenoh.ext
 
 from shared import keys, scheduling, sdnotify
 from shared.config import Config
@@ -81,6 +82,41 @@ def delivery(cls: type[Message]) -> dict[str, Any]:
             "reliability": zenoh.Reliability.RELIABLE, "express": express}
 
 
+# Cache sizing (docs/recording.md, "Nothing lost"): the streams run at up to the control rate (the
+# bridge's state_publish_hz, or every PCB frame where that is 0); events (period, trajectories, pilot,
+# faults) were measured at <= 2.5 Hz per key, EVENT_HZ leaves room for bursts of faults.
+EVENT_HZ = 10.0
+MIN_CACHE = 16
+# The recorder notices a lost last sample of an event key by this heartbeat (sent only when changed).
+HEARTBEAT_S = 1.0
+
+
+def cache_samples(key: str, cfg: Config) -> int:
+    """How many recent samples the publisher of `key` keeps for recovery; 0 = a plain publisher."""
+    if cfg.record.cache_s <= 0 or not any(zenoh.KeyExpr(p).includes(zenoh.KeyExpr(key)) for p in keys.RECOVERED):
+        return 0
+    if message_type(key) in _STREAM_TYPES:
+        rate = max(cfg.rates.control_hz, cfg.bridge.state_publish_hz or cfg.rates.sim_joint_hz)
+    else:
+        rate = EVENT_HZ
+    return max(MIN_CACHE, int(cfg.record.cache_s * rate + 0.5))
+
+
+def declare_publisher(session: zenoh.Session, key: str, cls: type[Message], cached: int) -> Any:
+    """A plain Zenoh publisher, or (`cached` > 0) an advanced one that keeps its last `cached` samples
+    and numbers them, so that an advanced subscriber (the recorder) detects and recovers misses. Its
+    cache answers queries while holding the cache's lock that `put` also takes: replies go out with
+    DROP at low priority, so a slow recorder can never block the publisher."""
+    if cached <= 0:
+        return session.declare_publisher(key, **delivery(cls))
+    replies = zenoh.ext.RepliesConfig(congestion_control=zenoh.CongestionControl.DROP,
+                                      priority=zenoh.Priority.DATA_LOW)
+    return zenoh.ext.declare_advanced_publisher(
+        session, key, **delivery(cls), cache=zenoh.ext.CacheConfig(cached, replies_config=replies),
+        sample_miss_detection=zenoh.ext.MissDetectionConfig(sporadic_heartbeat=HEARTBEAT_S),
+        publisher_detection=True)
+
+
 class TypedPublisher:
     """Publishes one message type on one key; fills the header and counts what it sent."""
 
@@ -89,7 +125,8 @@ class TypedPublisher:
         if cls is None or any(c in key for c in "*$"):
             raise ValueError(f"{key!r} is not a concrete key of the contract")
         self.key, self.cls, self.node = key, cls, node
-        self._pub = node.session.declare_publisher(key, **delivery(cls))
+        self.cached = cache_samples(key, node.cfg)
+        self._pub = declare_publisher(node.session, key, cls, self.cached)
         self._seq = 0
         self._lock = threading.Lock()
         self.rate = RateMeter()
@@ -115,12 +152,19 @@ class TypedPublisher:
     def wait_matched(self, timeout_s: float) -> bool:
         """Wait until a subscriber matches this key (the route exists); False on timeout. For
         short-lived publishers (e.g. `exo pilot`) that must not send one message into the void."""
+        # Matching is a property of the key's routes: an advanced publisher (no matching status of
+        # its own) asks through a plain one on the same key.
+        probe = self._pub if not self.cached else self.node.session.declare_publisher(self.key)
         deadline = time.monotonic() + timeout_s
-        while not self._pub.matching_status.matching:
-            if time.monotonic() >= deadline:
-                return False
-            time.sleep(0.01)
-        return True
+        try:
+            while not probe.matching_status.matching:
+                if time.monotonic() >= deadline:
+                    return False
+                time.sleep(0.01)
+            return True
+        finally:
+            if probe is not self._pub:
+                probe.undeclare()
 
 
 def subscribed_type(key: str, cls: type[Message] | None) -> type[Message]:
