@@ -234,7 +234,8 @@ def read_series(paths: list[str | Path]) -> tuple[list[RecordedMessage], SeqChec
     messages: list[RecordedMessage] = []
     for path in paths:
         for ch, m in scan(path):
-            if check.keep_payload(ch.topic, m.data):
+            # A malformed payload's header is not the publisher's numbering: always kept.
+            if ch.metadata.get("malformed") == "true" or check.keep_payload(ch.topic, m.data):
                 messages.append(RecordedMessage(m.log_time, m.publish_time, ch.topic, m.data, m.sequence))
     messages.sort(key=lambda m: m.log_time_ns)
     return messages, check

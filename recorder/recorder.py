@@ -7,13 +7,13 @@ commanded are kept: recorder/queue.py). A writer thread does the rest, in batche
 never slows the control path, and owns every byte it writes: what is refused is counted per key
 (`drops`, `drops:<key>`) and reported (log warning + `exo/fault`).
 
-Nothing lost (docs/recording.md): the subscription is Zenoh's advanced subscriber, with history and
-sample-miss recovery from the caches of the publishers of `keys.RECOVERED`, so a recorder that
-restarts (or starts late) first writes what it missed, and a sample shed in transport is fetched
-again. I/O errors (disk full, unwritable directory) raise a fault; the queue is then the buffer: the
-writer stops taking from it, keeps the messages of the chunk that failed, tries a new file every
-`RETRY_S` and writes them all there, in receive order. Only what the queue refuses meanwhile is
-lost; every file after such a loss holds a `record_lost` metadata record with the counts per key.
+Nothing lost (docs/recording.md): the publishers of `keys.RECOVERED` are Zenoh advanced publishers
+with a bounded cache; the recorder starts by querying every cache, so a recorder that restarts (or
+starts late) first writes what it missed (readers count a message written twice once). I/O errors
+(disk full, unwritable directory) raise a fault; the queue is then the buffer: the writer stops
+taking from it, keeps the messages of the chunk that failed, tries a new file every `RETRY_S` and
+writes them all there, in receive order. Only what the queue refuses meanwhile is lost; every file
+after such a loss holds a `record_lost` metadata record with the counts per key.
 """
 
 from __future__ import annotations
@@ -29,7 +29,7 @@ from pathlib import Path
 from typing import Any
 
 import msgspec
-import zenoh.ext
+import zenoh
 
 import shared
 from recorder.queue import RecordQueue
@@ -45,6 +45,7 @@ REPORT_S = 1.0  # at most one drop/loss fault per this interval
 IDLE_SLEEP_S = 0.005
 GIL_SWITCH_S = 0.0005  # default 5 ms: long enough for Zenoh's buffers to overflow at 20 kmsg/s
 BATCH = 512  # messages the writer takes from the queue at once
+HISTORY_TIMEOUT_S = 2.0  # per key, for the publishers' caches to answer
 
 
 def git_commit() -> str:
@@ -119,14 +120,15 @@ class Recorder:
         self.written = 0
         self.lost = 0  # accepted but not written: still buffered when the recorder stopped on a failed disk
         self.lost_by_key: collections.Counter[str] = collections.Counter()
-        self.missed = 0  # samples Zenoh reports as missed for good (beyond the publishers' caches)
         self.failing = False
         self._retry: list[tuple[int, str, bytes]] = []  # the failed chunk's messages, then the rest of a batch
-        self._subscribers: list[Any] = []  # held: undeclared with the session
-        self._miss_listeners: list[Any] = []
+        self.history = 0  # messages fetched from the publishers' caches at start
+        self._holding: set[str] = set()  # keys whose live messages wait for their history
+        self._held: collections.defaultdict[str, list[tuple[int, str, bytes]]] = collections.defaultdict(list)
+        self._hold_lock = threading.Lock()
         self._noted: dict[str, int] = {}  # losses per key already in a `record_lost` metadata record
         self._noted_since_ns = time.time_ns()
-        self._reported = {"drops": 0, "lost": 0, "gaps": 0, "missed": 0}
+        self._reported = {"drops": 0, "lost": 0, "gaps": 0}
         self._next_report = 0.0
         self._next_retry = 0.0
         self._last_flush = time.monotonic()
@@ -138,36 +140,51 @@ class Recorder:
         # Copied here, before the callback returns: the recorder owns what it writes, and holds
         # none of Zenoh's receive buffers while the writer is behind.
         key, payload = str(sample.key_expr), sample.payload.to_bytes()
-        if not self._queue.offer(time.time_ns(), key, payload):
-            self.node.count("drops")
+        if self._holding:  # start-up: the history of some keys is still being fetched
+            with self._hold_lock:
+                if key in self._holding:
+                    self._held[key].append((time.time_ns(), key, payload))
+                else:
+                    self._offer(time.time_ns(), key, payload)
+            return
+        self._offer(time.time_ns(), key, payload)
 
     def _on_other_sample(self, sample: Any) -> None:
-        if not str(sample.key_expr).startswith(keys.RECOVERED_PREFIXES):
+        if str(sample.key_expr) not in keys.RECOVERED:  # those come through their advanced subscriber
             self.on_sample(sample)
 
     # -- lifecycle -----------------------------------------------------------------------------
     def start(self) -> None:
         self._open_first()
         self._accepting = True
-        # The keys that matter through Zenoh's advanced subscriber. History: on declaration, and for
-        # every publisher that appears later, whatever its cache holds; recovery: a gap in a
-        # publisher's numbering (or its heartbeat) fetches the missing samples from that cache. The
-        # samples of each publisher come in order, each once. Everything else (raw CAN, health,
-        # simulator) through a plain subscriber: the advanced one orders samples without a
-        # publisher's numbering by their timestamps, per session, and drops those that arrive late
-        # (a health message behind a joint state of higher priority).
-        for key in keys.RECOVERED:
-            sub = zenoh.ext.declare_advanced_subscriber(
-                self.node.session, key, self.on_sample,
-                history=zenoh.ext.HistoryConfig(detect_late_publishers=True),
-                recovery=zenoh.ext.RecoveryConfig(heartbeat=True))
-            self._subscribers.append(sub)
-            self._miss_listeners.append(sub.sample_miss_listener(self._on_miss))
-        self.node.subscribe_raw(keys.EVERYTHING, self._on_other_sample)
+        self._holding = set(keys.RECOVERED)
+        self.node.subscribe_raw(keys.EVERYTHING, self.on_sample)
+        self._fetch_history()
         self._thread.start()
 
-    def _on_miss(self, miss: Any) -> None:
-        self.missed += miss.nb  # also a `seq` gap of that key in the recording (counted per key there)
+    def _fetch_history(self) -> None:
+        """What each publisher of `keys.RECOVERED` still caches (`record.cache_s`), ahead of the live
+        messages of its key, which wait meanwhile: a recorder that restarts or starts late begins
+        with what it missed. One key after the other, each query to every cache of that key
+        (`<key>/@adv/**`, no consolidation: the replies share one key)."""
+        for key in sorted(keys.RECOVERED):
+            replies = self.node.session.get(f"{key}/@adv/**", consolidation=zenoh.ConsolidationMode.NONE,
+                                            accept_replies=zenoh.ReplyKeyExpr.ANY, timeout=HISTORY_TIMEOUT_S)
+            # Not received live: logged at their stamp on the wall clock (never later than now).
+            now, offset = time.time_ns(), time.time_ns() - time.monotonic_ns()
+            cached = [(min(now, _stamp(p) + offset), key, p)
+                      for p in (r.ok.payload.to_bytes() for r in replies if r.ok is not None)]
+            with self._hold_lock:
+                held = self._held.pop(key, [])
+                live = {_identity(p) for _t, _k, p in held}
+                for entry in [*(e for e in cached if _identity(e[2]) not in live), *held]:
+                    self._offer(*entry)
+                self.history += len(cached)
+                self._holding.discard(key)
+
+    def _offer(self, log_time_ns: int, key: str, payload: bytes) -> None:
+        if not self._queue.offer(log_time_ns, key, payload):
+            self.node.count("drops")
 
     def stop(self) -> None:
         """Stop accepting, write what is queued, finish the file (summary + footer)."""
@@ -188,7 +205,7 @@ class Recorder:
 
     def health(self) -> dict[str, Any]:
         queue = self._queue
-        counters = {"written": self.written, "lost": self.lost, "missed": self.missed,
+        counters = {"written": self.written, "lost": self.lost, "history": self.history,
                     "bytes": self.writer.bytes_written,
                     "files": len(self.writer.paths), "queued": len(queue), "queued_bytes": queue.bytes,
                     "queue_high_water": queue.high_water_messages,
@@ -351,6 +368,31 @@ class Recorder:
             self.node.log.warning("sequence gaps: messages lost upstream", new=gaps - self._reported["gaps"],
                                   total=gaps)
             self._reported["gaps"] = gaps
+
+
+class _Identity(msgspec.Struct):
+    source: str = ""
+    seq: int = -1
+    stamp_ns: int = 1 << 62  # none: "now" in the min() above
+
+
+_identity_decoder = msgspec.json.Decoder(_Identity)
+
+
+def _identity(payload: bytes) -> tuple[str, int] | bytes:
+    """Which publisher's which message (the payload itself where it has no header)."""
+    try:
+        head = _identity_decoder.decode(payload)
+    except (msgspec.DecodeError, msgspec.ValidationError):
+        return payload
+    return head.source, head.seq
+
+
+def _stamp(payload: bytes) -> int:
+    try:
+        return _identity_decoder.decode(payload).stamp_ns
+    except (msgspec.DecodeError, msgspec.ValidationError):
+        return 1 << 62
 
 
 def run(cfg: Config, out_path: str | Path, duration_s: float | None = None) -> int:

@@ -62,13 +62,6 @@ ALL_PILOT = "exo/pilot/*"
 CONTROL = ("exo/pilot/*", "exo/joint/*/*/setpoint")
 REPLAY_PREFIX = "replay"  # where `exo replay` publishes by default, out of every live subscriber's way
 
-# What a recording must never miss (docs/recording.md, "Nothing lost"): every publisher under these
-# keeps a bounded cache (`record.cache_s`) that a recorder which restarts or starts late queries:
-# joint states and setpoints, gait phases and period, trajectories, pilot command and profile, faults.
-# Raw CAN frames (which repeat the states and setpoints), health and simulator truth are not cached.
-RECOVERED = ("exo/joint/**", "exo/gait/**", "exo/trajectory/**", "exo/pilot/**", "exo/fault")
-RECOVERED_PREFIXES = tuple(k.removesuffix("**") for k in RECOVERED)  # for a quick test on a concrete key
-
 # Wildcard forms, for subscribers that want a family of keys.
 ALL_JOINT_STATES = "exo/joint/*/*/state"
 ALL_JOINT_SETPOINTS = "exo/joint/*/*/setpoint"
@@ -95,3 +88,17 @@ def parse_leg_key(key: str) -> Leg:
     if len(parts) == 4 and parts[0] == ROOT and parts[2] in LEGS:
         return parts[2]  # type: ignore[return-value]
     raise ValueError(f"not a per-leg key: {key!r}")
+
+
+def recovered_keys() -> tuple[str, ...]:
+    """What a recording must never miss (docs/recording.md, "Nothing lost"): the publisher of each of
+    these keeps a bounded cache (`record.cache_s`) that a recorder which restarts or starts late
+    queries: joint states and setpoints, gait phases and period, trajectories, pilot command and
+    profile, faults. Raw CAN frames (which repeat the states and setpoints), health and simulator
+    truth are not cached. Concrete keys: the recorder asks each cache on its own (one query for many
+    caches of one process came back with whole caches missing, zenoh-ext 1.10)."""
+    return (*(k(*lj) for lj in ALL_JOINTS for k in (joint_state, joint_setpoint, trajectory)),
+            *(gait_phase(leg) for leg in LEGS), GAIT_PERIOD, PILOT_PROFILE, PILOT_COMMAND, FAULT)
+
+
+RECOVERED = frozenset(recovered_keys())

@@ -87,13 +87,11 @@ def delivery(cls: type[Message]) -> dict[str, Any]:
 # faults) were measured at <= 2.5 Hz per key, EVENT_HZ leaves room for bursts of faults.
 EVENT_HZ = 10.0
 MIN_CACHE = 16
-# The recorder notices a lost last sample of an event key by this heartbeat (sent only when changed).
-HEARTBEAT_S = 1.0
 
 
 def cache_samples(key: str, cfg: Config) -> int:
     """How many recent samples the publisher of `key` keeps for recovery; 0 = a plain publisher."""
-    if cfg.record.cache_s <= 0 or not any(zenoh.KeyExpr(p).includes(zenoh.KeyExpr(key)) for p in keys.RECOVERED):
+    if cfg.record.cache_s <= 0 or key not in keys.RECOVERED:
         return 0
     if message_type(key) in _STREAM_TYPES:
         rate = max(cfg.rates.control_hz, cfg.bridge.state_publish_hz or cfg.rates.sim_joint_hz)
@@ -104,17 +102,14 @@ def cache_samples(key: str, cfg: Config) -> int:
 
 def declare_publisher(session: zenoh.Session, key: str, cls: type[Message], cached: int) -> Any:
     """A plain Zenoh publisher, or (`cached` > 0) an advanced one that keeps its last `cached` samples
-    and numbers them, so that an advanced subscriber (the recorder) detects and recovers misses. Its
-    cache answers queries while holding the cache's lock that `put` also takes: replies go out with
-    DROP at low priority, so a slow recorder can never block the publisher."""
+    for the recorder's queries (`<key>/@adv/**`). The cache answers while holding a lock that `put`
+    also takes: replies go out with DROP, so a slow recorder can never block the publisher, at the
+    priority of the query (DATA), so that none is overtaken by the query's end."""
     if cached <= 0:
         return session.declare_publisher(key, **delivery(cls))
-    replies = zenoh.ext.RepliesConfig(congestion_control=zenoh.CongestionControl.DROP,
-                                      priority=zenoh.Priority.DATA_LOW)
+    replies = zenoh.ext.RepliesConfig(congestion_control=zenoh.CongestionControl.DROP, priority=zenoh.Priority.DATA)
     return zenoh.ext.declare_advanced_publisher(
-        session, key, **delivery(cls), cache=zenoh.ext.CacheConfig(cached, replies_config=replies),
-        sample_miss_detection=zenoh.ext.MissDetectionConfig(sporadic_heartbeat=HEARTBEAT_S),
-        publisher_detection=True)
+        session, key, **delivery(cls), cache=zenoh.ext.CacheConfig(cached, replies_config=replies))
 
 
 class TypedPublisher:

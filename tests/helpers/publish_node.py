@@ -1,11 +1,13 @@
 """A real exo process for recorder tests: publishes a mix of typed, raw CAN and untyped messages.
 
-    python publish_node.py ENDPOINT NAME SECONDS RATE_HZ
+    python publish_node.py ENDPOINT NAME SECONDS RATE_HZ [CACHE_S]
 
 Every `RATE_HZ` tick it publishes the six joint states, both legs' phases and one CAN frame; every
 tenth tick one trajectory and one untyped payload on a key outside the contract; every 50th tick a
 malformed payload (schema violation) on `exo/pilot/command`. Its final `exo/health/NAME` message
-carries `pub:<key>` for every key, the untyped and malformed ones included.
+carries `pub:<key>` for every key, the untyped and malformed ones included. With CACHE_S the joint
+states and phases go out on the node's own advanced publishers with that cache (`record.cache_s`),
+as the system's do; else on plain lossless (BLOCK) ones.
 """
 
 import math
@@ -20,8 +22,10 @@ from shared.messages import RawCanFrame, now_ns
 from shared.node import Node
 
 endpoint, name, seconds, rate_hz = sys.argv[1], sys.argv[2], float(sys.argv[3]), float(sys.argv[4])
+cache_s = float(sys.argv[5]) if len(sys.argv) > 5 else None
 UNTYPED = f"exo/debug/{name}"
-cfg = load_config(overrides={"zenoh.connect": [endpoint], "rates.health_hz": 20.0}, environ={})
+cfg = load_config(overrides={"zenoh.connect": [endpoint], "rates.health_hz": 20.0,
+                             "record.cache_s": cache_s or 0.0}, environ={})
 with Node(name, cfg) as node:
     states = {lj: node.publisher(keys.joint_state(*lj)) for lj in keys.ALL_JOINTS}
     phases = {leg: node.publisher(keys.gait_phase(leg)) for leg in keys.LEGS}
@@ -32,7 +36,8 @@ with Node(name, cfg) as node:
     # Lossless transport, so that tests can compare recorded counts with these counters exactly.
     # (The system's own publishers use DROP on purpose: under CPU starvation Zenoh sheds samples
     # before they ever reach the recorder; the recorder counts those as sequence `gaps`.)
-    for typed in [node._health_pub, *states.values(), *phases.values(), can_rx, traj]:
+    lossless = [node._health_pub, can_rx, traj] + ([] if cache_s else [*states.values(), *phases.values()])
+    for typed in lossless:
         typed._pub = node.session.declare_publisher(typed.key, congestion_control=zenoh.CongestionControl.BLOCK)
     node.install_signal_handlers()
     time.sleep(0.3)  # let this session learn the routes before the first sample

@@ -48,8 +48,10 @@ def start_recorder(overrides: dict, out: Path, *extra_set: str, **popen) -> subp
     return subprocess.Popen(exo_cmd(*argv, "record", "--out", str(out)), stderr=subprocess.PIPE, text=True, **popen)
 
 
-def start_publisher(endpoint: str, name: str, seconds: float, rate_hz: float = 200.0) -> subprocess.Popen:
-    return subprocess.Popen([sys.executable, str(PUBLISHER), endpoint, name, str(seconds), str(rate_hz)])
+def start_publisher(endpoint: str, name: str, seconds: float, rate_hz: float = 200.0,
+                    cache_s: float | None = None) -> subprocess.Popen:
+    extra = [] if cache_s is None else [str(cache_s)]
+    return subprocess.Popen([sys.executable, str(PUBLISHER), endpoint, name, str(seconds), str(rate_hz), *extra])
 
 
 def series(first: Path) -> list[Path]:
