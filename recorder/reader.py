@@ -188,13 +188,19 @@ class SeqCheck:
     other): which are copies and which `seq` are missing, per key and publisher (`source`).
 
     A recorder that restarts writes again what the publishers' caches still held, part of which its
-    predecessor had written: a message whose seq and stamp are both not newer than the newest of its
-    publisher already seen is such a copy. A lower seq with a newer stamp is a restarted publisher
-    (its numbering starts again at 0). Messages without a seq are never copies."""
+    predecessor had written, and a message fetched again after a loss in transport comes after newer
+    ones: a message whose seq and stamp are both not newer than the newest of its publisher seen so
+    far fills a gap when its seq is missing, else it is a copy. A lower seq with a newer stamp is a
+    restarted publisher (its numbering starts again at 0). Messages without a seq are never copies."""
 
     copies: collections.Counter[str] = field(default_factory=collections.Counter)
-    gaps: list[SeqGap] = field(default_factory=list)
     _newest: dict[tuple[str, str], tuple[int, int]] = field(default_factory=dict)
+    _missing: dict[tuple[str, str], list[list[int]]] = field(default_factory=dict)  # [first, last] ranges
+
+    @property
+    def gaps(self) -> list[SeqGap]:
+        return [SeqGap(key, source, first, last) for (key, source), ranges in self._missing.items()
+                for first, last in ranges]
 
     def keep(self, key: str, source: str, seq: int | None, stamp_ns: int | None) -> bool:
         """Whether to keep this message (False: a copy of one already seen)."""
@@ -204,14 +210,24 @@ class SeqCheck:
         if newest is not None:
             last_seq, last_stamp = newest
             if seq <= last_seq and stamp_ns <= last_stamp:
+                if self._fill((key, source), seq):
+                    return True
                 self.copies[key] += 1
                 return False
             if seq > last_seq + 1:
-                self.gaps.append(SeqGap(key, source, last_seq + 1, seq - 1))
+                self._missing.setdefault((key, source), []).append([last_seq + 1, seq - 1])
             elif seq <= last_seq and seq > 0:  # restarted publisher: its first messages are missing
-                self.gaps.append(SeqGap(key, source, 0, seq - 1))
+                self._missing.setdefault((key, source), []).append([0, seq - 1])
         self._newest[(key, source)] = (seq, stamp_ns)
         return True
+
+    def _fill(self, who: tuple[str, str], seq: int) -> bool:
+        ranges = self._missing.get(who, [])
+        for i, (first, last) in enumerate(ranges):
+            if first <= seq <= last:
+                ranges[i:i + 1] = [r for r in ([first, seq - 1], [seq + 1, last]) if r[0] <= r[1]]
+                return True
+        return False
 
     def keep_payload(self, key: str, data: bytes) -> bool:
         try:

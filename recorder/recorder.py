@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import collections
 import contextlib
+import queue as queue_mod
 import signal
 import subprocess
 import sys
@@ -37,7 +38,7 @@ from recorder.writer import RecordingWriter
 from shared import keys
 from shared.artifact import ModelLoadError, read_header
 from shared.config import PROJECT_ROOT, Config, default_config_text
-from shared.node import Node
+from shared.node import Node, cache_samples
 
 FLUSH_S = 1.0  # longest time a message waits in an open chunk (bounds what a SIGKILL loses)
 RETRY_S = 1.0  # after an I/O error, try a new file this often (the queue buffers meanwhile)
@@ -46,6 +47,8 @@ IDLE_SLEEP_S = 0.005
 GIL_SWITCH_S = 0.0005  # default 5 ms: long enough for Zenoh's buffers to overflow at 20 kmsg/s
 BATCH = 512  # messages the writer takes from the queue at once
 HISTORY_TIMEOUT_S = 2.0  # per key, for the publishers' caches to answer
+HISTORY_PAGE = 500  # samples per query to one cache (fits Zenoh's queue: docs/recording.md)
+MAX_RECOVERIES = 1000  # gaps waiting to be fetched again; more are left as gaps (reported)
 
 
 def git_commit() -> str:
@@ -126,6 +129,8 @@ class Recorder:
         self._holding: set[str] = set()  # keys whose live messages wait for their history
         self._held: collections.defaultdict[str, list[tuple[int, str, bytes]]] = collections.defaultdict(list)
         self._hold_lock = threading.Lock()
+        self.recovered = 0  # messages fetched again after a gap in transport
+        self._gaps: queue_mod.Queue[tuple[str, str, int, int]] = queue_mod.Queue(maxsize=MAX_RECOVERIES)
         self._noted: dict[str, int] = {}  # losses per key already in a `record_lost` metadata record
         self._noted_since_ns = time.time_ns()
         self._reported = {"drops": 0, "lost": 0, "gaps": 0}
@@ -140,14 +145,11 @@ class Recorder:
         # Copied here, before the callback returns: the recorder owns what it writes, and holds
         # none of Zenoh's receive buffers while the writer is behind.
         key, payload = str(sample.key_expr), sample.payload.to_bytes()
-        if self._holding:  # start-up: the history of some keys is still being fetched
-            with self._hold_lock:
-                if key in self._holding:
-                    self._held[key].append((time.time_ns(), key, payload))
-                else:
-                    self._offer(time.time_ns(), key, payload)
-            return
-        self._offer(time.time_ns(), key, payload)
+        with self._hold_lock:  # also taken by the threads that fetch from the caches
+            if key in self._holding:  # start-up: this key's history is still being fetched
+                self._held[key].append((time.time_ns(), key, payload))
+            else:
+                self._offer(time.time_ns(), key, payload)
 
     def _on_other_sample(self, sample: Any) -> None:
         if str(sample.key_expr) not in keys.RECOVERED:  # those come through their advanced subscriber
@@ -160,20 +162,16 @@ class Recorder:
         self._holding = set(keys.RECOVERED)
         self.node.subscribe_raw(keys.EVERYTHING, self.on_sample)
         self._fetch_history()
+        threading.Thread(target=self._recover, name="recorder-recover", daemon=True).start()
         self._thread.start()
 
     def _fetch_history(self) -> None:
         """What each publisher of `keys.RECOVERED` still caches (`record.cache_s`), ahead of the live
         messages of its key, which wait meanwhile: a recorder that restarts or starts late begins
-        with what it missed. One key after the other, each query to every cache of that key
-        (`<key>/@adv/**`, no consolidation: the replies share one key)."""
+        with what it missed. One key after the other, in pages (`_page`)."""
+        t0 = time.monotonic()
         for key in sorted(keys.RECOVERED):
-            replies = self.node.session.get(f"{key}/@adv/**", consolidation=zenoh.ConsolidationMode.NONE,
-                                            accept_replies=zenoh.ReplyKeyExpr.ANY, timeout=HISTORY_TIMEOUT_S)
-            # Not received live: logged at their stamp on the wall clock (never later than now).
-            now, offset = time.time_ns(), time.time_ns() - time.monotonic_ns()
-            cached = [(min(now, _stamp(p) + offset), key, p)
-                      for p in (r.ok.payload.to_bytes() for r in replies if r.ok is not None)]
+            cached = self._cached_of(key)
             with self._hold_lock:
                 held = self._held.pop(key, [])
                 live = {_identity(p) for _t, _k, p in held}
@@ -181,6 +179,43 @@ class Recorder:
                     self._offer(*entry)
                 self.history += len(cached)
                 self._holding.discard(key)
+        self.node.log.info("history fetched", messages=self.history, seconds=round(time.monotonic() - t0, 2))
+
+    def _cached_of(self, key: str) -> list[tuple[int, str, bytes]]:
+        """Everything the caches of `key` hold, oldest first: the newest sample of each, then pages of
+        HISTORY_PAGE by number. The caches reply with DROP (never blocking their publisher): one
+        reply of a whole cache overflowed Zenoh's transmission queue on a loaded machine and lost
+        most of it; a page fits."""
+        newest = self._page(key, "_max=1")
+        if not newest:
+            return []
+        top = max(_identity(p)[1] for _t, _k, p in newest)
+        first = max(0, top + 1 - max(cache_samples(key, self.cfg), 1))
+        out: list[tuple[int, str, bytes]] = []
+        for start in range(first, top + 1, HISTORY_PAGE):
+            out += self._page(key, f"_sn={start}..{min(top, start + HISTORY_PAGE - 1)}")
+        # Publishers that restarted recently number from 0 again: their newest may be past `top`.
+        seen = {_identity(e[2]) for e in out}
+        return out + [e for e in newest if _identity(e[2]) not in seen]
+
+    def _page(self, key: str, parameters: str) -> list[tuple[int, str, bytes]]:
+        replies = self.node.session.get(f"{key}/@adv/**?{parameters}", consolidation=zenoh.ConsolidationMode.NONE,
+                                        accept_replies=zenoh.ReplyKeyExpr.ANY, timeout=HISTORY_TIMEOUT_S)
+        return _cached(replies)
+
+    def _recover(self) -> None:
+        """Thread: a gap in a cached key's seq (a sample shed in transport, DROP) is fetched again
+        from its publisher's cache (the cache numbers samples like `seq`: one put per message)."""
+        while True:
+            key, source, first, last = self._gaps.get()
+            wanted = {(source, s) for s in range(first, last + 1)}
+            found = [e for start in range(first, last + 1, HISTORY_PAGE)
+                     for e in self._page(key, f"_sn={start}..{min(last, start + HISTORY_PAGE - 1)}")
+                     if _identity(e[2]) in wanted]
+            with self._hold_lock:
+                for entry in found:
+                    self._offer(*entry)
+            self.recovered += len(found)
 
     def _offer(self, log_time_ns: int, key: str, payload: bytes) -> None:
         if not self._queue.offer(log_time_ns, key, payload):
@@ -206,6 +241,7 @@ class Recorder:
     def health(self) -> dict[str, Any]:
         queue = self._queue
         counters = {"written": self.written, "lost": self.lost, "history": self.history,
+                    "recovered": self.recovered,
                     "bytes": self.writer.bytes_written,
                     "files": len(self.writer.paths), "queued": len(queue), "queued_bytes": queue.bytes,
                     "queue_high_water": queue.high_water_messages,
@@ -302,6 +338,11 @@ class Recorder:
             except OSError as exc:
                 self._io_failed("flush", exc)
         self._reopen(now)
+        while self.writer.missing:
+            gap = self.writer.missing.pop(0)
+            if gap[0] in keys.RECOVERED:
+                with contextlib.suppress(queue_mod.Full):
+                    self._gaps.put_nowait(gap)
         if now >= self._next_report:
             self._report()
 
@@ -386,6 +427,18 @@ def _identity(payload: bytes) -> tuple[str, int] | bytes:
     except (msgspec.DecodeError, msgspec.ValidationError):
         return payload
     return head.source, head.seq
+
+
+def _cached(replies: Any) -> list[tuple[int, str, bytes]]:
+    """Queue entries of replies from the publishers' caches. Not received live: logged at their stamp
+    on the wall clock (never later than now)."""
+    now, offset = time.time_ns(), time.time_ns() - time.monotonic_ns()
+    out = []
+    for reply in replies:
+        if reply.ok is not None:
+            payload = reply.ok.payload.to_bytes()
+            out.append((min(now, _stamp(payload) + offset), str(reply.ok.key_expr), payload))
+    return out
 
 
 def _stamp(payload: bytes) -> int:

@@ -168,7 +168,8 @@ class RecordingWriter:
         self.closed_bytes = 0  # bytes of files already finished or abandoned
         # gaps: messages missing from a publisher's seq sequence (lost upstream: in transport or here)
         self.counts = {"malformed": 0, "outside_contract": 0, "unparsed": 0, "gaps": 0}
-        self._last_seq: dict[tuple[str, str], int] = {}
+        self._last_seq: dict[tuple[str, str], tuple[int, int]] = {}  # newest (seq, stamp) per publisher
+        self.missing: list[tuple[str, str, int, int]] = []  # (key, source, first, last) of each new gap
         self._file: _DirectFile | None = None
         self._writer: Writer | None = None
         self._channels: _Channels | None = None
@@ -300,7 +301,7 @@ class RecordingWriter:
                 self.counts["malformed"] += 1
                 channel_id = self._channels.untyped(key, MALFORMED_METADATA)
             else:
-                self._check_sequence(key, header.source, header.seq)
+                self._check_sequence(key, header.source, header.seq, header.stamp_ns)
         else:
             self.counts["outside_contract"] += 1
         if header is None:
@@ -322,11 +323,14 @@ class RecordingWriter:
             self._unpersisted = []  # a chunk with every message so far reached the OS
         self._unflushed += 1
 
-    def _check_sequence(self, key: str, source: str, seq: int) -> None:
+    def _check_sequence(self, key: str, source: str, seq: int, stamp_ns: int) -> None:
         last = self._last_seq.get((key, source))
-        if last is not None and seq > last + 1:
-            self.counts["gaps"] += seq - last - 1
-        self._last_seq[(key, source)] = seq  # a restarted publisher starts again at 0: no gap
+        if last is not None and seq <= last[0] and stamp_ns <= last[1]:
+            return  # an older message, fetched again (fills a gap or is a copy)
+        if last is not None and seq > last[0] + 1:
+            self.counts["gaps"] += seq - last[0] - 1
+            self.missing.append((key, source, last[0] + 1, seq - 1))
+        self._last_seq[(key, source)] = (seq, stamp_ns)  # a restarted publisher starts again at 0: no gap
 
     def flush(self) -> None:
         """Close the chunk in progress so it is on disk (crash safety for slow streams)."""

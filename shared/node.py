@@ -100,6 +100,10 @@ def cache_samples(key: str, cfg: Config) -> int:
     return max(MIN_CACHE, int(cfg.record.cache_s * rate + 0.5))
 
 
+# Samples numbered by the publisher (no heartbeat): a cache of numbered samples needs no timestamps.
+_NUMBERED = zenoh.ext.MissDetectionConfig(heartbeat=None, sporadic_heartbeat=None)
+
+
 def declare_publisher(session: zenoh.Session, key: str, cls: type[Message], cached: int) -> Any:
     """A plain Zenoh publisher, or (`cached` > 0) an advanced one that keeps its last `cached` samples
     for the recorder's queries (`<key>/@adv/**`). The cache answers while holding a lock that `put`
@@ -109,7 +113,8 @@ def declare_publisher(session: zenoh.Session, key: str, cls: type[Message], cach
         return session.declare_publisher(key, **delivery(cls))
     replies = zenoh.ext.RepliesConfig(congestion_control=zenoh.CongestionControl.DROP, priority=zenoh.Priority.DATA)
     return zenoh.ext.declare_advanced_publisher(
-        session, key, **delivery(cls), cache=zenoh.ext.CacheConfig(cached, replies_config=replies))
+        session, key, **delivery(cls), cache=zenoh.ext.CacheConfig(cached, replies_config=replies),
+        sample_miss_detection=_NUMBERED)
 
 
 class TypedPublisher:

@@ -20,8 +20,6 @@ def zenoh_config(cfg: ZenohConfig, mode: str = "client", connect_timeout_ms: int
     zc = zenoh.Config()
     zc.insert_json5("mode", json.dumps(mode))
     zc.insert_json5("scouting/multicast/enabled", json.dumps(cfg.multicast_scouting))
-    # Stamped samples: the publishers' caches answer a recorder's history query only with them.
-    zc.insert_json5("timestamping/enabled", "true")
     if mode == "router":
         zc.insert_json5("listen/endpoints", json.dumps(cfg.router_listen))
     else:
