@@ -36,14 +36,17 @@ def _stats(values_us: list[float]) -> dict[str, float]:
     return {"p50": float(np.percentile(arr, 50)), "p99": float(np.percentile(arr, 99)), "n": len(arr)}
 
 
-def bench_e2e(seconds: float = 20.0, warmup_s: float = 5.0, live_client: bool = True) -> dict[str, Any]:
+def bench_e2e(seconds: float = 20.0, warmup_s: float = 5.0, live_client: bool = True,
+              extra: dict[str, Any] | None = None) -> dict[str, Any]:
     """The `latency` section of `exo bench --json`: the loop with no Foxglove client, then (in the same
-    run, `live_client`) with one client of `exo live` subscribed to every channel and reading it."""
+    run, `live_client`) with one client of `exo live` subscribed to every channel and reading it.
+    `extra`: config overrides for the whole loop (e.g. `record.cache_s`)."""
     port = _free_port()
     endpoint = f"tcp/127.0.0.1:{port}"
     overrides: dict[str, Any] = {
         "zenoh.router_listen": [endpoint], "zenoh.connect": [endpoint], "rates.health_hz": 2.0,
         "can.udp_port": _free_port(socket.AF_INET6, socket.SOCK_DGRAM), "live.port": _free_port(),
+        **(extra or {}),
     }
     cfg = load_config(overrides=overrides, environ={})
     cmd = [sys.executable, "-m", "exo", *_set_args(overrides), "up", "--sim",
@@ -141,6 +144,21 @@ class _LiveClient:
 
     def __exit__(self, *exc: object) -> None:
         self.ws.close()
+
+
+def bench_cache_cost(seconds: float = 20.0, pairs: int = 2) -> dict[str, Any]:
+    """The loop's latency with the recording caches (`record.cache_s`, advanced publishers) against
+    plain publishers (`record.cache_s = 0`), no recorder listening, in alternating runs; p99 ratio."""
+    runs: dict[str, list[dict[str, Any]]] = {"cached": [], "plain": []}
+    for _ in range(pairs):
+        for name, cache_s in (("plain", 0.0), ("cached", 10.0)):
+            runs[name].append(bench_e2e(seconds, live_client=False, extra={"record.cache_s": cache_s}))
+    out: dict[str, Any] = {"seconds": seconds, "pairs": pairs}
+    for metric in ("can_to_phase_us", "can_to_setpoint_us"):
+        per = {name: [r.get(metric, {}).get("p99", float("nan")) for r in rs] for name, rs in runs.items()}
+        out[metric] = {"p99_cached": per["cached"], "p99_plain": per["plain"],
+                       "p99_ratio_median": float(np.median(per["cached"]) / np.median(per["plain"]))}
+    return out
 
 
 def _wait_until_up(up: subprocess.Popen, realtime_processes: int = 0, timeout_s: float = 120.0) -> None:

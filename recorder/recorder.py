@@ -161,9 +161,9 @@ class Recorder:
         self._accepting = True
         self._holding = set(keys.RECOVERED)
         self.node.subscribe_raw(keys.EVERYTHING, self.on_sample)
+        self._thread.start()  # the writer drains the queue meanwhile
         self._fetch_history()
         threading.Thread(target=self._recover, name="recorder-recover", daemon=True).start()
-        self._thread.start()
 
     def _fetch_history(self) -> None:
         """What each publisher of `keys.RECOVERED` still caches (`record.cache_s`), ahead of the live

@@ -174,18 +174,21 @@ def test_unwritable_directory_is_a_fault_and_the_recorder_keeps_running(router, 
         fault = next(f for f in faults if f.code == "record_write_failed")
         assert fault.severity == "warning" and fault.service == "recorder" and "not-a-directory" in fault.message
         assert pub.wait(30) == 0
-        assert wait_for(lambda: healths and healths[-1].counters.get("lost", 0) > 500)
-        assert healths[-1].state == "degraded" and rec.poll() is None
-        assert wait_for(lambda: any(f.code == "record_lost" for f in faults))
+        # Nothing can be written: everything waits in the queue (the buffer), nothing is lost yet.
+        assert wait_for(lambda: healths and healths[-1].counters.get("queued", 0) > 500)
+        assert healths[-1].state == "degraded" and rec.poll() is None and healths[-1].counters["lost"] == 0
     finally:
         rec.send_signal(signal.SIGTERM)
         _, err = rec.communicate(timeout=30)
-    assert rec.returncode == 1, "messages were lost: the exit code says so"
+    assert rec.returncode == 1, "messages were lost (still buffered at the stop): the exit code says so"
+    assert wait_for(lambda: any(f.code == "record_lost" for f in faults))
+    assert healths[-1].counters["lost"] > 500
     assert 'event=fault code=record_write_failed' in err and "Not a directory" in err
 
 
-def test_full_disk_is_a_fault_and_the_file_stays_readable(router, overrides, tmp_path):
-    """A real write failure: the child's file-size limit (RLIMIT_FSIZE) makes write() fail with EFBIG."""
+def test_file_size_limit_is_a_fault_and_every_file_stays_readable(router, overrides, tmp_path):
+    """A real write failure: the child's file-size limit (RLIMIT_FSIZE) makes write() fail with EFBIG;
+    each time, the recorder goes on in a new file with the chunk that failed: nothing is lost."""
     limit = 96 * 1024
 
     def limit_file_size() -> None:
@@ -206,10 +209,12 @@ def test_full_disk_is_a_fault_and_the_file_stays_readable(router, overrides, tmp
     finally:
         rec.send_signal(signal.SIGTERM)
         _, err = rec.communicate(timeout=30)
-    assert os.path.getsize(out) <= limit
+    assert rec.returncode == 0, err[-3000:]
+    paths = series(out)
+    assert len(paths) >= 2 and all(os.path.getsize(p) <= limit for p in paths)
     messages, found = read_all(out)
     assert not found.complete and len(messages) > 100
-    assert healths[-1].counters["lost"] > 0 and healths[-1].counters["io_errors"] >= 1
+    assert healths[-1].counters["lost"] == 0 and healths[-1].counters["io_errors"] >= 1
     assert "record_write_failed" in err
     # What reached the disk is intact: every message decodes and belongs to a known channel.
     assert all(json.loads(m.data)["source"] == "pubF" for m in messages if m.key.startswith("exo/joint/"))

@@ -25,7 +25,7 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 def run(args: argparse.Namespace) -> int:
     from bench.bench_bridge import bench_bridge
-    from bench.bench_e2e import bench_e2e
+    from bench.bench_e2e import bench_cache_cost, bench_e2e
     from bench.bench_models import bench_models
     from bench.bench_recorder import bench_recorder
     from bench.env import environment, print_and_save
@@ -47,6 +47,7 @@ def run(args: argparse.Namespace) -> int:
     steps = (
         ("models", lambda: bench_models(args.models)),
         ("latency", lambda: bench_e2e(args.e2e_seconds)),
+        ("cache_cost", lambda: bench_cache_cost(args.e2e_seconds)),
         ("bridge", lambda: bench_bridge(args.bridge_seconds, args.can)),
         ("recorder", lambda: bench_recorder(args.recorder_seconds)),
     )
