@@ -292,20 +292,24 @@ class Recorder:
                 self._housekeeping(now)
 
     def _last_try(self) -> None:
-        """Stopping while the disk fails: one more file; what still cannot be written is lost."""
-        self._next_retry = 0.0
-        self._reopen(time.monotonic())
+        """Stopping while the disk fails: new files as long as each takes some of what is buffered;
+        what still cannot be written is lost."""
         pending, self._retry = self._retry + self._queue.take(self._queue.max_messages), []
-        unwritten: list[tuple[int, str, bytes]] = []
-        for i, entry in enumerate(pending):
+        while pending:
+            self._next_retry = 0.0
+            self._reopen(time.monotonic())
             if not self.writer.is_open:
-                unwritten = pending[i:]
                 break
-            if not self._write(*entry):
-                unwritten = self.writer.take_unpersisted() + pending[i + 1:]
-                self.writer.abandon()
-                break
-        self._count_lost(unwritten + self._retry)
+            left: list[tuple[int, str, bytes]] = []
+            for i, entry in enumerate(pending):
+                if not self._write(*entry):
+                    left = self.writer.take_unpersisted() + pending[i + 1:]
+                    self.writer.abandon()
+                    break
+            if len(left) >= len(pending):
+                break  # no chunk reached the disk: give up
+            pending = left
+        self._count_lost(pending + self._retry)
         self._retry = []
 
     def _count_lost(self, entries: list[tuple[int, str, bytes]]) -> None:

@@ -463,6 +463,11 @@ def print_table(w: Walk) -> None:
                       "not_json_examples": w.recorded.not_json[:3], "sim": w.sim_counts,
                       "sim_timer_overruns": w.sim_overruns,
                       "tap_setpoint_frames": len(w.tap.frames)}))
+    # What the recording still lacks after all drills (kill -9 and disk full of the recorder included).
+    from recorder.reader import read_series
+
+    _messages, check = read_series(list(w.recorded.files))
+    print(json.dumps({"seq_gaps_by_key": check.gaps_by_key(), "copies": sum(check.copies.values())}))
 
 
 # -- the verdicts -------------------------------------------------------------------------------------
