@@ -157,7 +157,7 @@ def bench_cache_cost(seconds: float = 20.0, pairs: int = 2) -> dict[str, Any]:
     for metric in ("can_to_phase_us", "can_to_setpoint_us"):
         per = {name: [r.get(metric, {}).get("p99", float("nan")) for r in rs] for name, rs in runs.items()}
         out[metric] = {"p99_cached": per["cached"], "p99_plain": per["plain"],
-                       "p99_ratio_median": float(np.median(per["cached"]) / np.median(per["plain"]))}
+                       "p99_ratio_median": float(np.nanmedian(per["cached"]) / np.nanmedian(per["plain"]))}
     return out
 
 
