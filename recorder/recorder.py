@@ -151,10 +151,6 @@ class Recorder:
             else:
                 self._offer(time.time_ns(), key, payload)
 
-    def _on_other_sample(self, sample: Any) -> None:
-        if str(sample.key_expr) not in keys.RECOVERED:  # those come through their advanced subscriber
-            self.on_sample(sample)
-
     # -- lifecycle -----------------------------------------------------------------------------
     def start(self) -> None:
         self._open_first()
@@ -189,7 +185,10 @@ class Recorder:
         newest = self._page(key, "_max=1")
         if not newest:
             return []
-        top = max(_identity(p)[1] for _t, _k, p in newest)
+        numbers = [i[1] for i in (_identity(p) for _t, _k, p in newest) if isinstance(i, tuple)]
+        if not numbers:
+            return newest
+        top = max(numbers)
         first = max(0, top + 1 - max(cache_samples(key, self.cfg), 1))
         out: list[tuple[int, str, bytes]] = []
         for start in range(first, top + 1, HISTORY_PAGE):
@@ -209,9 +208,12 @@ class Recorder:
         while True:
             key, source, first, last = self._gaps.get()
             wanted = {(source, s) for s in range(first, last + 1)}
-            found = [e for start in range(first, last + 1, HISTORY_PAGE)
-                     for e in self._page(key, f"_sn={start}..{min(last, start + HISTORY_PAGE - 1)}")
-                     if _identity(e[2]) in wanted]
+            try:
+                found = [e for start in range(first, last + 1, HISTORY_PAGE)
+                         for e in self._page(key, f"_sn={start}..{min(last, start + HISTORY_PAGE - 1)}")
+                         if _identity(e[2]) in wanted]
+            except zenoh.ZError:
+                return  # the session is closing
             with self._hold_lock:
                 for entry in found:
                     self._offer(*entry)
