@@ -37,10 +37,11 @@ def _stats(values_us: list[float]) -> dict[str, float]:
 
 
 def bench_e2e(seconds: float = 20.0, warmup_s: float = 5.0, live_client: bool = True,
-              secure: bool = False) -> dict[str, Any]:
+              secure: bool = False, extra: dict[str, Any] | None = None) -> dict[str, Any]:
     """The `latency` section of `exo bench --json`: the loop with no Foxglove client, then (in the same
     run, `live_client`) with one client of `exo live` subscribed to every channel and reading it.
-    `secure`: `exo up --secure` (mutual TLS and the access rules) on certificates made for the run."""
+    `secure`: `exo up --secure` (authenticated sessions and the access rules) on certificates made for
+    the run. `extra`: config overrides for the whole loop (e.g. `record.cache_s`)."""
     if secure:
         import tempfile
         from pathlib import Path
@@ -49,21 +50,22 @@ def bench_e2e(seconds: float = 20.0, warmup_s: float = 5.0, live_client: bool = 
 
         with tempfile.TemporaryDirectory() as pki:
             init(Path(pki), list(DEFAULT_HOSTS), days=1)
-            return _bench_e2e(seconds, warmup_s, live_client, {"security.dir": pki})
-    return _bench_e2e(seconds, warmup_s, live_client, {})
+            return _bench_e2e(seconds, warmup_s, live_client, {"security.dir": pki, **(extra or {})}, True)
+    return _bench_e2e(seconds, warmup_s, live_client, extra or {}, False)
 
 
-def _bench_e2e(seconds: float, warmup_s: float, live_client: bool, security: dict[str, Any]) -> dict[str, Any]:
+def _bench_e2e(seconds: float, warmup_s: float, live_client: bool, extra: dict[str, Any],
+               secure: bool) -> dict[str, Any]:
     port = _free_port()
     endpoint = f"tcp/127.0.0.1:{port}"
     overrides: dict[str, Any] = {
         "zenoh.router_listen": [endpoint], "zenoh.connect": [endpoint], "rates.health_hz": 2.0,
-        "can.udp_port": _free_port(socket.AF_INET6, socket.SOCK_DGRAM), "live.port": _free_port(), **security,
+        "can.udp_port": _free_port(socket.AF_INET6, socket.SOCK_DGRAM), "live.port": _free_port(), **extra,
     }
     cfg = load_config(overrides=overrides, environ={})
     cmd = [sys.executable, "-m", "exo", *_set_args(overrides), "up", "--sim", "--no-record",
-           *(["--secure"] if security else [])]
-    if security:  # this process's own session: a reader's role
+           *(["--secure"] if secure else [])]
+    if secure:  # this process's own session: a reader's role
         overrides |= {"security.enabled": True, "security.role": "recorder"}
     up = subprocess.Popen(cmd, stderr=subprocess.PIPE, text=True)
     phases: dict[str, dict[str, Any]] = {}
@@ -82,7 +84,7 @@ def _bench_e2e(seconds: float, warmup_s: float, live_client: bool, security: dic
     finally:
         up.terminate()
         up.wait(60)
-    out = phases["none"] | {"seconds": seconds, "endpoint": cfg.zenoh.connect[0], "secure": bool(security)}
+    out = phases["none"] | {"seconds": seconds, "endpoint": cfg.zenoh.connect[0], "secure": secure}
     if "live" in phases:
         out["with_live_client"] = phases["live"]
     return out
@@ -158,6 +160,21 @@ class _LiveClient:
 
     def __exit__(self, *exc: object) -> None:
         self.ws.close()
+
+
+def bench_cache_cost(seconds: float = 20.0, pairs: int = 2) -> dict[str, Any]:
+    """The loop's latency with the recording caches (`record.cache_s`, advanced publishers) against
+    plain publishers (`record.cache_s = 0`), no recorder listening, in alternating runs; p99 ratio."""
+    runs: dict[str, list[dict[str, Any]]] = {"cached": [], "plain": []}
+    for _ in range(pairs):
+        for name, cache_s in (("plain", 0.0), ("cached", 10.0)):
+            runs[name].append(bench_e2e(seconds, live_client=False, extra={"record.cache_s": cache_s}))
+    out: dict[str, Any] = {"seconds": seconds, "pairs": pairs}
+    for metric in ("can_to_phase_us", "can_to_setpoint_us"):
+        per = {name: [r.get(metric, {}).get("p99", float("nan")) for r in rs] for name, rs in runs.items()}
+        out[metric] = {"p99_cached": per["cached"], "p99_plain": per["plain"],
+                       "p99_ratio_median": float(np.nanmedian(per["cached"]) / np.nanmedian(per["plain"]))}
+    return out
 
 
 def _wait_until_up(up: subprocess.Popen, realtime_processes: int = 0, timeout_s: float = 120.0) -> None:

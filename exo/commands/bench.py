@@ -25,7 +25,7 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 def run(args: argparse.Namespace) -> int:
     from bench.bench_bridge import bench_bridge
-    from bench.bench_e2e import bench_e2e
+    from bench.bench_e2e import bench_cache_cost, bench_e2e
     from bench.bench_models import bench_models
     from bench.bench_recorder import bench_recorder
     from bench.bench_secure import bench_secure
@@ -50,6 +50,7 @@ def run(args: argparse.Namespace) -> int:
         ("latency", lambda: bench_e2e(args.e2e_seconds)),
         ("latency_secure", lambda: bench_e2e(args.e2e_seconds, live_client=False, secure=True)),
         ("auth_round_trip", lambda: bench_secure()),
+        ("cache_cost", lambda: bench_cache_cost(args.e2e_seconds)),
         ("bridge", lambda: bench_bridge(args.bridge_seconds, args.can)),
         ("recorder", lambda: bench_recorder(args.recorder_seconds)),
     )
