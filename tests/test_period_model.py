@@ -2,14 +2,19 @@
 
 from __future__ import annotations
 
+import tempfile
+from pathlib import Path
+
 import numpy as np
+import pandas as pd
 import pytest
 from sklearn.base import clone
 from sklearn.exceptions import NotFittedError
 from sklearn.model_selection import GridSearchCV, GroupKFold
 
+from services.period.adapt import AdaptSettings
 from services.period.gp import ARTIFACT_KIND, ARTIFACT_VERSION, load_period_model
-from services.period.model import PeriodRegressor, make_kernel, profile_features
+from services.period.model import PeriodRegressor, feature_matrix, make_kernel, profile_features
 from shared.artifact import ModelLoadError, save_artifact
 
 
@@ -189,3 +194,35 @@ def test_train_period_cli_writes_an_artifact_the_service_loads(tmp_path):
     period_s, std_s, _log_std, _extrapolated = gp.predict_one(30, "F", 1.70, 62, 1.0)
     assert 0.7 <= period_s <= 5.0 and std_s > 0 and 0 < settings.obs_std_log < 0.5
     assert list((tmp_path / "report" / "period").glob("*.png")), "the report has its plots"
+
+
+def test_two_labs_give_per_dataset_and_cross_lab_figures():
+    """Period-only rows of a second lab join training; each lab is scored by a model fitted on the other
+    (`cross_lab`), and the out-of-fold metrics split by dataset (`by_dataset`)."""
+    from services.period.evaluate import by_dataset, usable_rows
+    from services.period.train import cross_lab, training_rows
+    from shared.gaitdata import labs, load_tables, write_table
+    from shared.gaitdata.synth import synthesize
+
+    df = synthesize(n_subjects=6, speeds=(0.6, 1.0, 1.4), cycles_per_speed=2)
+    second = df["subject_id"].isin(sorted(df["subject_id"].unique())[3:])
+    df.loc[second, "dataset"] = "lencioni2019_djsmeta"
+    for col in ("hip_flexion_deg", "hip_abduction_deg", "knee_flexion_deg"):  # period-only, as the real table
+        df.loc[second, col] = pd.Series([np.full(101, np.nan)] * int(second.sum()), index=df.index[second])
+    with tempfile.TemporaryDirectory() as tmp:
+        path = Path(tmp) / "two_labs.parquet"
+        write_table(df, path)
+        rows, _ = usable_rows(load_tables([path]))
+    assert sorted(set(labs(rows))) == ["lencioni2019_djsmeta", "synthetic"]
+    settings = AdaptSettings()
+    model = PeriodRegressor(kernel="matern15", pilot_length_scale_min=30.0, max_train_rows=40)
+    out = cross_lab(model, training_rows(rows), rows, settings)
+    assert set(out) == {"lencioni2019_djsmeta", "synthetic"}
+    assert out["synthetic"]["trained_on"] == ["lencioni2019_djsmeta"]
+    assert out["synthetic"]["n"] == int((labs(rows) == "synthetic").sum())
+    assert all(0 < m["mape"] < 0.5 for m in out.values())
+    pred = clone(model).fit(feature_matrix(rows), rows["stride_time_s"].to_numpy(dtype=float)).predict_period(
+        feature_matrix(rows))
+    split = by_dataset(rows, pred, settings)
+    assert set(split) == {"lencioni2019_djsmeta", "synthetic"} and sum(m["n"] for m in split.values()) == len(rows)
+    assert by_dataset(rows[labs(rows) == "synthetic"], pred.subset(labs(rows) == "synthetic"), settings) == {}

@@ -21,6 +21,12 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--models", type=Path, default=None, help="model folder (default: models.dir)")
     p.add_argument("--plots", type=Path, default=None, help="write PNG plots here")
     p.add_argument("--only", choices=SECTIONS, action="append", help="evaluate only these parts")
+    p.add_argument("--robustness", action="store_true",
+                   help="also re-run phase and trajectory under domain shifts (offsets, gains, noise, period error)")
+    p.add_argument("--robustness-persons", type=int, default=8, metavar="N",
+                   help="persons in the robustness runs (default 8: the ones with the most joints)")
+    p.add_argument("--robustness-cycles", type=int, default=6, metavar="M",
+                   help="cycles per person and joint set in the robustness runs (default 6)")
     p.set_defaults(func=run)
 
 
@@ -35,6 +41,9 @@ def run(args: argparse.Namespace) -> int:
     model_dir = boundary.input_dir(args.models or cfg.resolve(cfg.models.dir),
                                    "--models" if args.models else "models.dir")
     sections = args.only or SECTIONS
+    if args.robustness and min(args.robustness_persons, args.robustness_cycles) < 1:
+        raise boundary.UserError("--robustness-persons and --robustness-cycles must be >= 1",
+                                 f"{args.robustness_persons}, {args.robustness_cycles}")
     for name in sections:
         boundary.input_file(model_dir / getattr(cfg.models, name), "artifact", f"{name} model")
     boundary.stride_tables(args.data)
@@ -65,4 +74,9 @@ def evaluate(args: argparse.Namespace, cfg, model_dir: Path, sections) -> dict:
             result[name] = module.evaluate(df, model_dir, cfg, plots, data_paths=tuple(args.data))
         except ModelLoadError as exc:  # the message names the file
             raise UserError(f"{name} model: {exc}") from exc
+    if getattr(args, "robustness", False):
+        from exo.robustness import robustness
+
+        result["robustness"] = robustness(df, model_dir, cfg, sections, args.robustness_persons,
+                                          args.robustness_cycles, args.plots / "robustness" if args.plots else None)
     return result

@@ -11,7 +11,6 @@ section (`shared.gaitdata.seen`), with the prior's `seen` / `unseen` figures whe
 
 from __future__ import annotations
 
-import dataclasses
 import itertools
 from pathlib import Path
 from typing import Any
@@ -23,6 +22,7 @@ from services.period.adapt import AdaptSettings, adapted_estimate
 from services.period.gp import PeriodPrediction, load_period_model
 from services.period.model import feature_matrix
 from shared.config import Config
+from shared.gaitdata import labs
 from shared.gaitdata.seen import seen_mask, seen_summary, split, trained_persons
 
 ADAPT_OBSERVATIONS = 3
@@ -119,6 +119,17 @@ def full_metrics(rows: pd.DataFrame, pred: PeriodPrediction, settings: AdaptSett
     return out
 
 
+def by_dataset(rows: pd.DataFrame, pred: PeriodPrediction, settings: AdaptSettings,
+               names: np.ndarray | None = None) -> dict[str, Any]:
+    """`full_metrics` per dataset of `rows`, or per label of `names` (only where there are two or more)."""
+    names = rows["dataset"].astype(str).to_numpy() if names is None else np.asarray(names, dtype=str)
+    if len(set(names)) < 2:
+        return {}
+    return {name: {k: v for k, v in full_metrics(rows[names == name].reset_index(drop=True),
+                                                 pred.subset(names == name), settings).items() if k != "by_speed"}
+            for name in sorted(set(names))}
+
+
 def evaluate(df: pd.DataFrame, model_dir: Path, cfg: Config, plots_dir: Path | None,
              data_paths: tuple[Path, ...] = ()) -> dict[str, Any]:
     model, settings, header = load_period_model(Path(model_dir) / cfg.models.period)
@@ -133,8 +144,9 @@ def evaluate(df: pd.DataFrame, model_dir: Path, cfg: Config, plots_dir: Path | N
     result.update({"skipped": counts, **seen_summary(rows, seen), "leave_subjects_out": meta.get("cv_metrics")})
     true_s = rows["stride_time_s"].to_numpy(dtype=float)
     for part, mask in split(seen).items():
-        result[part] = prior_metrics(true_s[mask], PeriodPrediction(
-            **{f.name: getattr(pred, f.name)[mask] for f in dataclasses.fields(pred)}))
+        result[part] = prior_metrics(true_s[mask], pred.subset(mask))
+    result["by_dataset"] = by_dataset(rows, pred, settings)
+    result["by_lab"] = by_dataset(rows, pred, settings, labs(rows))
     if plots_dir is not None:
         from services.period.plots import plot_period_report
 

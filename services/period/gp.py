@@ -12,6 +12,7 @@ them; `tests/test_period_model.py` checks both against scikit-learn for every ke
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass
 from pathlib import Path
@@ -39,6 +40,10 @@ class PeriodPrediction:
     upper_s: np.ndarray
     log_std: np.ndarray  # predictive std of log(period) (what the online filter uses as its prior)
     extrapolated: np.ndarray  # bool per row: outside the training range and/or clamped
+
+    def subset(self, mask: np.ndarray) -> PeriodPrediction:
+        """The rows of `mask` (bool or indices)."""
+        return PeriodPrediction(*(getattr(self, f.name)[mask] for f in dataclasses.fields(self)))
 
 
 def profile_features(age_years: float, sex: str, height_m: float, mass_kg: float, speed_m_s: float) -> np.ndarray:

@@ -33,12 +33,12 @@ from sklearn.model_selection import GroupKFold
 from tqdm import tqdm
 
 from services.period.adapt import AdaptSettings
-from services.period.evaluate import full_metrics, usable_rows
+from services.period.evaluate import by_dataset, full_metrics, usable_rows
 from services.period.gp import ARTIFACT_KIND, ARTIFACT_VERSION, Z95, PeriodPrediction, rescaled
 from services.period.model import KERNEL_NAMES, PeriodRegressor, feature_matrix
 from shared.artifact import save_artifact
 from shared.config import Config
-from shared.gaitdata import load_tables, person_groups
+from shared.gaitdata import labs, load_tables, person_groups
 from shared.log import get_logger
 
 log = get_logger("period.train")
@@ -47,6 +47,8 @@ ARD_KERNELS = ("rbf", "matern05", "matern15", "matern25")
 # The shipped model mixes this many GPs, each on its own subsample (one subsample is a lucky or unlucky
 # draw: out-of-fold RMSE 0.111-0.124 s over five seeds; their mixture 0.114 s, docs/period.md).
 N_SUBSAMPLES = 5
+ATTRIBUTION = ("Schreiber & Moissenet 2019 Sci Data 6:111; Moissenet, Leboeuf & Armand 2019 Sci Rep 9:9510;"
+               " Lencioni et al. 2019 Sci Data 6:309 (where its table is in `data`)")
 REPORTED = ("rmse_s", "mape", "coverage95", "adapted_mape", "adapted_mape_distinct")
 
 
@@ -95,6 +97,26 @@ def calibrate_std(rows: pd.DataFrame, oof: PeriodPrediction) -> float:
     """Factor on the log-std that puts 95 % of leave-subjects-out log residuals inside ±1.96 σ."""
     z = np.abs(np.log(rows["stride_time_s"].to_numpy(dtype=float)) - np.log(oof.period_s)) / oof.log_std
     return float(max(np.quantile(z, 0.95) / Z95, 1.0))
+
+
+def cross_lab(model: PeriodRegressor, train_df: pd.DataFrame, rows: pd.DataFrame,
+              settings: AdaptSettings) -> dict[str, Any]:
+    """Per lab: `model` fitted on the other labs' measurements, scored on this lab's cycles (the figure
+    for a lab the model never saw; `shared.gaitdata.labs`). Empty with fewer than two labs."""
+    lab_train, lab_rows = labs(train_df), labs(rows)
+    out: dict[str, Any] = {}
+    if len(set(lab_rows)) < 2:
+        return out
+    for lab in sorted(set(lab_rows)):
+        fit = train_df[lab_train != lab]
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", ConvergenceWarning)
+            fitted = clone(model).fit(feature_matrix(fit), fit["stride_time_s"].to_numpy(dtype=float))
+        test = rows[lab_rows == lab].reset_index(drop=True)
+        m = full_metrics(test, fitted.predict_period(feature_matrix(test)), settings)
+        out[lab] = {"trained_on": sorted(str(v) for v in set(lab_train[lab_train != lab])),
+                    **{k: v for k, v in m.items() if k != "by_speed"}}
+    return out
 
 
 def train(paths: list[Path], out_dir: Path, report_dir: Path | None, cfg: Config, seed: int = 0) -> dict[str, Any]:
@@ -165,6 +187,12 @@ def train(paths: list[Path], out_dir: Path, report_dir: Path | None, cfg: Config
     cv_metrics.update({"protocol": protocol, **chosen, "std_scale": std_scale})
     note("leave-subjects-out", std_scale=round(std_scale, 3),
          **{k: cv_metrics[k] for k in REPORTED})
+    cv_by_dataset = {**by_dataset(rows, oof, settings), **by_dataset(rows, oof, settings, labs(rows))}
+    for name, m in cv_by_dataset.items():
+        note("leave-subjects-out by dataset or lab", part=name, n=m["n"], **{k: m[k] for k in REPORTED})
+    labs_cross = cross_lab(clone(base).set_params(**chosen, std_scale=std_scale), train_df, rows, settings)
+    for name, m in labs_cross.items():
+        note("cross-lab", scored=name, trained_on=m["trained_on"], n=m["n"], **{k: m[k] for k in REPORTED})
 
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", ConvergenceWarning)
@@ -179,9 +207,10 @@ def train(paths: list[Path], out_dir: Path, report_dir: Path | None, cfg: Config
         "feature_min": final.feature_min_.tolist(), "feature_max": final.feature_max_.tolist(),
         "kernel": str(final.kernel_), "log_target": final.log_target,
         "cv_metrics": {k: v for k, v in cv_metrics.items() if k != "by_speed"},
-        "cv_by_speed": cv_metrics["by_speed"], "kernel_search": search,
+        "cv_by_speed": cv_metrics["by_speed"], "cv_by_dataset": cv_by_dataset, "cross_lab": labs_cross,
+        "kernel_search": search,
         "training_groups": sorted(set(person_groups(train_df))),
-        "attribution": "Schreiber & Moissenet 2019 Sci Data 6:111; Moissenet, Leboeuf & Armand 2019 Sci Rep 9:9510",
+        "attribution": ATTRIBUTION,
     }
     adapt = {k: getattr(settings, k) for k in ("process_std_log", "obs_std_log", "gate_sigma", "relock_after",
                                                "min_s", "max_s")}
@@ -193,6 +222,8 @@ def train(paths: list[Path], out_dir: Path, report_dir: Path | None, cfg: Config
     plots = plot_period_report(rows, oof, report_dir, final.gp_)
     summary = {"artifact": str(artifact), "kernel": str(final.kernel_), "log_target": final.log_target,
                "cv": {k: cv_metrics[k] for k in ("n", *REPORTED)},
+               "cv_by_dataset": {k: {f: m[f] for f in ("n", *REPORTED)} for k, m in cv_by_dataset.items()},
+               "cross_lab": {k: {f: m[f] for f in ("n", "trained_on", *REPORTED)} for k, m in labs_cross.items()},
                "kernel_search": search, "report": str(report_dir), "elapsed_s": round(time.time() - started, 1)}
     (report_dir / "report.json").write_text(json.dumps({**summary, "meta": meta, "cv_full": cv_metrics,
                                                         "plots": [str(p) for p in plots]}, indent=2, default=str))

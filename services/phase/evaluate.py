@@ -30,6 +30,7 @@ from services.phase.playback import CycleSplines, cycle_splines, play_cycle, str
 from shared.config import Config
 from shared.gaitdata import joint_present
 from shared.gaitdata.seen import seen_mask, seen_summary, split, trained_persons
+from shared.gaitdata.shift import DomainShift
 from shared.keys import JointName
 
 RATE_HZ = 100.0
@@ -37,11 +38,14 @@ REPETITIONS = 3
 
 
 def stream_cycle(models: PhaseModelSet, cfg: Config, splines: CycleSplines, stride_time_s: float,
-                 period_input_s: float | None = None) -> dict[str, np.ndarray]:
-    """Play one cycle REPETITIONS times through a fresh estimator; arrays of the last repetition."""
+                 period_input_s: float | None = None, noise_deg: float = 0.0, seed: int = 0) -> dict[str, np.ndarray]:
+    """Play one cycle REPETITIONS times through a fresh estimator; arrays of the last repetition.
+    `noise_deg`: white noise on every angle sample (seeded), as an encoder's would be."""
     est = StreamingPhaseEstimator(models, cfg)
     est.set_period(stride_time_s if period_input_s is None else period_input_s)
     t, truth, angle, velocity = play_cycle(splines, stride_time_s, RATE_HZ, REPETITIONS)
+    if noise_deg > 0:
+        angle = angle + np.random.default_rng(seed).normal(0.0, noise_deg, angle.shape)
     pos, vel = np.radians(angle), np.radians(velocity)
     start = round((REPETITIONS - 1) * stride_time_s * RATE_HZ)
     n = len(t)
@@ -65,13 +69,15 @@ def rows_with(df: pd.DataFrame, joints: tuple[JointName, ...]) -> np.ndarray:
 
 
 def stream_rows(models: PhaseModelSet, cfg: Config, df: pd.DataFrame, joints: tuple[JointName, ...],
-                rows: np.ndarray, period_scale: float = 1.0, desc: str = "") -> list[dict[str, np.ndarray]]:
+                rows: np.ndarray, period_scale: float = 1.0, desc: str = "",
+                noise_deg: float = 0.0) -> list[dict[str, np.ndarray]]:
     sub = df.iloc[rows].reset_index(drop=True)
     splines = cycle_splines(sub, joints, models.select(joints).ema_taus if models.select(joints) else EMA_TAUS)
     periods = stride_times(sub, cfg.period.min_s, cfg.period.max_s)
     out = []
-    for spl, period in tqdm(list(zip(splines, periods, strict=True)), desc=desc or "+".join(joints), leave=False):
-        out.append(stream_cycle(models, cfg, spl, period, period * period_scale))
+    for i, (spl, period) in enumerate(tqdm(list(zip(splines, periods, strict=True)), desc=desc or "+".join(joints),
+                                           leave=False)):
+        out.append(stream_cycle(models, cfg, spl, period, period * period_scale, noise_deg, seed=i))
     return out
 
 
@@ -128,6 +134,24 @@ def seen_parts(results: list[dict[str, np.ndarray]], seen: np.ndarray | None) ->
     for part, mask in split(seen).items():
         s = summarize([r for r, m in zip(results, mask, strict=True) if m])
         out[part] = {k: s[k] for k in ("n", "cycles", "rmse_pct", "max_abs_pct", "valid_share")}
+    return out
+
+
+def robustness(df: pd.DataFrame, model_dir: Path, cfg: Config, shifts: list[DomainShift]) -> dict[str, Any]:
+    """Per shift and sub-model: the streaming protocol on the shifted table (`shared.gaitdata.shift`)."""
+    models, _ = load_model_set(Path(model_dir) / cfg.models.phase)
+    out: dict[str, Any] = {}
+    for shift in tqdm(shifts, desc="phase robustness", leave=False):
+        shifted, entry = shift.apply(df), {}
+        for joints in JOINT_SETS:
+            rows = rows_with(shifted, joints)
+            if models.select(joints) is None or models.select(joints).joints != joints or len(rows) == 0:
+                continue
+            s = summarize(stream_rows(models, cfg, shifted, joints, rows, shift.period_scale, shift.name,
+                                      shift.noise_deg))
+            entry["+".join(joints)] = {k: s[k] for k in ("cycles", "rmse_pct", "max_abs_pct", "valid_share",
+                                                         "latency_us_p99")}
+        out[shift.name] = entry
     return out
 
 

@@ -30,6 +30,7 @@ from services.trajectory.keypoints import KeypointError, reconstruct, relative_r
 from services.trajectory.safety import is_safe
 from shared.config import Config
 from shared.gaitdata.seen import seen_mask, seen_summary, split, trained_persons
+from shared.gaitdata.shift import DomainShift
 from shared.keys import JOINTS, JointName
 
 
@@ -55,11 +56,16 @@ def _linear_curves(model: TrajectoryModel, joint: JointName, X: np.ndarray) -> n
     return np.stack(out) if out else np.empty((0, 101))
 
 
-def score_joint(model: TrajectoryModel, joint: JointName, c: Cycles) -> dict[str, Any]:
-    """Per-sample errors and safety counts of `model` on the cycles `c` (eval anchors)."""
+def score_joint(model: TrajectoryModel, joint: JointName, c: Cycles, period_scale: float = 1.0,
+                anchor_noise_deg: float = 0.0) -> dict[str, Any]:
+    """Per-sample errors and safety counts of `model` on the cycles `c` (eval anchors). `period_scale`:
+    the period the generator is given / the true one; `anchor_noise_deg`: noise on the current angle."""
     X, _, idx = with_anchors(c, eval_anchor_phases(len(c)))
+    if anchor_noise_deg > 0:
+        X[:, 6] += np.radians(np.random.default_rng(0).normal(0.0, anchor_noise_deg, len(X)))
     real = c.curves[idx]
     period = np.where(np.isfinite(c.period_s[idx]), c.period_s[idx], np.nanmedian(c.period_s) if len(c) else 1.0)
+    period = period * period_scale
     speed = c.speed[idx]
     raw = model.predict_raw(joint, X)
     filtered, unsafe, fallbacks, repaired = [], 0, 0, 0
@@ -96,6 +102,26 @@ def joint_report(scores: dict[str, Any]) -> dict[str, Any]:
     if out["n"]:
         out["beats_baselines"] = bool(out["rel_rmse_mean"] < out["baseline_population_mean"]["rel_rmse_mean"]
                                       and out["rel_rmse_mean"] < out["baseline_linear"].get("rel_rmse_mean", np.inf))
+    return out
+
+
+def robustness(df: pd.DataFrame, model_dir: Path, cfg: Config, shifts: list[DomainShift]) -> dict[str, Any]:
+    """Per shift and joint: the protocol above on the shifted table (`shared.gaitdata.shift`): the real
+    curve and the current angle are both in the shifted convention."""
+    model = TrajectoryModel.load(Path(model_dir) / cfg.models.trajectory, cfg)
+    out: dict[str, Any] = {}
+    for shift in shifts:
+        shifted, entry = shift.apply(df), {}
+        for joint in JOINTS:
+            c = cycles(shifted, joint)
+            if len(c) == 0 or joint not in model.joints:
+                continue
+            scores = score_joint(model, joint, c, shift.period_scale, shift.noise_deg)
+            n = len(scores["errors"])
+            entry[joint] = {"n": n, "rel_rmse_mean": float(np.mean(scores["errors"])),
+                            "fallbacks_share": scores["fallbacks"] / n, "repaired_share": scores["repaired"] / n,
+                            "unsafe": int(scores["unsafe"]), "dropped_keypoints": c.counts["dropped_keypoints"]}
+        out[shift.name] = entry
     return out
 
 

@@ -129,3 +129,9 @@ def person_groups(df: pd.DataFrame) -> np.ndarray:
     split stricter, never leaky."""
     cohort = df["dataset"].isin(SAME_COHORT).to_numpy()
     return np.where(cohort, "rehazenter/" + df["subject_id"].astype(str), df["subject_key"].astype(str)).astype(str)
+
+
+def labs(df: pd.DataFrame) -> np.ndarray:
+    """The lab (measurement domain) of each row: `rehazenter` for the one cohort's tables, else the
+    dataset. The unit of cross-lab figures (train on one lab, score on another)."""
+    return np.array([g.split("/", 1)[0] for g in person_groups(df)], dtype=str)

@@ -1,0 +1,81 @@
+"""`exo eval --robustness`: domain shifts of a stride table and the phase / trajectory re-runs under them."""
+
+from __future__ import annotations
+
+import subprocess
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+import pytest
+from conftest import exo_cmd
+
+from exo.robustness import robustness
+from shared.config import load_config
+from shared.gaitdata import joint_curves, load_tables, person_groups, write_table
+from shared.gaitdata.shift import DomainShift, sample_persons, standard_shifts
+from shared.gaitdata.synth import synthesize
+
+MODELS = Path(__file__).resolve().parents[1] / "models"
+
+
+def _table(tmp_path: Path, df: pd.DataFrame) -> pd.DataFrame:
+    """`df` as `exo eval` sees it: written as a standard table and read back (subject keys added)."""
+    path = tmp_path / f"t{len(list(tmp_path.glob('*.parquet')))}.parquet"
+    write_table(df, path)
+    return load_tables([path])
+
+
+def test_shift_maps_each_joint_by_gain_and_offset_and_keeps_absent_joints_absent():
+    df = synthesize(n_subjects=2, speeds=(1.0,), cycles_per_speed=2, joints=("hip_flexion", "knee_flexion"))
+    shift = DomainShift("x", {"knee_flexion": 10.0}, gain=1.1)
+    out = shift.apply(df)
+    np.testing.assert_allclose(joint_curves(out, "knee_flexion"), 1.1 * joint_curves(df, "knee_flexion") + 10.0)
+    np.testing.assert_allclose(joint_curves(out, "hip_flexion"), 1.1 * joint_curves(df, "hip_flexion"))
+    assert np.isnan(joint_curves(out, "hip_abduction")).all()
+    assert DomainShift("none").apply(df) is df
+    np.testing.assert_array_equal(joint_curves(df, "knee_flexion"), joint_curves(synthesize(
+        n_subjects=2, speeds=(1.0,), cycles_per_speed=2, joints=("hip_flexion", "knee_flexion")), "knee_flexion"))
+    names = [s.name for s in standard_shifts()]
+    assert len(names) == len(set(names)) == 22 and names[0] == "none"
+    assert {"knee_flexion-10deg", "all+5deg", "gain0.9", "noise1deg", "period+10pct", "period-10pct"} <= set(names)
+
+
+def test_sample_persons_takes_the_richest_persons_and_spreads_their_cycles_over_speed(tmp_path: Path):
+    rich = _table(tmp_path, synthesize(n_subjects=2, speeds=(0.5, 1.0, 1.5), cycles_per_speed=2))
+    knee = synthesize(n_subjects=3, speeds=(1.0,), cycles_per_speed=2, seed=1, joints=("knee_flexion",))
+    knee["subject_id"] = "K" + knee["subject_id"].astype(str)
+    df = pd.concat([_table(tmp_path, knee), rich], ignore_index=True)
+    sub = sample_persons(df, persons=2, cycles_per_person=3)
+    assert set(person_groups(sub)) == set(person_groups(rich))  # all joints first
+    assert len(sub) == 6 and sorted(sub["speed_m_s"].round(1).unique()) == [0.5, 1.0, 1.5]
+
+
+@pytest.mark.skipif(not (MODELS / "phase.pt").is_file(), reason="shipped models absent")
+def test_robustness_reruns_phase_and_trajectory_under_each_shift(tmp_path: Path):
+    cfg = load_config(environ={})
+    df = _table(tmp_path, synthesize(n_subjects=2, speeds=(1.0,), cycles_per_speed=2))
+    shifts = [DomainShift("none"), DomainShift("knee+10", {"knee_flexion": 10.0}),
+              DomainShift("noise", noise_deg=1.0), DomainShift("period", period_scale=1.1)]
+    out = robustness(df, MODELS, cfg, ("phase", "trajectory"), 1, 2, tmp_path / "plots", shifts)
+    assert out["cycles"] == 2 and len(out["persons"]) == 1
+    none, knee = out["shifts"]["none"], out["shifts"]["knee+10"]
+    assert set(none["phase"]) == {"knee_flexion", "hip_flexion+hip_abduction+knee_flexion"}
+    assert set(none["trajectory"]) == {"hip_flexion", "hip_abduction", "knee_flexion"}
+    assert knee["phase"]["knee_flexion"]["rmse_pct"] != none["phase"]["knee_flexion"]["rmse_pct"]
+    assert knee["trajectory"]["hip_flexion"] == none["trajectory"]["hip_flexion"]  # only the knee moved
+    assert out["shifts"]["noise"]["phase"]["knee_flexion"]["rmse_pct"] != none["phase"]["knee_flexion"]["rmse_pct"]
+    for shift in out["shifts"].values():
+        for joint in shift["trajectory"].values():
+            assert joint["unsafe"] == 0 and 0 <= joint["fallbacks_share"] <= 1
+    worst = out["summary"]["offsets_10deg"]["phase_knee_flexion_delta_pp"]
+    assert worst["shift"] == "knee+10" and worst["value"] == pytest.approx(
+        knee["phase"]["knee_flexion"]["rmse_pct"] - none["phase"]["knee_flexion"]["rmse_pct"])
+    assert [Path(p).name for p in out["plots"]] == ["robustness.png"] and Path(out["plots"][0]).stat().st_size > 0
+
+
+def test_eval_refuses_an_empty_robustness_slice(tmp_path: Path):
+    done = subprocess.run(exo_cmd("eval", "--data", str(tmp_path / "none.parquet"), "--json", str(tmp_path / "o.json"),
+                                  "--robustness", "--robustness-persons", "0"), capture_output=True, text=True,
+                          timeout=60)
+    assert done.returncode == 2 and "--robustness-persons" in done.stderr and not (tmp_path / "o.json").exists()
