@@ -44,7 +44,7 @@ from shared.config import Config
 from shared.keys import JointName
 
 CONTINUITY_TOL = math.radians(2.0)  # below the bridge's 3° step limit; the service blends the rest
-CONNECT_MAX = math.radians(10.0)  # a network output further than this from the current position is replaced
+CONNECT_MAX = math.radians(20.0)  # a network output further than this from the current position is replaced
 CLAMP_MAX = math.radians(12.0)
 MARGIN = math.radians(1.0)
 COMPRESS_MIN = 0.5  # fast walking needs up to ~2x the configured acceleration bound (docs/trajectory.md)
