@@ -83,7 +83,7 @@ def test_corrupt_or_wrong_artifact_is_refused(tmp_path: Path) -> None:
 
 def test_shipped_baseline_gpr_is_unpickled_only_when_asked_for() -> None:
     models, header = load_model_set(CFG.model_path("phase"))
-    assert header["version"] == 2
+    assert header["version"] == 3 and all(net.centre is not None for net in models.nets.values())  # centred
     assert all(isinstance(b, bytes) for b in models._baselines.values())  # what the service holds
     gpr = models.baseline("knee_flexion")
     assert models.baseline("knee_flexion") is gpr  # unpickled once
@@ -201,3 +201,65 @@ def test_knee_only_table_works_end_to_end(models) -> None:
     splines = cycle_splines(df, KNEE_ONLY)
     result = stream_cycle(models, CFG, splines[0], float(df["stride_time_s"].iloc[0]))
     assert result["valid"].all() and np.sqrt(np.mean(result["error"] ** 2)) < 0.06
+
+
+def test_running_mean_is_the_cycle_mean_once_a_window_is_full() -> None:
+    from services.phase.estimator import RunningMean
+
+    rm, dt, period = RunningMean(), 0.002, 1.2
+    for i in range(int(0.5 * period / dt)):
+        rm.add(7.0 + 20 * math.sin(2 * math.pi * i * dt / period), dt, period)
+    assert rm.mean(period) is None  # half a window: no cycle mean yet
+    for i in range(int(0.5 * period / dt), int(3.3 * period / dt)):
+        rm.add(7.0 + 20 * math.sin(2 * math.pi * i * dt / period), dt, period)
+    assert rm.mean(period) == pytest.approx(7.0, abs=0.05)
+
+
+def _centred_set(centre: np.ndarray | None) -> PhaseModelSet:
+    from services.phase.net import PhaseNet
+
+    rng = np.random.default_rng(1)
+    weights = [rng.normal(0, 0.3, (8, 5)), rng.normal(0, 0.3, (2, 8))]
+    return PhaseModelSet({KNEE_ONLY: PhaseNet(KNEE_ONLY, weights, [np.zeros(8), np.zeros(2)], (0.08, 0.2), centre)})
+
+
+def test_centred_model_sees_no_constant_offset_after_one_period() -> None:
+    """The network input of a centred sub-model is the same with the knee 10° off, once the estimator has
+    walked one period (running cycle mean); an uncentred one sees the offset as it is."""
+    stride = 1.1
+    knee = 30 - 28 * np.cos(2 * np.pi * np.linspace(0, 1, 101)) + 5 * np.sin(4 * np.pi * np.linspace(0, 1, 101))
+    centre = np.array([[25.0, 8.0]])  # level = 25 + 8 log T
+    for centred, expect_shift in ((centre, 0.0), (None, 10.0)):
+        models = _centred_set(centred)
+        inputs = []
+        for offset in (0.0, 10.0):
+            est = StreamingPhaseEstimator(models, CFG)
+            est.set_period(stride)
+            spl = CycleSplines({"knee_flexion": knee + offset})
+            t, _, angle, velocity = play_cycle(spl, stride, 200.0, 3)
+            for i in range(len(t)):
+                est.update(int(t[i] * 1e9), {"knee_flexion": (math.radians(angle[i, 0]),
+                                                              math.radians(velocity[i, 0]), int(t[i] * 1e9))})
+            inputs.append(est._features(models.select(KNEE_ONLY), {"knee_flexion": (angle[-1, 0], velocity[-1, 0])},
+                                        est.period_s))
+        angles = np.array([0, 2, 3])  # angle and its two EMAs (the filter's own period differs a little)
+        np.testing.assert_allclose(inputs[1][angles] - inputs[0][angles], expect_shift, atol=0.5)
+        if centred is not None:  # centred on the population level at this period (a random net's cadence
+            # is 5 % off the true one here: the running window then misses the mean by ~1.5°)
+            mean = CycleSplines({"knee_flexion": knee}).angle(np.linspace(0, 1, 200, endpoint=False)).mean()
+            level = 25.0 + 8.0 * math.log(est.period_s)
+            assert inputs[1][0] == pytest.approx(angle[-1, 0] - (mean + 10.0) + level, abs=2.0)
+
+
+def test_version_2_phase_artifacts_still_load_as_uncentred(tmp_path: Path, models: PhaseModelSet) -> None:
+    from shared.artifact import save_artifact
+
+    net = models.select(KNEE_ONLY)
+    payload = {"ema_taus": list(net.ema_taus), "baselines": {},
+               "sets": {"knee_flexion": {"joints": ["knee_flexion"], "weights": net.weights, "biases": net.biases}}}
+    save_artifact(tmp_path / "phase.pt", "phase", 2, payload, {})
+    loaded, header = load_model_set(tmp_path / "phase.pt")
+    assert header["version"] == 2 and loaded.select(KNEE_ONLY).centre is None
+    save_artifact(tmp_path / "phase.pt", "phase", 1, payload, {})
+    with pytest.raises(ModelLoadError, match="version 1"):
+        load_model_set(tmp_path / "phase.pt")

@@ -74,6 +74,23 @@ def test_robustness_reruns_phase_and_trajectory_under_each_shift(tmp_path: Path)
     assert [Path(p).name for p in out["plots"]] == ["robustness.png"] and Path(out["plots"][0]).stat().st_size > 0
 
 
+@pytest.mark.skipif(not (MODELS / "phase.pt").is_file(), reason="shipped models absent")
+def test_eval_cli_writes_the_robustness_section_and_its_plot(tmp_path: Path):
+    import json
+
+    from conftest import run_exo
+
+    table = tmp_path / "small.parquet"
+    write_table(synthesize(n_subjects=2, speeds=(1.0,), cycles_per_speed=1), table)
+    done = run_exo("eval", "--data", str(table), "--json", str(tmp_path / "e.json"), "--plots", str(tmp_path / "p"),
+                   "--only", "phase", "--robustness", "--robustness-persons", "1", "--robustness-cycles", "1",
+                   timeout=300)
+    assert done.returncode == 0, done.stderr[-2000:]
+    rob = json.loads((tmp_path / "e.json").read_text())["robustness"]
+    assert rob["cycles"] == 1 and len(rob["shifts"]) == 22 and "trajectory" not in rob["shifts"]["none"]
+    assert (tmp_path / "p" / "robustness" / "robustness.png").stat().st_size > 0
+
+
 def test_eval_refuses_an_empty_robustness_slice(tmp_path: Path):
     done = subprocess.run(exo_cmd("eval", "--data", str(tmp_path / "none.parquet"), "--json", str(tmp_path / "o.json"),
                                   "--robustness", "--robustness-persons", "0"), capture_output=True, text=True,

@@ -18,11 +18,16 @@ Per sample (joint angles and velocities of the leg, in time order):
    phase held, track restarted on the next movement.
 Velocities are normalised by the estimator's own period (1 / cadence), seeded by the period
 service (`set_period`) or `default_period_s` before one arrives.
+Centred sub-models (`PhaseNet.centre`) see each joint's angle minus its running mean over the last
+period (`RunningMean`) plus the population's mean at that period: a constant offset of the joint
+(another zero, another marker model) is removed after one period of walking. Until the window is
+full (after acquisition, after a stop) the offset last measured is used (0 before the first one).
 """
 
 from __future__ import annotations
 
 import math
+from collections import deque
 from collections.abc import Mapping
 from dataclasses import dataclass
 
@@ -63,6 +68,31 @@ class PhaseEstimate:
 
 
 JointSample = tuple[float, float, int]  # (position_rad, velocity_rad_s, stamp_ns)
+FULL_WINDOW = 0.95  # a running mean over at least this share of a period is a cycle mean
+
+
+class RunningMean:
+    """Time-weighted mean of one joint's angle over the last `window_s`: O(1) per sample (amortised)."""
+
+    def __init__(self) -> None:
+        self._q: deque[tuple[float, float]] = deque()
+        self._sum = self._span = 0.0
+
+    def add(self, value: float, dt: float, window_s: float) -> None:
+        if dt > 0:
+            self._q.append((value * dt, dt))
+            self._sum += value * dt
+            self._span += dt
+        while self._q and self._span - self._q[0][1] >= window_s:
+            v, d = self._q.popleft()
+            self._sum -= v
+            self._span -= d
+        if not self._q:
+            self._sum = self._span = 0.0
+
+    def mean(self, window_s: float) -> float | None:
+        """The mean over a full window, else None."""
+        return self._sum / self._span if self._span >= FULL_WINDOW * window_s else None
 
 
 class StreamingPhaseEstimator:
@@ -75,6 +105,7 @@ class StreamingPhaseEstimator:
         self.limits = {j: (lim.position_min_deg - margin, lim.position_max_deg + margin,
                            VELOCITY_LIMIT_FACTOR * lim.velocity_max_deg_s) for j, lim in cfg.joints.items()}
         self.prior_period_s = cfg.phase.default_period_s
+        self._offset: dict[tuple[tuple[str, ...], str], float] = {}  # last cycle mean - population level
         self.cycle = 0
         self.last_cycle_s: float | None = None
         self._unlock()
@@ -131,6 +162,7 @@ class StreamingPhaseEstimator:
             self._locked = False
             self._last_wrap_s = None
             self._warm_s = 0.0
+            self._means = {}  # standing is no cycle: the next walk measures its own mean
             return self._publish(False, "standing", joints)
 
         self._update_history(fresh, dt, period, net.ema_taus)
@@ -140,7 +172,7 @@ class StreamingPhaseEstimator:
                 return self._publish(False, "starting", joints)  # history features not settled yet
         c = s = 0.0
         for sub in nets:  # e.g. hip+knee and knee only: the knee-only net saw 27× more cycles
-            dc, ds = sub.vector(self._features(sub.joints, fresh, period))
+            dc, ds = sub.vector(self._features(sub, fresh, period))
             c, s = c + dc, s + ds
         measured = (math.atan2(s, c) / TWO_PI) % 1.0
         confidence = min(1.0, math.hypot(c, s) / len(nets))
@@ -176,21 +208,36 @@ class StreamingPhaseEstimator:
         self._innov2 += beta * (innovation * innovation - self._innov2)
         return self._publish(True, "ok", joints)
 
-    def _features(self, joints: tuple[str, ...], fresh: dict[str, tuple[float, float]], period: float) -> np.ndarray:
+    def _features(self, net: PhaseNet, fresh: dict[str, tuple[float, float]], period: float) -> np.ndarray:
+        joints = net.joints
         n = len(joints)
         x = np.empty(n * (2 + len(self._ema[joints[0]])) + 1)
-        x[-1] = math.log(period)
+        log_period = x[-1] = math.log(period)
+        centre = net.centre_ab
         for i, j in enumerate(joints):
-            x[i] = fresh[j][0]
+            shift = 0.0 if centre is None else self._centring(
+                joints, j, centre[i][0] + centre[i][1] * log_period, period)
+            x[i] = fresh[j][0] + shift
             x[n + i] = fresh[j][1] * period
             for k, value in enumerate(self._ema[j]):
-                x[(2 + k) * n + i] = value
+                x[(2 + k) * n + i] = value + shift
         return x
+
+    def _centring(self, net_joints: tuple[str, ...], joint: str, level: float, period: float) -> float:
+        """What to add to the joint's angle for a centred sub-model: level - running cycle mean (or,
+        before a full window, minus the offset last measured; `centre_level` is the level's formula)."""
+        running = self._means.get(joint)
+        mean = None if running is None else running.mean(period)
+        key = (net_joints, joint)
+        if mean is not None:
+            self._offset[key] = mean - level
+        return -self._offset.get(key, 0.0)
 
     def _update_history(self, fresh: dict[str, tuple[float, float]], dt: float, period: float,
                         taus: tuple[float, ...]) -> None:
         alphas = [1.0 - math.exp(-dt / (tau * period)) for tau in taus]
         for joint, (pos, _vel) in fresh.items():
+            self._means.setdefault(joint, RunningMean()).add(pos, dt, period)
             ema = self._ema.get(joint)
             if ema is None or len(ema) != len(taus):
                 self._ema[joint] = [pos] * len(taus)
@@ -218,6 +265,7 @@ class StreamingPhaseEstimator:
         self._measured_prev = 0.0
         self._last_wrap_s: float | None = None
         self._ema: dict[str, list[float]] = {}
+        self._means: dict[str, RunningMean] = {}
         self._warm_s = 0.0
 
     def _invalid(self, t_ns: int, reason: str) -> PhaseEstimate:

@@ -109,8 +109,11 @@ class PhaseRegressor(RegressorMixin, BaseEstimator):
 
     def export(self) -> dict[str, Any]:
         check_is_fitted(self, "weights_")
-        return {"weights": [w.copy() for w in self.weights_], "biases": [b.copy() for b in self.biases_],
-                "params": self.get_params()}
+        out = {"weights": [w.copy() for w in self.weights_], "biases": [b.copy() for b in self.biases_],
+               "params": self.get_params()}
+        if getattr(self, "centre_", None) is not None:  # trained on centred angles (samples.fit_centre)
+            out["centre"] = np.asarray(self.centre_, dtype=float).copy()
+        return out
 
 
 def save_model_set(path: str | Path, models: Mapping[tuple[JointName, ...], PhaseRegressor],

@@ -8,6 +8,7 @@ or scikit-learn: start-up (and restart after a crash) stays short.
 
 from __future__ import annotations
 
+import math
 import pickle
 from collections.abc import Collection, Mapping
 from pathlib import Path
@@ -15,18 +16,21 @@ from typing import Any
 
 import numpy as np
 
-from shared.artifact import ModelLoadError, load_artifact
+from shared.artifact import ModelLoadError, load_artifact, read_header
 from shared.keys import JointName
 
 KIND = "phase"
-VERSION = 2  # 2: baseline GPRs stored pickled inside the payload (loading needs no scikit-learn)
+# 2: baseline GPRs stored pickled inside the payload (loading needs no scikit-learn);
+# 3: sub-models may be centred (`PhaseNet.centre`); version-2 files still load (raw angles).
+VERSION = 3
+READS_VERSIONS = (2, 3)
 KNEE_ONLY: tuple[JointName, ...] = ("knee_flexion",)
 HIP_KNEE: tuple[JointName, ...] = ("hip_flexion", "hip_abduction", "knee_flexion")
 JOINT_SETS: tuple[tuple[JointName, ...], ...] = (HIP_KNEE, KNEE_ONLY)  # richest first
 EMA_TAUS: tuple[float, ...] = (0.08, 0.2)  # history features: EMA time constants in cycles
 
-__all__ = ["EMA_TAUS", "HIP_KNEE", "JOINT_SETS", "KIND", "KNEE_ONLY", "VERSION", "ModelLoadError", "PhaseModelSet",
-           "PhaseNet", "circular_error", "features", "load_model_set", "n_features"]
+__all__ = ["EMA_TAUS", "HIP_KNEE", "JOINT_SETS", "KIND", "KNEE_ONLY", "READS_VERSIONS", "VERSION", "ModelLoadError",
+           "PhaseModelSet", "PhaseNet", "centre_level", "circular_error", "features", "load_model_set", "n_features"]
 
 
 def n_features(n_joints: int, n_taus: int) -> int:
@@ -45,13 +49,26 @@ def circular_error(estimate: np.ndarray, truth: np.ndarray) -> np.ndarray:
     return np.mod(np.asarray(estimate) - np.asarray(truth) + 0.5, 1.0) - 0.5
 
 
+def centre_level(centre: np.ndarray, period_s: float) -> np.ndarray:
+    """The population's cycle-mean angle per joint (deg) at `period_s`: centre (joints, 2) = a + b·log T."""
+    return centre[:, 0] + centre[:, 1] * math.log(period_s)
+
+
 class PhaseNet:
-    """Exported weights of one sub-model, evaluated one sample at a time (the control path)."""
+    """Exported weights of one sub-model, evaluated one sample at a time (the control path).
+
+    `centre` (joints, 2), where set: the sub-model was trained on centred angles, i.e. each joint's
+    angle and EMAs minus that cycle's own mean angle plus the population's mean at the cycle's period
+    (`centre_level`). A constant offset of a joint (another zero, another marker model) then does
+    not reach the network once the estimator knows the joint's running cycle mean."""
 
     def __init__(self, joints: tuple[JointName, ...], weights: list[np.ndarray], biases: list[np.ndarray],
-                 ema_taus: tuple[float, ...] = EMA_TAUS) -> None:
+                 ema_taus: tuple[float, ...] = EMA_TAUS, centre: np.ndarray | None = None) -> None:
         self.joints = joints
         self.ema_taus = tuple(ema_taus)
+        self.centre = None if centre is None else np.asarray(centre, dtype=np.float64).reshape(len(joints), 2)
+        # (a, b) per joint as floats: the per-sample level a + b·log T without numpy call overhead
+        self.centre_ab = None if self.centre is None else tuple((float(a), float(b)) for a, b in self.centre)
         self.weights = [np.ascontiguousarray(w, dtype=np.float64) for w in weights]
         self.biases = [np.ascontiguousarray(b, dtype=np.float64) for b in biases]
         if self.weights[0].shape[1] != n_features(len(joints), len(ema_taus)) or self.weights[-1].shape[0] != 2:
@@ -105,10 +122,11 @@ class PhaseModelSet:
 
 def load_model_set(path: str | Path) -> tuple[PhaseModelSet, dict[str, Any]]:
     """The shipped model; raises `ModelLoadError` (missing, corrupt, wrong kind/version, bad shapes)."""
-    payload, header = load_artifact(path, KIND, VERSION)
+    version = read_header(path).get("version")
+    payload, header = load_artifact(path, KIND, version if version in READS_VERSIONS else VERSION)
     try:
         taus = tuple(float(x) for x in payload["ema_taus"])
-        nets = {tuple(s["joints"]): PhaseNet(tuple(s["joints"]), s["weights"], s["biases"], taus)
+        nets = {tuple(s["joints"]): PhaseNet(tuple(s["joints"]), s["weights"], s["biases"], taus, s.get("centre"))
                 for s in payload["sets"].values()}
     except (KeyError, TypeError, IndexError, AttributeError, ValueError) as exc:
         raise ModelLoadError(f"{path}: phase model payload malformed ({exc}) — retrain with `exo train phase`") from exc

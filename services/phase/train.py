@@ -29,7 +29,7 @@ from services.phase.evaluate import baseline_errors, rows_with, stream_rows, sum
 from services.phase.model import PhaseRegressor, save_model_set
 from services.phase.net import EMA_TAUS, HIP_KNEE, KNEE_ONLY, PhaseModelSet, PhaseNet
 from services.phase.playback import cycle_splines
-from services.phase.samples import Augment, training_samples
+from services.phase.samples import Augment, fit_centre, training_samples
 from shared.config import Config
 from shared.gaitdata import load_tables, person_groups
 from shared.keys import JointName
@@ -37,6 +37,7 @@ from shared.keys import JointName
 HYPERPARAMS = {"hidden": (64, 64), "epochs": 20, "lr": 3e-3, "batch_size": 512, "weight_decay": 1e-5}
 SAMPLES_PER_CYCLE = {KNEE_ONLY: 100, HIP_KNEE: 400}  # ~190k and ~29k samples
 N_SPLITS = 5
+CENTRED = True  # sub-models on centred angles (offset-invariant online: net.PhaseNet, docs/phase.md)
 
 
 def fit_sets(df: pd.DataFrame, rows: np.ndarray, seed: int) -> tuple[dict, dict]:
@@ -49,15 +50,17 @@ def fit_sets(df: pd.DataFrame, rows: np.ndarray, seed: int) -> tuple[dict, dict]
             continue
         sub = df.iloc[sub_rows].reset_index(drop=True)
         rng = np.random.default_rng(seed)
-        samples = training_samples(sub, joints, SAMPLES_PER_CYCLE[joints], rng, Augment())
+        centre = fit_centre(sub, joints) if CENTRED else None
+        samples = training_samples(sub, joints, SAMPLES_PER_CYCLE[joints], rng, Augment(), centre=centre)
         models[joints] = PhaseRegressor(**HYPERPARAMS, random_state=seed).fit(samples.X, samples.phase)
+        models[joints].centre_ = centre
         plain = training_samples(sub, joints, 20, rng, Augment(0.0, {}, 0.0, 0.0, 0.0))
         baselines[joints] = BaselinePhaseGPR(random_state=seed).fit(plain.X[:, : 2 * len(joints)], plain.phase)
     return models, baselines
 
 
 def as_model_set(models: dict[tuple[JointName, ...], PhaseRegressor], baselines: dict | None = None) -> PhaseModelSet:
-    nets = {j: PhaseNet(j, m.weights_, m.biases_, EMA_TAUS) for j, m in models.items()}
+    nets = {j: PhaseNet(j, m.weights_, m.biases_, EMA_TAUS, getattr(m, "centre_", None)) for j, m in models.items()}
     return PhaseModelSet(nets, {"+".join(j): b for j, b in (baselines or {}).items()})
 
 
@@ -114,7 +117,7 @@ def train(paths: list[Path], out_dir: Path, report_dir: Path | None, cfg: Config
         "command": " ".join(["exo", *sys.argv[1:]]) if sys.argv and sys.argv[0].endswith("exo") else "exo train phase",
         "date": time.strftime("%Y-%m-%d"),
         "seed": seed,
-        "hyperparameters": {**HYPERPARAMS, "ema_taus": list(EMA_TAUS),
+        "hyperparameters": {**HYPERPARAMS, "ema_taus": list(EMA_TAUS), "centred": CENTRED,
                             "samples_per_cycle": {"+".join(k): v for k, v in SAMPLES_PER_CYCLE.items()}},
         "cross_validation": cv,
         "train_seconds": round(time.time() - started, 1),
