@@ -126,7 +126,7 @@ def test_phase_is_monotone_resets_at_new_cycle_and_counts_cycles(models, schreib
     stride = float(df["stride_time_s"].iloc[0])
     est = StreamingPhaseEstimator(models, CFG)
     est.set_period(stride * 1.08)  # a period prior 8 % off: the estimator's cadence must absorb it
-    _t, truth, outs = run_stream(est, splines[0], stride)
+    _t, truth, outs = run_stream(est, splines[0], stride, reps=5)  # the first lock waits a period
     valid = [o for o in outs if o.valid]
     phases = np.array([o.phase for o in valid])
     steps = np.diff(phases)
@@ -263,3 +263,29 @@ def test_version_2_phase_artifacts_still_load_as_uncentred(tmp_path: Path, model
     save_artifact(tmp_path / "phase.pt", "phase", 1, payload, {})
     with pytest.raises(ModelLoadError, match="version 1"):
         load_model_set(tmp_path / "phase.pt")
+
+
+def test_centred_model_locks_after_one_period_then_after_a_stop_at_once() -> None:
+    """The first lock waits for a full running window (a lock on uncentred angles can stick to a wrong
+    phase); after a stop the offset measured on the walk before is used, so re-acquisition takes the
+    usual warm-up (0.4 periods), not a whole period."""
+    stride = 1.1
+    grid = np.linspace(0, 1, 101)
+    spl = CycleSplines({"knee_flexion": 30 - 28 * np.cos(2 * np.pi * grid) + 10.0})
+    est = StreamingPhaseEstimator(_centred_set(np.array([[25.0, 8.0]])), CFG)
+    est.set_period(stride)
+
+    def first_valid(t0_s: float) -> float:
+        t, _, angle, velocity = play_cycle(spl, stride, 200.0, 2)
+        for i in range(len(t)):
+            stamp = int((t0_s + t[i]) * 1e9)
+            out = est.update(stamp, {"knee_flexion": (math.radians(angle[i, 0]), math.radians(velocity[i, 0]), stamp)})
+            if out.valid:
+                return float(t[i])
+        return math.inf
+
+    assert 0.95 * stride <= first_valid(0.0) < 1.2 * stride
+    for k in range(200):  # stand still for 1 s: invalid, the running window is cleared
+        stamp = int((10.0 + k * 0.005) * 1e9)
+        assert not est.update(stamp, {"knee_flexion": (math.radians(12.0), 0.0, stamp)}).valid or k < 100
+    assert first_valid(11.0) < 0.6 * stride

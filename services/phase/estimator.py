@@ -20,8 +20,9 @@ Velocities are normalised by the estimator's own period (1 / cadence), seeded by
 service (`set_period`) or `default_period_s` before one arrives.
 Centred sub-models (`PhaseNet.centre`) see each joint's angle minus its running mean over the last
 period (`RunningMean`) plus the population's mean at that period: a constant offset of the joint
-(another zero, another marker model) is removed after one period of walking. Until the window is
-full (after acquisition, after a stop) the offset last measured is used (0 before the first one).
+(another zero, another marker model) is removed after one period of walking. The first acquisition
+waits for that period (`starting`); after a stop, until the window is full again, the offset last
+measured is used.
 """
 
 from __future__ import annotations
@@ -168,7 +169,7 @@ class StreamingPhaseEstimator:
         self._update_history(fresh, dt, period, net.ema_taus)
         if not self._locked:
             self._warm_s += dt
-            if self._warm_s < WARMUP_TAUS * max(net.ema_taus, default=0.0) * period:
+            if self._warm_s < WARMUP_TAUS * max(net.ema_taus, default=0.0) * period or not self._centred(nets, period):
                 return self._publish(False, "starting", joints)  # history features not settled yet
         c = s = 0.0
         for sub in nets:  # e.g. hip+knee and knee only: the knee-only net saw 27× more cycles
@@ -222,6 +223,19 @@ class StreamingPhaseEstimator:
             for k, value in enumerate(self._ema[j]):
                 x[(2 + k) * n + i] = value + shift
         return x
+
+    def _centred(self, nets: list[PhaseNet], period: float) -> bool:
+        """Whether every centred sub-model knows each joint's offset: a full running window now, or an
+        offset measured on an earlier walk. A first lock on uncentred angles could settle on a wrong
+        phase that the filter's outlier weighting then keeps (measured: knee +10° → 5.6 % instead of 2.5 %)."""
+        for net in nets:
+            if net.centre_ab is None:
+                continue
+            for j in net.joints:
+                running = self._means.get(j)
+                if (net.joints, j) not in self._offset and (running is None or running.mean(period) is None):
+                    return False
+        return True
 
     def _centring(self, net_joints: tuple[str, ...], joint: str, level: float, period: float) -> float:
         """What to add to the joint's angle for a centred sub-model: level - running cycle mean (or,
