@@ -80,7 +80,12 @@ def test_walk_from_standing_and_back_in_the_closed_loop(overrides, tmp_path):
         phases = [json.loads(m.data) for m in messages if m.key == keys.gait_phase(leg)
                   and t_walk < m.log_time_ns < t_stand]
         cycles = max(p["cycle"] for p in phases) - phases[0]["cycle"]
-        assert cycles >= 6, f"{leg}: {cycles} gait cycles counted while walking"
+        # ~7.4 cycles walked in 12 s at 0.6 m/s; the offset-invariant phase model (issue 16) locks only
+        # after one full period of walking, so the phase service counts one cycle fewer than it walked.
+        assert cycles >= 5, f"{leg}: {cycles} gait cycles counted while walking"
+        walked = [m for m in messages if m.key == keys.trajectory(leg, "knee_flexion")
+                  and t_walk < m.log_time_ns < t_stand]
+        assert len(walked) >= 6, f"{leg}: {len(walked)} cycles generated while walking"
         valid = np.mean([p["valid"] for p in phases[len(phases) // 3:]])
         assert valid > 0.95, f"{leg}: the estimate was valid {valid:.0%} of the walk's last two thirds"
 
