@@ -173,9 +173,10 @@ class Bridge:
         self._e2e_ns: collections.deque[int] = collections.deque(maxlen=2000)
         # A PCB gets STARTUP_GRACE_S to appear before it counts as silent (the PCBs, or a restarted
         # bridge's bus, may come up a moment after the bridge); once heard, the heartbeat timeout holds.
-        appear_by = now_ns() + int(STARTUP_GRACE_S * 1e9 - cfg.bridge.heartbeat_timeout_ms * 1e6)
+        started = now_ns()
+        appear_by = started + max(int(STARTUP_GRACE_S * 1e9 - cfg.bridge.heartbeat_timeout_ms * 1e6), 0)
         for ch in self.channels.values():
-            ch.last_state_ns = ch.last_heartbeat_ns = max(appear_by, now_ns())
+            ch.last_state_ns = ch.last_heartbeat_ns = appear_by
         self._watchdog = PeriodicTimer(1.0 / WATCHDOG_HZ, self.watchdog_tick, "bridge-watchdog")
         node.health_extra.append(self._health)
         if hasattr(node, "watchdog_checks"):

@@ -7,13 +7,13 @@ from __future__ import annotations
 
 import json
 import signal
-import socket
 import subprocess
 import time
 
 import numpy as np
 import pytest
 from conftest import exo_cmd, run_exo, set_args
+from helpers.can_rig import free_udp_port
 from helpers.continuity import jumps, stalls
 from helpers.stderr_log import StderrLog
 
@@ -28,14 +28,8 @@ WALK_S = 12.0
 REST_DEG_S = 3.0  # a joint "at rest": encoder noise, quantisation and the drive settling on a hold stay below this
 
 
-def _udp_port() -> int:
-    with socket.socket(socket.AF_INET6, socket.SOCK_DGRAM) as s:
-        s.bind(("::", 0))
-        return s.getsockname()[1]
-
-
 def test_walk_from_standing_and_back_in_the_closed_loop(overrides, tmp_path):
-    argv = set_args({**overrides, "can.udp_port": _udp_port()})
+    argv = set_args({**overrides, "can.udp_port": free_udp_port()})
     rec = tmp_path / "closed.mcap"
     up = subprocess.Popen(exo_cmd(*argv, "up", "--sim", "--sim-mode", "track", "--no-announce", "--record", str(rec)),
                           stderr=subprocess.PIPE, text=True)

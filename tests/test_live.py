@@ -16,6 +16,7 @@ from pathlib import Path
 import jsonschema
 import pytest
 from conftest import exo_cmd, run_exo, set_args, wait_for
+from helpers.can_rig import free_udp_port
 from helpers.foxglove_client import FoxgloveClient
 from helpers.stderr_log import StderrLog
 
@@ -95,12 +96,6 @@ def test_established_connections_counts_only_the_port(tmp_path):
 
 
 # -- the whole loop ------------------------------------------------------------------------------
-def _udp_port() -> int:
-    with socket.socket(socket.AF_INET6, socket.SOCK_DGRAM) as s:
-        s.bind(("::", 0))
-        return s.getsockname()[1]
-
-
 def _connect(url: str, timeout: float = 30.0, **kw) -> FoxgloveClient:
     deadline = time.monotonic() + timeout
     while True:
@@ -149,7 +144,7 @@ def _down(up: subprocess.Popen, log: StderrLog) -> str:
 
 @pytest.mark.slow
 def test_up_sim_serves_every_key_and_survives_a_killed_server(overrides):
-    overrides = {**overrides, "can.udp_port": _udp_port(), "rates.health_hz": 4.0}
+    overrides = {**overrides, "can.udp_port": free_udp_port(), "rates.health_hz": 4.0}
     url = f"ws://127.0.0.1:{overrides['live.port']}"
     up, log = _up(overrides)
     try:
@@ -234,7 +229,7 @@ class _SetpointLatency:
 
 @pytest.mark.slow
 def test_a_stalled_client_neither_slows_the_loop_nor_grows_the_server(overrides):
-    overrides = {**overrides, "can.udp_port": _udp_port(), "rates.health_hz": 4.0}
+    overrides = {**overrides, "can.udp_port": free_udp_port(), "rates.health_hz": 4.0}
     url = f"ws://127.0.0.1:{overrides['live.port']}"
     up, log = _up(overrides)
     stalled = None

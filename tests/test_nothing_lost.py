@@ -11,13 +11,13 @@ import json
 import re
 import resource
 import signal
-import socket
 import subprocess
 import time
 from pathlib import Path
 
 import pytest
 from conftest import exo_cmd, set_args, wait_for
+from helpers.can_rig import free_udp_port
 from helpers.recording import Alive, expected_counts, last_health, series, start_publisher, start_recorder
 from helpers.stderr_log import StderrLog
 
@@ -32,12 +32,6 @@ STARTED = re.compile(r'event="process started" process=(\w+) pid=(\d+)')
 JOINT_KEYS = [k(*lj) for lj in keys.ALL_JOINTS for k in (keys.joint_state, keys.joint_setpoint)]
 
 
-def _udp_port() -> int:
-    with socket.socket(socket.AF_INET6, socket.SOCK_DGRAM) as s:
-        s.bind(("::", 0))
-        return s.getsockname()[1]
-
-
 def _seqs(paths: list[Path], key: str) -> list[int]:
     messages, _check = read_series(paths)
     return sorted(json.loads(m.data)["seq"] for m in messages if m.key == key)
@@ -46,7 +40,7 @@ def _seqs(paths: list[Path], key: str) -> list[int]:
 @pytest.mark.slow
 def test_killed_recorder_leaves_no_gap_in_the_joint_streams_of_exo_up(overrides, tmp_path):
     # A horizon above the restart time on a loaded 2-core machine (measured 1-13 s).
-    overrides = {**overrides, "can.udp_port": _udp_port(), "live.enabled": False, "record.cache_s": 20.0}
+    overrides = {**overrides, "can.udp_port": free_udp_port(), "live.enabled": False, "record.cache_s": 20.0}
     out = tmp_path / "walk.mcap"
     up = subprocess.Popen(exo_cmd(*set_args(overrides), "up", "--sim", "--record", str(out)),
                           stderr=subprocess.PIPE, text=True)

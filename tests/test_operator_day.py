@@ -6,12 +6,12 @@ from __future__ import annotations
 
 import json
 import signal
-import socket
 import subprocess
 import time
 
 import pytest
 from conftest import SCHREIBER, exo_cmd, needs_data, run_exo, set_args, wait_for
+from helpers.can_rig import free_udp_port
 from helpers.continuity import jumps, stalls
 from helpers.stderr_log import StderrLog
 
@@ -23,12 +23,6 @@ from shared.node import Node
 pytestmark = pytest.mark.slow
 
 
-def _udp_port() -> int:
-    with socket.socket(socket.AF_INET6, socket.SOCK_DGRAM) as s:
-        s.bind(("::", 0))
-        return s.getsockname()[1]
-
-
 def _status(argv) -> tuple[int, dict]:
     done = run_exo(*argv, "status", "--window", "0.5", "--json", timeout=60)
     return done.returncode, json.loads(done.stdout)
@@ -36,7 +30,7 @@ def _status(argv) -> tuple[int, dict]:
 
 @needs_data(SCHREIBER)
 def test_commands_stick_estop_latches_and_nothing_walks_without_a_walk_command(overrides, tmp_path):
-    overrides = {**overrides, "can.udp_port": _udp_port(), "rates.health_hz": 4.0}
+    overrides = {**overrides, "can.udp_port": free_udp_port(), "rates.health_hz": 4.0}
     argv = set_args(overrides)
     out = tmp_path / "day.mcap"
     up = subprocess.Popen(exo_cmd(*argv, "up", "--sim", "--record", str(out)), stderr=subprocess.PIPE, text=True)

@@ -8,7 +8,6 @@ import datetime
 import json
 import os
 import signal
-import socket
 import stat
 import subprocess
 import sys
@@ -19,6 +18,7 @@ from pathlib import Path
 import pytest
 import zenoh
 from conftest import PROJECT_ROOT, exo_cmd, free_port, run_exo, set_args, wait_for
+from helpers.can_rig import free_udp_port
 from helpers.stderr_log import StderrLog
 
 from shared import keys
@@ -155,12 +155,6 @@ def test_router_lets_no_one_in_without_credentials_and_drops_wrong_role_puts(cer
     assert "access denied" in log.text and "role=recorder" in log.text
 
 
-def _udp_port() -> int:
-    with socket.socket(socket.AF_INET6, socket.SOCK_DGRAM) as s:
-        s.bind(("::", 0))
-        return s.getsockname()[1]
-
-
 def _status(argv: list[str]) -> dict:
     done = run_exo(*argv, "status", "--window", "1.5", "--json", timeout=60)
     return json.loads(done.stdout)
@@ -170,7 +164,7 @@ def _status(argv: list[str]) -> dict:
 def test_secure_loop_walks_refuses_an_intruder_and_obeys_the_pilot(certs, overrides, tmp_path):
     from recorder.reader import read_all
 
-    secure = {**_secure(overrides, certs), "can.udp_port": _udp_port(), "rates.health_hz": 4.0}
+    secure = {**_secure(overrides, certs), "can.udp_port": free_udp_port(), "rates.health_hz": 4.0}
     argv = set_args(secure)
     out = tmp_path / "secure.mcap"
     up = subprocess.Popen(exo_cmd(*set_args({k: v for k, v in secure.items() if k != "security.enabled"}),

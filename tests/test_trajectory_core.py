@@ -61,6 +61,15 @@ class Rig:
                                                prior_std_s=0.05, speed_m_s=speed))
         self.send(keys.PILOT_COMMAND, WalkCommand(**header(self.t), mode=mode, speed_m_s=speed))
 
+    def stand_then_walk(self, speed: float = 0.8) -> tuple[dict, dict]:
+        """A standing pilot (the estimator not locked) told to walk: the holds, then the first step's setpoints."""
+        self.valid = False
+        self.start(mode="stand")
+        self.feed()
+        hold = setpoints(self.step())
+        self.send(keys.PILOT_COMMAND, WalkCommand(**header(self.t), mode="walk", speed_m_s=speed))
+        return hold, setpoints(self.step())
+
     def feed(self, states: bool = True, phases: bool = True, legs=LEGS, silent=()) -> None:
         for leg in legs:
             if states:
@@ -378,13 +387,8 @@ def test_walk_from_standing_starts_on_the_phase_clock_without_a_valid_estimate(m
     cfg = load_config(environ={})
     core = TrajectoryCore(cfg, model_dir)
     rig = Rig(core)
-    rig.valid = False  # standing: the estimator says invalid on every sample
-    rig.start(mode="stand")
-    rig.feed()
-    hold = setpoints(rig.step())
+    hold, first = rig.stand_then_walk()  # standing: the estimator says invalid on every sample
     assert all(f["mode"] == "hold" for f in hold.values())
-    rig.send(keys.PILOT_COMMAND, WalkCommand(**header(rig.t), mode="walk", speed_m_s=0.8))
-    first = setpoints(rig.step())
     t_start = rig.t  # the first phase sample after the command starts the clocks
     assert len(first) == 6 and all(f["mode"] == "track" for f in first.values()), "walking must start at once"
     for key, f in first.items():
@@ -410,12 +414,7 @@ def test_clock_hands_over_to_the_estimate_at_a_bounded_rate_never_backwards(mode
     tc = cfg.trajectory
     core = TrajectoryCore(cfg, model_dir)
     rig = Rig(core)
-    rig.valid = False
-    rig.start(mode="stand")
-    rig.feed()
-    rig.step()
-    rig.send(keys.PILOT_COMMAND, WalkCommand(**header(rig.t), mode="walk", speed_m_s=0.8))
-    rig.step()
+    rig.stand_then_walk()
     # the estimator locks 0.3 cycles ahead of the clock (the rig's phase: 0.1 / 0.6 at the start)
     for leg in LEGS:
         rig.phase[leg] = (core.legs[leg].clock + 0.3) % 1.0
@@ -518,12 +517,7 @@ def test_cycles_after_a_start_from_rest_or_a_speed_change_anchor_to_the_gait_not
     cfg = load_config(environ={})
     core = TrajectoryCore(cfg, model_dir)
     rig = Rig(core)
-    rig.valid = False
-    rig.start(mode="stand")
-    rig.feed()
-    rig.step()
-    rig.send(keys.PILOT_COMMAND, WalkCommand(**header(rig.t), mode="walk", speed_m_s=0.8))
-    rig.step()
+    rig.stand_then_walk()
     first = {f["joint"]: f for _t, k, f in rig.outputs if k.startswith("exo/trajectory/left/")}
     assert len(first) == 3 and core.legs["left"].gait_anchor
     for joint, f in first.items():
