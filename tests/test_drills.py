@@ -74,6 +74,7 @@ HOLD_BOUND_S = 0.150
 REACT_BOUND_S = 0.100 + HOLD_BOUND_S
 RECOVER_TIMEOUT_S = 60.0
 FREEZE_S = 0.5
+PHASE_FREEZE_S = 0.08
 CAN_FAULT_S = 1.0
 ALL_NODES = frozenset(range(1, 7))
 
@@ -228,6 +229,11 @@ class Walk:
         drill.live_faults = {f.code for f in list(self.faults) if f.stamp_ns >= drill.t_start_ns}
         time.sleep(0.5)  # a little steady walking between drills
 
+    def drill_at(self, t_ns: int) -> str:
+        """The drill whose span (from its start to the next one's) holds t_ns."""
+        started = [d for d in self.drills if d.t_start_ns <= t_ns]
+        return started[-1].name if started else "before the drills"
+
     # -- drills ----------------------------------------------------------------------------------
     def kill(self, name: str, nodes: frozenset[int], faults: tuple[str, ...], cleared: tuple[str, ...] = ()) -> None:
         drill = self.begin(Drill(f"kill -9 {name}", f"SIGKILL to the {name} process", nodes,
@@ -241,12 +247,12 @@ class Walk:
         drill.notes["pids"] = (old, new)
         self.finish(drill)
 
-    def freeze(self, name: str) -> None:
-        drill = self.begin(Drill(f"SIGSTOP {name} {FREEZE_S:g} s", f"SIGSTOP to {name}, SIGCONT after {FREEZE_S:g} s",
-                                 ALL_NODES, ("setpoint_timeout",), ("setpoint_timeout",)))
+    def freeze(self, name: str, seconds: float, faults: tuple[str, ...]) -> None:
+        drill = self.begin(Drill(f"SIGSTOP {name} {seconds:g} s", f"SIGSTOP to {name}, SIGCONT after {seconds:g} s",
+                                 ALL_NODES, faults, faults))
         pid = self.pid(name)
         os.kill(pid, signal.SIGSTOP)
-        time.sleep(FREEZE_S)
+        time.sleep(seconds)
         os.kill(pid, signal.SIGCONT)
         drill.t_clear_ns = now_ns()
         self.finish(drill)
@@ -415,7 +421,9 @@ def walk(tmp_path_factory):
     try:
         w.start()
         w.kill("trajectory", ALL_NODES, ("setpoint_timeout",), ("setpoint_timeout",))
-        w.freeze("trajectory")
+        w.freeze("trajectory", FREEZE_S, ("setpoint_timeout",))
+        # Just past the trajectory's phase freshness: it holds, then gets the backlog, stale on arrival.
+        w.freeze("phase", PHASE_FREEZE_S, ())
         w.kill("phase", ALL_NODES, ())
         w.kill("period", frozenset(), ())
         w.can_fault("silence:node=4", 4, ("pcb_silent",))
@@ -501,7 +509,8 @@ def _drills(walk, prefix: str) -> list[Drill]:
     return found
 
 
-@pytest.mark.parametrize("prefix", ["kill -9 trajectory", "SIGSTOP trajectory", "kill -9 phase", "CAN silence",
+@pytest.mark.parametrize("prefix", ["kill -9 trajectory", "SIGSTOP trajectory", "SIGSTOP phase", "kill -9 phase",
+                                    "CAN silence",
                                     "CAN corrupt_bytes", "CAN duplicate", "CAN delay"])
 def test_affected_joints_are_held_within_the_watchdog_period(walk, prefix):
     (drill,) = _drills(walk, prefix)
@@ -569,7 +578,7 @@ def test_the_trajectory_never_jumps_through_any_drill(walk):
     step-limited is counted, and is the stalls' doing."""
     messages = [m for path in series(walk.record) for m in read_all(path)[0]]
     found = jumps(messages, walk.cfg)
-    assert not found, found[:5]
+    assert not found, [f"{walk.drill_at(j.stamp_ns)}: {j}" for j in found[:8]]
     bridge = [json.loads(m.data) for m in messages if m.key == keys.health("bridge")]
     print(json.dumps({"step_limited": bridge[-1]["counters"].get("step_limited", 0) if bridge else None,
                       "stalls": stalls(messages)}))

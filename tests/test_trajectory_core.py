@@ -205,7 +205,7 @@ def test_phase_is_extrapolated_and_aged_from_its_input_sample(model_dir):
     rig.feed()
     for _ in range(220):
         rig.step()
-    rig.t += 5 * MS
+    rig.t += 20 * MS  # the rig's last sample was measured before this one (an older one is ignored)
     measured_at = rig.t - 12 * MS
     phase = 0.4
     core.handle(keys.gait_phase("right"), GaitPhase(
@@ -560,3 +560,38 @@ def test_a_joint_without_fresh_states_does_not_make_its_leg_regenerate_on_every_
     knee_cycles = [k for _t, k, _f in rig.outputs[n:] if k == keys.trajectory("left", "knee_flexion")]
     assert len(knee_cycles) <= 2, f"{len(knee_cycles)} knee cycles in 0.6 s: regenerated on every sample"
     assert keys.joint_setpoint("left", "hip_flexion") not in setpoints(rig.step(silent=silent))
+
+
+def test_late_phase_samples_neither_stop_the_clock_nor_make_the_joints_jump(model_dir):
+    """CI found it: the phase service stalled while the trajectory went on from its clock; then the
+    backlog came, each sample stale on arrival. One stopped the clock, the next fresh one restarted it
+    at the estimate (which in a closed loop lags the clock) while the cycle kept its reference: every
+    joint jumped (hip 42 deg in 5 ms). A late sample is now counted and ignored; a clock that stops
+    for any reason holds the leg where it was commanded, and walking resumes blended from there."""
+    cfg = load_config(environ={})
+    core = TrajectoryCore(cfg, model_dir)
+    rig = Rig(core)
+    rig.start()
+    rig.feed()
+    for _ in range(int(1.5 * PERIOD / 0.005)):
+        last = setpoints(rig.step())
+    prev = {k: f["position_rad"] for k, f in last.items()}
+
+    def check(out) -> None:
+        for k, f in setpoints(out).items():
+            step = abs(f["position_rad"] - prev[k])
+            assert step <= core.limits[f["joint"]].velocity_max * 0.005 + 1e-6, (k, math.degrees(step))
+            prev[k] = f["position_rad"]
+
+    stall_ms = cfg.trajectory.stale_after_ms + 15
+    for _ in range(int(cfg.trajectory.stale_after_ms / 5) - 2):  # the phase service stalls; the clock goes on
+        check(rig.step(phases=False))
+    for leg in LEGS:  # its estimate lags the clock, as the joints lag the setpoints (beyond the deadband)
+        rig.phase[leg] = (core.legs[leg].clock - 0.15) % 1.0
+    for leg in LEGS:  # the backlog: a sample measured long ago, out of order behind a newer one
+        late = GaitPhase(**header(rig.t - int(stall_ms * MS)), leg=leg, phase=rig.phase[leg],
+                         uncertainty=0.01, valid=True, cycle=rig.cycle[leg])
+        rig.send(keys.gait_phase(leg), late)
+    assert core.counters["phase_late"] == 2
+    for _ in range(int(2.0 / 0.005)):  # then fresh samples, lagging
+        check(rig.step())

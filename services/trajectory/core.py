@@ -205,8 +205,13 @@ class TrajectoryCore:
         # The estimate is the phase at its input sample's arrival (`input_stamp_ns`), not at its own
         # publication: extrapolating from there covers the phase service's latency, and staleness
         # counts the age of what was measured.
-        leg.msg = msg
-        leg.t_ns = msg.input_stamp_ns if msg.input_stamp_ns is not None else msg.stamp_ns
+        measured_ns = msg.input_stamp_ns if msg.input_stamp_ns is not None else msg.stamp_ns
+        if t_ns - measured_ns > self.stale_ns or (leg.msg is not None and measured_ns < leg.t_ns):
+            # A backlog after a stall of the phase service, or a sample overtaken by a newer one: it
+            # says nothing the newest does not; taken, it would stop the clock (see `_stop_clock`).
+            self.counters["phase_late"] += 1
+            return []
+        leg.msg, leg.t_ns = msg, measured_ns
         if self.mode != "walk" or self.period is None:
             return []
         if self._phase_now(msg.leg, t_ns) is None:  # steps the clock; holding: the timer sends the holds
@@ -259,7 +264,7 @@ class TrajectoryCore:
         period, phase messages stale (the phase service is gone), or no valid estimate for too long."""
         lp = self.legs[leg]
         if self.mode != "walk" or lp.msg is None or self.period is None or t_ns - lp.t_ns > self.stale_ns:
-            lp.clock = None
+            self._stop_clock(leg)
             return None
         estimate = self._estimate_now(leg, t_ns)
         if estimate is not None:
@@ -277,7 +282,8 @@ class TrajectoryCore:
         period = self.period.period_s
         if lp.valid_ns is not None and t_ns - lp.valid_ns > self.unlocked_max_periods * period * 1e9:
             self.counters["hold:unlocked"] += 1
-            lp.clock, lp.unlocked = None, True
+            self._stop_clock(leg)
+            lp.unlocked = True
             return None
         dt = max(t_ns - lp.clock_ns, 0) / 1e9
         advance = dt / period
@@ -292,6 +298,19 @@ class TrajectoryCore:
         lp.clock = ahead % 1.0
         lp.clock_ns = max(lp.clock_ns, t_ns)
         return lp.clock
+
+    def _stop_clock(self, leg: Leg) -> None:
+        """The leg's clock stops: its joints hold where they were commanded, now. A clock restarts at
+        the estimate, which a closed loop's lag puts behind it; a cycle kept across the restart would
+        jump back by the difference. Walking resumes with fresh cycles, blended from the holds."""
+        lp = self.legs[leg]
+        if lp.clock is None:
+            return
+        lp.clock = None
+        for joint in JOINTS:
+            track = self.tracks[(leg, joint)]
+            if track.reference is not None and track.state is not None:
+                self._hold(leg, joint, track)
 
     def _at_rest(self, leg: Leg, t_ns: int) -> bool:
         """Every joint of the leg measured fresh and slower than the phase service's standing threshold."""

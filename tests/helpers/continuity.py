@@ -12,6 +12,7 @@ from __future__ import annotations
 import json
 import math
 from collections.abc import Iterable
+from dataclasses import dataclass
 from itertools import pairwise
 from typing import Any
 
@@ -41,7 +42,23 @@ def setpoint_streams(messages: Iterable[Any]) -> dict[tuple[str, str], list[dict
     return streams
 
 
-def jumps(messages: Iterable[Any], cfg: Config) -> list[str]:
+@dataclass(frozen=True)
+class Jump:
+    leg: str
+    joint: str
+    step_rad: float
+    dt_s: float
+    stamp_ns: int  # of the setpoint after the jump
+    modes: tuple[str, str]
+    sequence: tuple[int, int]  # the two setpoints' seq: a gap or a reset tells a restart apart
+
+    def __str__(self) -> str:
+        return (f"{self.leg} {self.joint}: {math.degrees(self.step_rad):.2f} deg in {self.dt_s * 1e3:.1f} ms "
+                f"({self.modes[0]} -> {self.modes[1]}, seq {self.sequence[0]} -> {self.sequence[1]}, "
+                f"t={self.stamp_ns})")
+
+
+def jumps(messages: Iterable[Any], cfg: Config) -> list[Jump]:
     """Setpoints further from the previous one than the joint's velocity limit allows (+ JITTER_S)."""
     found = []
     for (leg, joint), stream in setpoint_streams(messages).items():
@@ -50,8 +67,7 @@ def jumps(messages: Iterable[Any], cfg: Config) -> list[str]:
             dt = (b["stamp_ns"] - a["stamp_ns"]) / 1e9
             step = abs(b["position_rad"] - a["position_rad"])
             if step > vmax * (dt + JITTER_S) + TOLERANCE_RAD:
-                found.append(f"{leg} {joint}: {math.degrees(step):.2f} deg in {dt * 1e3:.1f} ms "
-                             f"({a['mode']} -> {b['mode']})")
+                found.append(Jump(leg, joint, step, dt, b["stamp_ns"], (a["mode"], b["mode"]), (a["seq"], b["seq"])))
     return found
 
 
