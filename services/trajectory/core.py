@@ -9,7 +9,7 @@ Modes: `walk` tracks; `stand` / `stop` hold the pose latched when the hold began
 setpoint, else where the joint is; mode "hold", velocity 0); `estop` streams nothing (the bridge holds).
 Freshness: a joint whose newest state is older than `trajectory.stale_after_ms` gets no setpoint at all
 (we no longer know where it is); a leg whose phase messages are stale, or no period yet, holds. Each case
-is counted.
+is counted. A phase sample stale on arrival, or older than the newest, is ignored (`phase_late`).
 
 Phase clock: while walking, each leg's setpoints follow its own clock, which advances at 1 / period and
 starts at the walk command from the estimate where that is valid, else — only where the leg is at rest
