@@ -26,6 +26,7 @@ from pathlib import Path
 from typing import Any
 
 import msgspec
+from mcap.data_stream import RecordBuilder
 from mcap.well_known import MessageEncoding, SchemaEncoding
 from mcap.writer import CompressionType, Writer
 
@@ -102,6 +103,40 @@ def existing_run_id(first: Path) -> str | None:
     return metadata_dict(found).get("recording", {}).get("run_id") or None
 
 
+class _PackedRecord:
+    """A summary record already serialised: `write` appends its bytes (what the record would write)."""
+
+    __slots__ = ("data",)
+
+    def __init__(self, record: Any) -> None:
+        builder = RecordBuilder()
+        record.write(builder)
+        self.data = builder.end()
+
+    def write(self, stream: RecordBuilder) -> None:
+        stream.write(self.data)
+
+
+class _CompactIndexWriter(Writer):
+    """mcap's `Writer` keeps a `ChunkIndex` per chunk until `finish()` writes the summary, each with a
+    dict of its channels' message-index offsets: ~5 KB of Python objects per chunk at ~60 channels,
+    about 1 MB a minute at the loop's rate (the recorder's slow RSS creep, issue 23). Packed right away
+    into the bytes the summary will hold (~0.7 KB): the file is byte-for-byte the same."""
+
+    def __init__(self, *args: Any, **kwargs: Any) -> None:
+        super().__init__(*args, **kwargs)
+        self._packed = 0
+        self._indexes: list[Any] | None = getattr(self, "_Writer__chunk_indices", None)  # None: mcap changed
+
+    def pack_chunk_indexes(self) -> None:
+        indexes = self._indexes
+        if indexes is None:
+            return
+        for i in range(self._packed, len(indexes)):
+            indexes[i] = _PackedRecord(indexes[i])
+        self._packed = len(indexes)
+
+
 class _Channels:
     """Schema and channel ids of one open file, registered on first use of a key."""
 
@@ -171,7 +206,7 @@ class RecordingWriter:
         self._last_seq: dict[tuple[str, str], tuple[int, int]] = {}  # newest (seq, stamp) per publisher
         self.missing: list[tuple[str, str, int, int]] = []  # (key, source, first, last) of each new gap
         self._file: _DirectFile | None = None
-        self._writer: Writer | None = None
+        self._writer: _CompactIndexWriter | None = None
         self._channels: _Channels | None = None
         self._opened_at = 0.0
         self._unflushed = 0
@@ -217,7 +252,7 @@ class RecordingWriter:
         return path
 
     def _start(self, path: Path) -> None:
-        self._writer = Writer(
+        self._writer = _CompactIndexWriter(
             self._file,  # type: ignore[arg-type]
             chunk_size=self.cfg.chunk_size_kb * 1024,
             compression=COMPRESSION[self.cfg.compression],
@@ -321,6 +356,7 @@ class RecordingWriter:
         )
         if self._file.tell() != written:  # type: ignore[union-attr]
             self._unpersisted = []  # a chunk with every message so far reached the OS
+            self._writer.pack_chunk_indexes()
         self._unflushed += 1
 
     def _check_sequence(self, key: str, source: str, seq: int, stamp_ns: int) -> None:
@@ -336,5 +372,6 @@ class RecordingWriter:
         """Close the chunk in progress so it is on disk (crash safety for slow streams)."""
         if self._writer is not None and self._unflushed:
             self._writer.flush()
+            self._writer.pack_chunk_indexes()
             self._unflushed = 0
             self._unpersisted = []

@@ -247,6 +247,69 @@ def test_writer_rotates_on_time_and_compresses_with_lz4(cfg, tmp_path):
             assert meta["recording"]["file_index"] == str(i) and meta["recording"]["first_file"] == "t.mcap"
 
 
+def _write_chunks(writer, channels: int, chunks: int, pack) -> None:
+    """`chunks` chunks of one message on each of `channels` channels (a chunk per flush)."""
+    schema = writer.register_schema("s", "jsonschema", b"{}")
+    ids = [writer.register_channel(f"k{i}", "json", schema) for i in range(channels)]
+    for c in range(chunks):
+        for i in ids:
+            writer.add_message(i, log_time=c * 1000 + i, data=b'{"x":1}', publish_time=c, sequence=c)
+        writer.flush()
+        pack()
+
+
+def test_the_writer_keeps_its_chunk_index_packed_and_the_file_is_byte_identical():
+    """Issue 23: the mcap Writer's per-chunk index objects were the recorder's slow RSS creep; packed
+    into their summary bytes they cost a fraction, and the file does not change by one byte."""
+    import io
+    import tracemalloc
+
+    from mcap.writer import Writer
+
+    from recorder.writer import _CompactIndexWriter
+
+    class Sink:  # a file that keeps nothing: only the writer's memory is measured
+        def __init__(self) -> None:
+            self.n = 0
+
+        def write(self, data) -> int:
+            self.n += len(data)
+            return len(data)
+
+        def tell(self) -> int:
+            return self.n
+
+        def flush(self) -> None:
+            pass
+
+    def kept(cls, pack: bool, chunks: int = 50) -> float:
+        writer = cls(Sink())
+        writer.start(profile="", library="t")
+        tracemalloc.start()
+        before = tracemalloc.get_traced_memory()[0]
+        _write_chunks(writer, 60, chunks, writer.pack_chunk_indexes if pack else lambda: None)
+        per_chunk = (tracemalloc.get_traced_memory()[0] - before) / chunks
+        tracemalloc.stop()
+        return per_chunk
+
+    def written(cls, pack: bool, chunks: int = 50) -> bytes:
+        stream = io.BytesIO()
+        writer = cls(stream)
+        writer.start(profile="", library="t")
+        _write_chunks(writer, 60, chunks, writer.pack_chunk_indexes if pack else lambda: None)
+        writer.finish()
+        return stream.getvalue()
+
+    plain, packed = written(Writer, pack=False), written(_CompactIndexWriter, pack=True)
+    assert packed == plain
+    assert _CompactIndexWriter(io.BytesIO())._indexes is not None, "this mcap version hides its chunk index"
+    per_chunk_plain, per_chunk_packed = kept(Writer, pack=False), kept(_CompactIndexWriter, pack=True)
+    assert per_chunk_packed < 1500 and per_chunk_plain > 3 * per_chunk_packed, (per_chunk_plain, per_chunk_packed)
+    reader = make_reader(io.BytesIO(packed))
+    assert len(reader.get_summary().chunk_indexes) == 50
+    assert sum(1 for _ in reader.iter_messages()) == 50 * 60
+
+
 def test_queue_overflow_is_counted_reported_and_accounted(router, overrides, tmp_path):
     """A one-slot queue must overflow: every sample is either written or counted as a drop."""
     out = tmp_path / "tiny.mcap"
