@@ -7,10 +7,14 @@ import subprocess
 import time
 
 from conftest import exo_cmd, set_args, wait_for
+from helpers.continuity import jumps, stalls
+from helpers.recording import series
 from helpers.sched import thread_policies
 from helpers.stderr_log import StderrLog
 
+from recorder.reader import read_all
 from shared import scheduling
+from shared.config import load_config
 from shared.scheduling import realtime_permitted
 
 STARTED = re.compile(r'event="process started" process=(\w+) pid=(\d+)')
@@ -41,8 +45,14 @@ def test_up_sim_duration_exits_zero_and_leaves_no_process(overrides, tmp_path):
     )
     assert proc.returncode == 0, proc.stderr[-3000:]
     # A nominal run (the closed loop, walking from rest, a clean stop) is silent: a warning here would
-    # teach the team to ignore warnings (issue 20).
-    loud = [line for line in proc.stderr.splitlines() if "level=WARNING" in line or "level=ERROR" in line]
+    # teach the team to ignore warnings (issue 20). One exception, told apart by the recording: the
+    # bridge step-limits after a stall of the control process (a machine busy with other tests), when
+    # the trajectory itself never jumped (tests/helpers/continuity.py).
+    messages = [m for path in series(rec) for m in read_all(path)[0]]
+    assert not jumps(messages, load_config(overrides=overrides, environ={}))
+    excused = "code=setpoint_step_limited" if stalls(messages) else None
+    loud = [line for line in proc.stderr.splitlines()
+            if ("level=WARNING" in line or "level=ERROR" in line) and not (excused and excused in line)]
     assert not loud, "\n".join(loud[:10])
     pids = started_pids(proc.stderr)
     assert pids and pids[0][0] == "router"
