@@ -6,7 +6,7 @@ bridge published on the frame's arrival; the trajectory service copies it into e
 `JointSetpoint.input_stamp_ns`, and the bridge measures `now - input_stamp_ns` when it puts that
 setpoint on the bus (`latency_us.can_to_setpoint_p50/p99` in `exo/health/bridge`).
 
-    .venv/bin/python bench/bench_e2e.py --seconds 20 [--json out.json]
+    .venv/bin/python bench/bench_e2e.py --seconds 20 [--json out.json] [--secure | --cache-cost PAIRS]
 """
 
 from __future__ import annotations
@@ -210,7 +210,12 @@ def main() -> int:
     parser.add_argument("--seconds", type=float, default=20.0)
     parser.add_argument("--json", help="write {'latency': ...} here")
     parser.add_argument("--secure", action="store_true", help="also the loop with security on, after it")
+    parser.add_argument("--cache-cost", type=int, metavar="PAIRS",
+                        help="instead: PAIRS alternating runs with plain and with cached publishers")
     args = parser.parse_args()
+    if args.cache_cost:
+        print_and_save({"cache_cost": bench_cache_cost(args.seconds, args.cache_cost)}, args.json)
+        return 0
     out = {"latency": bench_e2e(args.seconds)}
     if args.secure:
         out["latency_secure"] = bench_e2e(args.seconds, live_client=False, secure=True)
