@@ -75,8 +75,8 @@ def test_walk_from_standing_and_back_in_the_closed_loop(overrides, tmp_path):
                   and t_walk < m.log_time_ns < t_stand]
         cycles = max(p["cycle"] for p in phases) - phases[0]["cycle"]
         # ~7.4 cycles walked in 12 s at 0.6 m/s; the offset-invariant phase model (issue 16) locks only
-        # after one full period of walking, so the phase service counts one cycle fewer than it walked.
-        assert cycles >= 5, f"{leg}: {cycles} gait cycles counted while walking"
+        # after one full period of walking, and its first heel strike ends that cycle (docs/phase.md).
+        assert cycles >= 6, f"{leg}: {cycles} gait cycles counted while walking"
         walked = [m for m in messages if m.key == keys.trajectory(leg, "knee_flexion")
                   and t_walk < m.log_time_ns < t_stand]
         assert len(walked) >= 6, f"{leg}: {len(walked)} cycles generated while walking"

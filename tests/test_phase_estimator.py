@@ -134,7 +134,10 @@ def test_phase_is_monotone_resets_at_new_cycle_and_counts_cycles(models, schreib
     assert np.all((steps >= 0) | wraps), "published phase moved backwards"
     assert np.all(steps[~wraps] < 0.05), "a forward jump outside a reset"
     assert 3 <= wraps.sum() <= 4
-    assert outs[-1].cycle == wraps.sum() - 1  # the first heel strike only starts the first full cycle
+    # the first heel strike ends the cycle walked while the estimator warmed up (moving all along)
+    assert outs[-1].cycle == wraps.sum()
+    first = next(o for o in outs if o.cycle == 1)
+    assert first.last_cycle_s is None  # its duration is unknown: the period service skips it
     assert outs[-1].last_cycle_s == pytest.approx(stride, rel=0.05)
     assert est.period_s == pytest.approx(stride, rel=0.05)
     # no boundary error: near 0/100 % the estimate is close on the circle

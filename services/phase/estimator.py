@@ -13,6 +13,8 @@ Per sample (joint angles and velocities of the leg, in time order):
    detected reset: the measurement wrapping into a new cycle ahead of the filter, or re-acquisition
    after an invalid spell. Each crossing of 100 % is a heel strike; the time between two
    consecutive crossings of an uninterrupted track is a completed cycle (`cycle`, `last_cycle_s`);
+   so is the span before a track's first crossing when the leg moved throughout it for a period
+   (`FULL_WINDOW`; the warm-up of a walk from rest: `cycle` counts it, `last_cycle_s` is None);
 4. standing: every joint slower than `min_motion_deg_s` for 0.2 periods (0.2–0.5 s; a joint's
    velocity crosses zero at the turning points of walking, but only for an instant) → invalid,
    phase held, track restarted on the next movement.
@@ -151,6 +153,8 @@ class StreamingPhaseEstimator:
         period = self.period_s
         joints = net.joints
         moving = max(abs(fresh[j][1]) for j in joints) >= self.min_motion
+        if moving and self._moving_since_s is None:
+            self._moving_since_s = t_ns / 1e9
         if not moving and self._still_s == 0.0:  # stillness begins: remember where, in case it is a stop
             self._before_still = (self._phase, self.cycle, self.last_cycle_s)
         self._still_s = 0.0 if moving else self._still_s + dt
@@ -161,7 +165,7 @@ class StreamingPhaseEstimator:
                 # held phase is where it stopped; a heel strike "seen" meanwhile was not one).
                 self._phase, self.cycle, self.last_cycle_s = self._before_still
             self._locked = False
-            self._last_wrap_s = None
+            self._last_wrap_s = self._moving_since_s = None
             self._warm_s = 0.0
             self._means = {}  # standing is no cycle: the next walk measures its own mean
             return self._publish(False, "standing", joints)
@@ -266,6 +270,11 @@ class StreamingPhaseEstimator:
         if self._last_wrap_s is not None:
             self.last_cycle_s = t_cross - self._last_wrap_s
             self.cycle += 1
+        elif self._moving_since_s is not None and t_cross - self._moving_since_s >= FULL_WINDOW * self.period_s:
+            # The first heel strike of a track ends a cycle the leg walked entirely while the estimator
+            # warmed up (a centred model waits a period): completed, its duration unknown.
+            self.last_cycle_s = None
+            self.cycle += 1
         self._last_wrap_s = t_cross
 
     def _unlock(self) -> None:
@@ -278,6 +287,7 @@ class StreamingPhaseEstimator:
         self._innov2 = 0.05**2
         self._measured_prev = 0.0
         self._last_wrap_s: float | None = None
+        self._moving_since_s: float | None = None  # start of the current spell of motion
         self._ema: dict[str, list[float]] = {}
         self._means: dict[str, RunningMean] = {}
         self._warm_s = 0.0
