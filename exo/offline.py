@@ -28,7 +28,6 @@ from __future__ import annotations
 
 import collections
 import heapq
-import importlib
 import math
 import time
 from collections.abc import Iterable, Sequence
@@ -40,6 +39,7 @@ import msgspec
 import numpy as np
 from tqdm import tqdm
 
+from exo import registry
 from recorder.reader import ScanResult, SeqCheck, metadata_dict, scan, wall_minus_monotonic_ns
 from recorder.recorder import model_versions
 from recorder.writer import RecordingWriter
@@ -48,12 +48,6 @@ from shared.config import Config
 from shared.messages import GaitPhase, JointState, Message, PayloadError, decode, encode, matches, message_type
 from shared.pilot_state import PilotStateError, validate_profile
 from shared.service import Output, ServiceCore
-
-CORES = (  # (module, class); the order only breaks ties between events at the same instant
-    ("services.phase.core", "PhaseCore"),
-    ("services.period.core", "PeriodCore"),
-    ("services.trajectory.core", "TrajectoryCore"),
-)
 
 # Event kinds, in the order they run when they fall on the same nanosecond.
 _TICK, _INPUT = 0, 1
@@ -66,17 +60,18 @@ class OfflineError(RuntimeError):
 
 
 def build_cores(cfg: Config, model_dir: Path) -> list[ServiceCore]:
-    """The three service cores on the models of `model_dir` (a clear error if one cannot load)."""
+    """The model services' cores (exo/registry.py) on the models of `model_dir` (a clear error if one
+    cannot load). Their table order breaks ties between events at the same instant."""
     cores = []
-    for module_name, class_name in CORES:
+    for service in registry.model_services():
         try:
-            module = importlib.import_module(module_name)
+            core_class = service.core_class()
         except ImportError as exc:
-            raise OfflineError(f"{module_name} is not available: {exc}") from exc
+            raise OfflineError(f"{service.core} is not available: {exc}") from exc
         try:
-            cores.append(getattr(module, class_name)(cfg, model_dir))
+            cores.append(core_class(cfg, model_dir))
         except RuntimeError as exc:  # ModelLoadError and friends
-            raise OfflineError(f"cannot load {class_name} from {model_dir}: {exc}") from exc
+            raise OfflineError(f"cannot load {core_class.__name__} from {model_dir}: {exc}") from exc
     return cores
 
 

@@ -1,8 +1,8 @@
 """`exo up`: starts the router and every process as separate OS processes, restarts crashed ones
 with backoff, and shuts everything down in order on SIGINT/SIGTERM or after `--duration`.
 
-Start order: router → recorder → live (Foxglove server) → simulator (with `--sim`) → bridge → period → phase
-→ trajectory.
+Start order (exo/registry.py): router → recorder → live (Foxglove server) → simulator (with `--sim`) →
+bridge → phase → period → trajectory.
 Stop order is the reverse, so that the trajectory service stops streaming first (the bridge then
 holds the joints), the bridge stops before the simulated PCBs, and the recorder, last before the
 router, sees everything from the first announcement to every process's final health message.
@@ -10,7 +10,6 @@ router, sees everything from the first announcement to every process's final hea
 
 from __future__ import annotations
 
-import importlib.util
 import os
 import signal
 import subprocess
@@ -20,6 +19,7 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from exo import registry
 from exo.supervised import PROCESS_NAME_ENV, SUPERVISED_ENV
 from shared import keys
 from shared.config import Config
@@ -51,22 +51,12 @@ class Managed:
 
 
 def process_specs(cfg: Config, sim: bool, record: str | None, sim_args: list[str] | None = None) -> list[ProcessSpec]:
-    specs = []
-    if cfg.zenoh.embedded_router:
-        specs.append(ProcessSpec("router", ["router"], "exo.commands.router"))
-    if record is not None:
-        specs.append(ProcessSpec("recorder", ["record", "--out", record], "recorder.recorder"))
-    if cfg.live.enabled:
-        specs.append(ProcessSpec("live", ["live"], "exo.live"))
-    if sim:
-        specs.append(ProcessSpec("sim", ["sim", "pcb", *(sim_args or [])], "bridge_can.sim"))
-    specs += [
-        ProcessSpec("bridge", ["bridge"], "bridge_can.bridge"),
-        ProcessSpec("period", ["service", "period"], "services.period.service"),
-        ProcessSpec("phase", ["service", "phase"], "services.phase.service"),
-        ProcessSpec("trajectory", ["service", "trajectory"], "services.trajectory.service"),
-    ]
-    return [s for s in specs if importlib.util.find_spec(s.module) is not None]
+    """The processes `exo up` runs, in start order (exo/registry.py), with their arguments."""
+    wanted = {"always": True, "embedded_router": cfg.zenoh.embedded_router, "record": record is not None,
+              "live": cfg.live.enabled, "sim": sim}
+    extra = {"recorder": ["--out", record] if record is not None else [], "sim": sim_args or []}
+    return [ProcessSpec(p.name, [*p.argv, *extra.get(p.name, [])], p.module)
+            for p in registry.PROCESSES if wanted[p.start] and p.available]
 
 
 class Supervisor:

@@ -30,6 +30,8 @@ import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from exo import registry
+from exo.registry import ProcessEntry
 from shared import scheduling
 from shared.config import PROJECT_ROOT, Config, dump_toml_value, load_config
 
@@ -44,32 +46,12 @@ class InstallError(RuntimeError):
     pass
 
 
-@dataclass(frozen=True)
-class UnitSpec:
-    name: str
-    description: str
-    exec_args: str
-    after: tuple[str, ...]
-    watchdog_s: int = 5
-
-
-UNITS = (
-    UnitSpec("router", "Zenoh router", "router", ()),
-    UnitSpec("bridge", "CAN bridge to the joint PCBs", "bridge", ("router",)),
-    UnitSpec("recorder", "MCAP recorder", "record", ("router",), watchdog_s=10),
-    UnitSpec("live", "Foxglove live server", "live", ("router",), watchdog_s=10),
-    UnitSpec("period", "gait period service", "service period", ("router", "bridge")),
-    UnitSpec("phase", "gait phase service", "service phase", ("router", "bridge")),
-    UnitSpec("trajectory", "trajectory service", "service trajectory", ("router", "bridge", "period", "phase")),
-)
-
-
 def unit_file(name: str) -> str:
     return f"exo-{name}.service"
 
 
 def unit_names() -> list[str]:
-    return [unit_file(s.name) for s in UNITS] + ["exo.target"]
+    return [unit_file(s.name) for s in registry.units()] + ["exo.target"]
 
 
 @dataclass(frozen=True)
@@ -163,7 +145,7 @@ def user_paths(cfg: Config, config_path: Path) -> UnitPaths:
                      user=True)
 
 
-def _ordering(spec: UnitSpec) -> str:
+def _ordering(spec: ProcessEntry) -> str:
     if not spec.after:
         return "After=network.target"
     deps = " ".join(unit_file(a) for a in spec.after)
@@ -175,11 +157,10 @@ def _ordering(spec: UnitSpec) -> str:
     return "\n".join(lines)
 
 
-def _scheduling_lines(name: str, rt_priority: int) -> str:
+def _scheduling_lines(sched: scheduling.Scheduling, rt_priority: int) -> str:
     """The same policy as under `exo up` (shared/scheduling.py); system units only (a user manager may
     not raise priority). The process turns real-time itself once ready: the unit only permits it
     (LimitRTPRIO, no capability needed)."""
-    sched = scheduling.for_process(name)
     lines = f"Nice={sched.nice}\n" if sched.nice else ""
     if sched.realtime and rt_priority > 0:
         lines += (f"LimitRTPRIO={rt_priority}\n"
@@ -199,22 +180,22 @@ def render_units(cfg: Config, paths: UnitPaths) -> dict[str, str]:
     template = _template("exo-service.template")
     user_lines = "" if paths.user else f"User={SERVICE_USER}\nGroup={SERVICE_USER}\nSupplementaryGroups=dialout\n"
     units = {}
-    for spec in UNITS:
+    for spec in registry.units():
         units[unit_file(spec.name)] = template.format(
             description=spec.description,
             name=spec.name,
             ordering=_ordering(spec),
             exo=paths.exo,
-            exec_args=spec.exec_args,
+            exec_args=" ".join(spec.argv),
             config=paths.config,
             env_file=paths.config.with_suffix(".env"),
             workdir=paths.workdir,
             user_lines=user_lines,
             watchdog_s=spec.watchdog_s,
-            scheduling_lines="" if paths.user else _scheduling_lines(spec.name, cfg.scheduling.realtime_priority),
+            scheduling_lines="" if paths.user else _scheduling_lines(spec.scheduling, cfg.scheduling.realtime_priority),
             rw_paths=" ".join(f"-{p}" for p in paths.rw_paths),
         )
-    target = _template("exo.target").format(units=" ".join(unit_file(s.name) for s in UNITS))
+    target = _template("exo.target").format(units=" ".join(unit_file(s.name) for s in registry.units()))
     if paths.user:
         target = target.replace("WantedBy=multi-user.target", "WantedBy=default.target")
     units["exo.target"] = target

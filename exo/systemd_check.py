@@ -20,8 +20,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Literal
 
-from exo.systemd import SERVICE_USER, UNITS, Layout, unit_file, unit_names
-from shared import scheduling
+from exo import registry
+from exo.systemd import SERVICE_USER, Layout, unit_file, unit_names
 from shared.config import Config, ConfigError, load_config
 
 Level = Literal["OK", "WARN", "FAIL"]
@@ -201,9 +201,9 @@ def check_realtime(cfg: Config, layout: Layout, rt_runtime: Path = RT_RUNTIME) -
     if prio <= 0:
         return [Finding("OK", "realtime", "scheduling.realtime_priority = 0: normal scheduling, nice levels")]
     out = []
-    for spec in UNITS:
+    for spec in registry.units():
         path = layout.units / unit_file(spec.name)
-        if not scheduling.for_process(spec.name).realtime or not path.exists():
+        if not spec.scheduling.realtime or not path.exists():
             continue
         granted = _granted_rtprio(path.read_text())
         if granted < prio:
@@ -249,13 +249,12 @@ def check_router(cfg: Config) -> list[Finding]:
 def check_security(cfg: Config) -> list[Finding]:
     """With security on, every unit's role has a usable certificate in security.dir (readable by the
     service user through file ownership: `chown -R exo: DIR`, keys 0600)."""
-    from exo.systemd import UNITS
     from shared.security import SecurityError, check_credentials, role_of, security_dir
 
     if not cfg.security.enabled:
         return [Finding("OK", "security", "off: the bus is loopback only (docs/security.md)")]
     out, directory = [], security_dir(cfg.security.dir)
-    for spec in UNITS:
+    for spec in registry.units():
         try:
             expires = check_credentials(directory, role_of(spec.name))
         except SecurityError as exc:

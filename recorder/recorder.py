@@ -72,7 +72,7 @@ def git_commit() -> str:
 def model_versions(cfg: Config) -> dict[str, str]:
     """Kind, format version, creation date and checksum of each model file present."""
     out: dict[str, str] = {}
-    for name in ("phase", "period", "trajectory"):
+    for name in (f for f in cfg.models.__struct_fields__ if f != "dir"):  # one file per model service
         path = cfg.model_path(name)  # type: ignore[arg-type]
         try:
             header = read_header(path)

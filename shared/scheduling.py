@@ -1,4 +1,5 @@
-"""CPU scheduling of each process: one table for `exo up`, the systemd units and the processes.
+"""CPU scheduling of each process (the policies are rows of exo/registry.py), for `exo up`, the
+systemd units and the processes themselves.
 
 The control path (router, bridge, phase, trajectory, and in simulation the PCBs that stand in for
 hardware) runs under SCHED_FIFO at one priority where the OS permits it (root, CAP_SYS_NICE or an
@@ -39,21 +40,13 @@ class Scheduling:
     realtime: bool = False  # SCHED_FIFO at `scheduling.realtime_priority` once ready, where permitted
 
 
-SCHEDULING: dict[str, Scheduling] = {
-    "router": Scheduling(realtime=True),
-    "bridge": Scheduling(nice=-10, realtime=True),
-    "phase": Scheduling(nice=-5, realtime=True),
-    "trajectory": Scheduling(nice=-5, realtime=True),
-    "sim": Scheduling(nice=-5, realtime=True),  # stands in for hardware that keeps its own time
-    # Normal priority, not +5: beside one busy process at nice 0, +5 left it a quarter of a core.
-    "recorder": Scheduling(),
-    "live": Scheduling(),  # a viewer: normal scheduling, it drops for slow clients (exo/live.py)
-    "period": Scheduling(nice=5),  # changes with the speed command only
-}
+# Each process's policy by name, filled by the process table (exo/registry.py) when the `exo` command
+# line loads; a name it does not list (a test's own node) gets normal scheduling.
+POLICIES: dict[str, Scheduling] = {}
 
 
 def for_process(name: str) -> Scheduling:
-    return SCHEDULING.get(name, Scheduling())
+    return POLICIES.get(name, Scheduling())
 
 
 def apply_nice(name: str) -> None:

@@ -14,13 +14,15 @@ from __future__ import annotations
 
 import threading
 import time
-from collections.abc import Iterable, Iterator
+from collections.abc import Callable, Iterable, Iterator
 from typing import Any, Protocol
 
 import numpy as np
 
 from shared import keys
+from shared.artifact import ModelLoadError
 from shared.config import Config
+from shared.log import get_logger
 from shared.messages import Message, matches, now_ns
 from shared.node import Inbox, InboxClosedError, Node
 
@@ -119,6 +121,17 @@ def run_service(core: ServiceCore, cfg: Config, duration_s: float | None = None)
         if ticker is not None:
             ticker.join(1.0)
     return 1 if reader_failed.is_set() else 0  # the readers end with the session (InboxClosedError)
+
+
+def run_core(core_class: Callable[[Config], ServiceCore], cfg: Config, duration_s: float | None = None) -> int:
+    """`exo service NAME`: build the core (its model loaded) and run it; a model that cannot load
+    (missing, corrupt, incompatible: `ModelLoadError`) refuses the start with one error line, exit 2."""
+    try:
+        core = core_class(cfg)
+    except ModelLoadError as exc:
+        get_logger(getattr(core_class, "name", "service")).error("cannot start", error=str(exc))
+        return 2
+    return run_service(core, cfg, duration_s)
 
 
 def _take_latched(node: Node, core: ServiceCore, process) -> None:

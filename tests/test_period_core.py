@@ -14,13 +14,13 @@ from conftest import exo_cmd, run_exo, set_args, wait_for
 from services.period.core import PeriodCore
 from services.period.gp import ARTIFACT_KIND, ARTIFACT_VERSION
 from services.period.model import PeriodRegressor
-from services.period.service import run as run_period_service
 from shared import keys
 from shared.artifact import ModelLoadError, save_artifact
 from shared.config import load_config
 from shared.messages import GaitPeriod, GaitPhase, PilotProfile, WalkCommand
 from shared.node import Node
 from shared.pilot_state import read_profile, write_profile
+from shared.service import run_core
 
 SEC = 1_000_000_000
 
@@ -109,10 +109,10 @@ def test_missing_or_corrupt_artifact_refuses_to_start(cfg, tmp_path, capsys):
     bad = load_config(overrides={"models.dir": str(tmp_path / "none")}, environ={})
     with pytest.raises(ModelLoadError, match="missing"):
         PeriodCore(bad)
-    assert run_period_service(bad, duration_s=0.1) == 2
+    assert run_core(PeriodCore, bad, duration_s=0.1) == 2
     (tmp_path / "none").mkdir()
     (tmp_path / "none" / "period.joblib").write_bytes(b"garbage")
-    assert run_period_service(bad, duration_s=0.1) == 2
+    assert run_core(PeriodCore, bad, duration_s=0.1) == 2
 
 
 

@@ -328,12 +328,12 @@ def test_offline_loop_with_one_core_matches_drive_offline(cfg, tmp_path):
 
 def _real_cores_where_they_load(cfg):
     """Each service's real core where its module and model load here, else its stand-in."""
-    from exo.offline import CORES
+    from exo import registry
 
     cores, real = [], []
-    for (module, name), fake in zip(CORES, (FakePhase, FakePeriod, FakeTrajectory), strict=True):
+    for service, fake in zip(registry.model_services(), (FakePhase, FakePeriod, FakeTrajectory), strict=True):
         try:
-            core = getattr(importlib.import_module(module), name)(cfg, cfg.resolve(cfg.models.dir))
+            core = service.core_class()(cfg, cfg.resolve(cfg.models.dir))
             real.append(core.name)
         except (ImportError, RuntimeError):  # absent module, ModelLoadError
             core = fake()

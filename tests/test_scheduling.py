@@ -7,6 +7,7 @@ import sys
 import pytest
 from helpers.sched import thread_policies
 
+from exo import registry
 from shared import scheduling
 from shared.config import PROJECT_ROOT
 from shared.scheduling import realtime_permitted
@@ -15,6 +16,7 @@ from shared.scheduling import realtime_permitted
 # starts one more; it prints the policy and stays up for inspection.
 CHILD = """
 import sys, threading, time
+import exo.registry  # the processes' policies
 from shared import scheduling
 from shared.config import PROJECT_ROOT
 threads = [threading.Thread(target=time.sleep, args=(5,), daemon=True) for _ in range(3)]
@@ -62,11 +64,11 @@ def test_other_processes_and_priority_zero_stay_normal(name, rt_priority):
         proc.wait()
 
 
-def test_every_managed_process_has_an_entry():
-    from exo.supervisor import process_specs
-    from shared.config import load_config
-
-    names = {s.name for s in process_specs(load_config(environ={}), sim=True, record="x.mcap")}
-    assert names <= set(scheduling.SCHEDULING)
-    assert {n for n, s in scheduling.SCHEDULING.items() if s.realtime} == {"router", "bridge", "phase",
-                                                                           "trajectory", "sim"}
+def test_the_policies_are_the_process_tables():
+    """One table (exo/registry.py): the processes look their policy up by name, the control path is
+    real-time, a name the table lacks is normal."""
+    assert {n: scheduling.for_process(n) for n in (p.name for p in registry.PROCESSES)} == {
+        p.name: p.scheduling for p in registry.PROCESSES}
+    assert {p.name for p in registry.PROCESSES if p.scheduling.realtime} == {"router", "bridge", "phase",
+                                                                             "trajectory", "sim"}
+    assert scheduling.for_process("a test's own node") == scheduling.Scheduling()

@@ -12,7 +12,7 @@ class ToyCore:
     inputs = (keys.PILOT_COMMAND,)
     tick_hz = 50.0
 
-    def __init__(self) -> None:
+    def __init__(self, cfg=None, model_dir=None) -> None:  # the ServiceCore constructor; no model to load
         self.speed = None
         self.ticks = 0
 
