@@ -27,6 +27,9 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="persons in the robustness runs (default 8: the ones with the most joints)")
     p.add_argument("--robustness-cycles", type=int, default=6, metavar="M",
                    help="cycles per person and joint set in the robustness runs (default 6)")
+    p.add_argument("--cross-pipeline", action="store_true",
+                   help="also train the knee models on one Rehazenter pipeline and score the persons in both"
+                        " tables on each (needs moissenet2019 and schreiber2019 among --data)")
     p.set_defaults(func=run)
 
 
@@ -79,4 +82,10 @@ def evaluate(args: argparse.Namespace, cfg, model_dir: Path, sections) -> dict:
 
         result["robustness"] = robustness(df, model_dir, cfg, sections, args.robustness_persons,
                                           args.robustness_cycles, args.plots / "robustness" if args.plots else None)
+    if getattr(args, "cross_pipeline", False):
+        from exo.cross_pipeline import cross_pipeline
+        from services.trajectory.generator import TrajectoryModel
+
+        knee = TrajectoryModel.load(model_dir / cfg.models.trajectory, cfg).joints.get("knee_flexion")
+        result["cross_pipeline"] = cross_pipeline(df, cfg, sections, knee.anchor_gain if knee else 1.0)
     return result
