@@ -4,11 +4,18 @@ Threads: python-can's Notifier receives frames and publishes joint states straig
 (no queue: CAN → Zenoh latency); Zenoh's callback thread checks and sends setpoints; a 100 Hz
 watchdog timer commands holds; a reconnect thread reopens a failed bus with backoff. One lock
 orders everything that sends, so rolling counters stay sequential.
+
+Frames: the bus carries the encoders' readings, Zenoh the models' convention. The calibration stored
+with the pilot (`exo calibrate`, bridge_can/calibration.py) is read once, at start: states go out as
+encoder − offset, setpoints come in as model angles and go on the bus as model + offset. Everything
+inside the bridge (limits, steps, holds) is in the encoders' frame: the configured limits are the
+mechanism's, and a calibration never moves them (docs/calibration.md).
 """
 
 from __future__ import annotations
 
 import collections
+import math
 import threading
 import time
 from dataclasses import dataclass, field
@@ -35,6 +42,7 @@ from shared.estop_line import EstopLine, socket_path
 from shared.keys import JointName, Leg
 from shared.messages import STATUS_FAULT_MASK, JointSetpoint, RawCanFrame, WalkCommand, now_ns
 from shared.node import Node
+from shared.pilot_state import PilotStateError, read_calibration
 
 WATCHDOG_HZ = 100.0
 STOP_REPEAT_S = 0.1  # a latched e-stop is repeated, so a PCB that missed or rebooted gets it
@@ -54,7 +62,8 @@ class JointChannel:
     joint: JointName
     node: int
     limits: JointLimits
-    measured_rad: float | None = None
+    offset_rad: float = 0.0  # encoder = model + offset (the calibration applied since start)
+    measured_rad: float | None = None  # encoder frame, like every position below
     last_state_ns: int = 0
     next_publish_ns: int = 0  # the next state-publication deadline (a grid at state_publish_hz)
     published_status: int = 0
@@ -146,9 +155,11 @@ class Bridge:
         self.log = node.log
         self.channels: dict[tuple[Leg, JointName], JointChannel] = {}
         self.by_node: dict[int, JointChannel] = {}
+        self.calibration, self.calibration_error = self._read_calibration(cfg)
+        offsets = self.calibration["zero_offset_deg"] if self.calibration else {}
         for leg, joint in keys.ALL_JOINTS:
             lim = cfg.limits(joint)
-            ch = JointChannel(leg, joint, lim.node_id(leg), lim)
+            ch = JointChannel(leg, joint, lim.node_id(leg), lim, math.radians(offsets.get(f"{leg}_{joint}", 0.0)))
             self.channels[(leg, joint)] = ch
             self.by_node[ch.node] = ch
         self._lock = threading.RLock()
@@ -182,9 +193,23 @@ class Bridge:
         if hasattr(node, "watchdog_checks"):
             node.watchdog_checks.append(lambda: self._watchdog.alive)
 
+    @staticmethod
+    def _read_calibration(cfg: Config) -> tuple[dict | None, str | None]:
+        """(calibration, why it is not trusted): read once, so the frame never changes under the services."""
+        try:
+            return read_calibration(cfg), None
+        except PilotStateError as exc:
+            return None, str(exc)
+
     # -- lifecycle -------------------------------------------------------------------------------
     def start(self) -> Bridge:
         node = self.node
+        if self.calibration_error is not None:
+            node.fault("calibration_invalid", f"{self.calibration_error}: not applied, encoders taken as the "
+                       "models' convention (no offsets); `exo calibrate` stores a new one", severity="warning")
+        elif self.calibration is not None:
+            self.log.info("calibration applied", source=self.calibration["source"],
+                          calibrated_at=self.calibration["calibrated_at"], **self.calibration["zero_offset_deg"])
         node.subscribe(keys.ALL_JOINT_SETPOINTS, self.on_setpoint)
         node.subscribe(keys.PILOT_COMMAND, self.on_command)
         if not self._connect():
@@ -325,7 +350,8 @@ class Bridge:
             ch.next_publish_ns = t0 + self._publish_interval_ns
         ch.published_status = status
         self._state_pubs[(ch.leg, ch.joint)].put(
-            stamp_ns=t0, leg=ch.leg, joint=ch.joint, position_rad=s["position"], velocity_rad_s=s["velocity"],
+            stamp_ns=t0, leg=ch.leg, joint=ch.joint, position_rad=s["position"] - ch.offset_rad,
+            velocity_rad_s=s["velocity"],
             status=status, counter=counter,
         )
         self._latency_ns.append(now_ns() - t0)
@@ -392,8 +418,9 @@ class Bridge:
             reference = ch.last_commanded_rad if commanded else ch.measured_rad
             # From the measured position (nothing sent yet), the joint may have moved since its state.
             since_last_s = (t - ch.last_commanded_ns) / 1e9 if commanded else STEP_WINDOW_S
-            verdict = check_setpoint(sp.position_rad, sp.velocity_rad_s, sp.stamp_ns, t, reference, ch.limits,
-                                     self.cfg.bridge, since_last_s)
+            # Into the encoders' frame first: every check below is against the mechanism's limits.
+            verdict = check_setpoint(sp.position_rad + ch.offset_rad, sp.velocity_rad_s, sp.stamp_ns, t, reference,
+                                     ch.limits, self.cfg.bridge, since_last_s)
             self._setpoint_faults(ch, verdict.reasons, sp)
             if not verdict.send:
                 return
@@ -564,6 +591,7 @@ class Bridge:
         held = [leg for leg in keys.LEGS if self.leg_held(leg)]
         state = "fault" if self.estop_latched or self._bus_down.is_set() else ("degraded" if held else "ok")
         return {"state": state, "counters": {"watchdog_overruns": self._watchdog.overruns,
+                                             "calibrated": int(self.calibration is not None),
                                              "legs_held": len(held), "estop_latched": int(self.estop_latched)}}
 
 

@@ -47,6 +47,7 @@ class PilotConfig(_Section):
     speed_m_s: float
     mode: Literal["stand", "walk", "stop", "estop"] = "stand"
     state_file: str = "~/.local/state/exo-hlc/pilot.toml"
+    calibration_max_deg: Annotated[float, msgspec.Meta(gt=0.0, le=45.0)] = 20.0
 
 
 class RatesConfig(_Section):

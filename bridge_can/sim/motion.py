@@ -130,8 +130,9 @@ class TrackMotion:
     not the anatomical one), with white noise and quantisation; positions in and out are encoder ones."""
 
     def __init__(self, limits: JointLimits, tau_s: float = ACTUATOR_TAU_S, zero_offset_rad: float = 0.0,
-                 noise_rad: float = 0.0, resolution_rad: float = 0.0, rng: random.Random | None = None) -> None:
-        self.joint_rad = min(max(0.0, limits.position_min_rad), limits.position_max_rad)  # standing upright
+                 noise_rad: float = 0.0, resolution_rad: float = 0.0, rng: random.Random | None = None,
+                 rest_rad: float = 0.0) -> None:
+        self.joint_rad = min(max(rest_rad, limits.position_min_rad), limits.position_max_rad)  # standing upright
         self.offset_rad, self.noise_rad, self.resolution_rad = zero_offset_rad, noise_rad, resolution_rad
         self.velocity_rad_s = 0.0
         self.target_rad = self.position_rad

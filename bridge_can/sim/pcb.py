@@ -12,6 +12,7 @@ from dataclasses import dataclass, field
 import can
 
 from bridge_can import protocol
+from bridge_can.calibration import REFERENCE_POSE_DEG
 from bridge_can.protocol import FrameError, FrameKind
 from bridge_can.sim.faults import FaultInjector, FaultSpec
 from bridge_can.sim.motion import ReplayMotion, TrackMotion
@@ -49,7 +50,8 @@ def drive(cfg: Config, leg: Leg, joint: JointName, rng: random.Random) -> TrackM
     if unknown:
         raise ValueError(f"sim.zero_offset_deg: unknown joints {sorted(unknown)} (use e.g. left_knee_flexion)")
     return TrackMotion(cfg.limits(joint), sim.drive_tau_s, math.radians(sim.zero_offset_deg.get(f"{leg}_{joint}", 0.0)),
-                       math.radians(sim.encoder_noise_deg), math.radians(sim.encoder_resolution_deg), rng)
+                       math.radians(sim.encoder_noise_deg), math.radians(sim.encoder_resolution_deg), rng,
+                       math.radians(REFERENCE_POSE_DEG[joint]))  # the pilot stands upright (the models' reference)
 
 
 class SimListener(can.Listener):
