@@ -25,7 +25,7 @@ LOOPBACK_INTERFACE = "lo"
 
 # Process (liveliness) names that authenticate as another role: the operator's tools are the pilot
 # interface (`exo pilot`, `exo status`, `exo replay`).
-NODE_ROLES = {"pilot-show": "pilot", "status": "pilot", "replay": "pilot"}
+NODE_ROLES = {"pilot-show": "pilot", "status": "pilot", "replay": "pilot", "calibrate": "pilot"}
 
 
 class SecurityError(ConfigError):

@@ -191,6 +191,25 @@ def run_show(args: argparse.Namespace) -> int:
             print("  differs from the saved profile: `exo pilot profile ...` sends and saves a new one")
     print(f"saved profile ({source}): " + " ".join(f"{k}={v}" for k, v in saved.items()))
     print(f"default command (config): mode={cfg.pilot.mode} speed_m_s={cfg.pilot.speed_m_s}")
+    return _show_calibration(cfg)
+
+
+def _show_calibration(cfg) -> int:
+    """The stored calibration, one joint a line; a corrupt one is reported (exit 2), as the bridge does."""
+    from shared.pilot_state import PilotStateError, read_calibration, state_path
+
+    try:
+        cal = read_calibration(cfg)
+    except PilotStateError as exc:
+        print(f"exo pilot: {exc} (the bridge does not apply it)", file=sys.stderr)
+        return 2
+    if cal is None:
+        print("calibration: none stored (the bridge takes the encoders' readings as the models' angles)")
+        return 0
+    print(f"calibration ({state_path(cfg)}; from {cal['source']} at {cal['calibrated_at']}; applied by the bridge "
+          "from its start): zero offsets, encoder = model + offset")
+    for name, offset in cal["zero_offset_deg"].items():
+        print(f"  {name:<21} {offset:+7.2f} deg")
     return 0
 
 
