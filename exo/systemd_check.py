@@ -153,7 +153,20 @@ def check_state(cfg: Config) -> list[Finding]:
         out.append(Finding("OK", "state", f"pilot profile from {source}"))
     except PilotStateError as exc:
         out.append(Finding("FAIL", "state", str(exc)))
-    return out
+    return [*out, _check_calibration(cfg)]
+
+
+def _check_calibration(cfg: Config) -> Finding:
+    """A corrupt calibration fails (the bridge would run uncalibrated); none stored is a warning."""
+    from shared.pilot_state import PilotStateError, read_calibration
+
+    try:
+        cal = read_calibration(cfg)
+    except PilotStateError as exc:
+        return Finding("FAIL", "state", f"{exc}: the bridge would not apply it (`exo calibrate`)")
+    if cal is None:
+        return Finding("WARN", "state", "no calibration stored: encoders taken as the models' angles (`exo calibrate`)")
+    return Finding("OK", "state", f"calibration from {cal['source']} at {cal['calibrated_at']}")
 
 
 def _granted_rtprio(unit_text: str) -> int:

@@ -229,6 +229,11 @@ def test_bridge_publishes_the_models_convention_and_puts_the_encoders_on_the_bus
     assert math.degrees(last.frame.signals["position"]) == pytest.approx(10.0 + OFFSETS_DEG["right_knee_flexion"],
                                                                         abs=0.01)
     assert math.degrees(rig.states[(leg, joint)].position_rad) == pytest.approx(10.0, abs=0.2)  # it got there
+    # A calibration stored meanwhile does not change the running bridge's frame (it applies from a start).
+    write_calibration(rig.cfg, _calibration({name: 0.0 for name in CALIBRATION_JOINTS}))
+    time.sleep(0.3)
+    knee = rig.states[("left", "knee_flexion")]
+    assert math.degrees(knee.position_rad) == pytest.approx(REFERENCE_POSE_DEG["knee_flexion"], abs=TOLERANCE_DEG)
 
 
 def test_a_calibrated_setpoint_never_leaves_the_limits_on_the_bus(calibrated_rig):

@@ -147,6 +147,11 @@ def test_pilot_state_corrupt(layout):
     assert "invalid pilot profile" in fails(check.check_state(site_cfg(layout)))
 
 
+def test_pilot_state_corrupt_calibration(layout):
+    layout.pilot_state.write_text("[calibration.zero_offset_deg]\nleft_knee_flexion = 90.0\n")
+    assert "invalid calibration" in fails(check.check_state(site_cfg(layout)))
+
+
 def test_realtime_grant_below_the_config(layout):
     cfg = site_cfg(layout, **{"scheduling.realtime_priority": 30})
     findings = check.check_realtime(cfg, layout)
