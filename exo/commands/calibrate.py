@@ -20,6 +20,7 @@ from pathlib import Path
 from typing import Any
 
 LIVE_S = 2.0
+RECORDED_MAX_S = 60.0  # of a recording, the standing span is sought in its first minute before a walk
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -71,19 +72,26 @@ def live_frames(cfg: Any, duration_s: float) -> list:
 
 
 def recorded_frames(path: Path) -> list:
-    """Raw frames of exo/can/rx recorded before the first walk command; CalibrationError where none."""
+    """Raw frames of exo/can/rx recorded before the first walk command (at most the first
+    RECORDED_MAX_S of them); CalibrationError where there are none. Two streaming passes: a long
+    recording is never held in memory."""
     from bridge_can.calibration import CalibrationError
-    from recorder.reader import read_all
+    from recorder.reader import scan
     from shared import keys
     from shared.messages import CanFrames, PayloadError, WalkCommand, decode
 
-    messages, _scan = read_all(path)
-    walks = [m.log_time_ns for m in messages if m.key == keys.PILOT_COMMAND
+    walks = [m.log_time for ch, m in scan(path) if ch.topic == keys.PILOT_COMMAND
              and _mode(WalkCommand, m.data) == "walk"]
     until = min(walks, default=math.inf)
-    frames = []
-    for m in messages:
-        if m.key == keys.CAN_RX and m.log_time_ns < until:
+    frames: list = []
+    first: int | None = None
+    for ch, m in scan(path):
+        if first is not None and m.log_time > first + (RECORDED_MAX_S + 5.0) * 1e9:
+            break  # file order is log order within seconds
+        if ch.topic != keys.CAN_RX or m.log_time >= until:
+            continue
+        first = m.log_time if first is None else first
+        if m.log_time - first <= RECORDED_MAX_S * 1e9:
             try:
                 frames.extend(decode(CanFrames, m.data).frames)
             except PayloadError:
