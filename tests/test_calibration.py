@@ -313,7 +313,8 @@ def _offsets(stdout: str) -> dict[str, float]:
 
 @pytest.mark.slow
 def test_calibrate_live_and_from_the_recording_then_the_loop_runs_in_the_models_convention(overrides, tmp_path):
-    argv = set_args({**overrides, "can.udp_port": free_udp_port(), "sim.zero_offset_deg": OFFSETS_DEG})
+    argv = set_args({**overrides, "can.udp_port": free_udp_port(),
+                     **{f"sim.zero_offset_deg.{name}": offset for name, offset in OFFSETS_DEG.items()}})
     first, second = tmp_path / "uncalibrated.mcap", tmp_path / "calibrated.mcap"
     up, log = _up(argv, first)
     try:
@@ -324,8 +325,8 @@ def test_calibrate_live_and_from_the_recording_then_the_loop_runs_in_the_models_
         walk = run_exo(*argv, "pilot", "command", "--mode", "walk", "--speed", "0.6", timeout=60)
         assert walk.returncode == 0, walk.stderr
         refused = run_exo(*argv, "calibrate", timeout=60)
-        assert refused.returncode == 2 and len(refused.stderr.strip().splitlines()) == 1, refused.stderr
-        assert "exo calibrate: refused: the loop is walking" in refused.stderr
+        assert refused.returncode == 2, refused.stderr  # one line after the session's own log lines
+        assert refused.stderr.strip().splitlines()[-1].startswith("exo calibrate: refused: the loop is walking")
     finally:
         _down(up, log)
     stored = read_calibration(load_config(overrides=overrides, environ={}))
