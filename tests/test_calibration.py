@@ -199,6 +199,32 @@ def test_calibrate_refuses_bad_arguments_in_one_line(overrides, tmp_path):
         assert what in done.stderr, done.stderr
 
 
+def test_live_calibration_is_refused_after_a_walk_and_without_a_bridge(router, cfg):
+    """On a real router: a trajectory service that has walked (its health says so) makes the standing
+    pose a held gait pose, not an upright one; no raw frames means no bridge."""
+    import threading
+
+    from exo.commands.calibrate import live_frames
+
+    with pytest.raises(CalibrationError, match=r"no raw CAN frames on exo/can/rx in 0.6 s \(is the bridge"):
+        live_frames(cfg, 0.6)
+    stop = threading.Event()
+    health = router.publisher(keys.health("trajectory"))
+
+    def publish() -> None:
+        while not stop.wait(0.05):
+            health.put(service="trajectory", state="ok", uptime_s=1.0, counters={"mode:walk": 1, "mode:stand": 1})
+
+    thread = threading.Thread(target=publish, daemon=True)
+    thread.start()
+    try:
+        with pytest.raises(CalibrationError, match="the loop has walked since it started"):
+            live_frames(cfg, 0.6)
+    finally:
+        stop.set()
+        thread.join()
+
+
 # -- the bridge: the one boundary --------------------------------------------------------------------
 
 @pytest.fixture
