@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import json
 import math
+import os
 import signal
 import subprocess
 import time
@@ -337,17 +338,46 @@ def _offsets(stdout: str) -> dict[str, float]:
     return {line.split()[0]: float(line.split()[3]) for line in stdout.splitlines() if "zero offset" in line}
 
 
+def _positions(messages, cfg) -> dict[str, dict]:
+    """Per (leg, joint), [(log time ns, position rad)]: states and setpoints on Zenoh, state and setpoint
+    frames on the bus."""
+    by_node = {node_of(cfg, leg, joint): (leg, joint) for leg, joint in keys.ALL_JOINTS}
+    out: dict[str, dict] = {"state": {}, "setpoint": {}, "rx": {}, "tx": {}}
+    for m in messages:
+        data = json.loads(m.data)
+        if m.key.startswith("exo/joint/"):
+            kind = m.key.rsplit("/", 1)[1]
+            out[kind].setdefault((data["leg"], data["joint"]), []).append((m.log_time_ns, data["position_rad"]))
+        elif m.key in (keys.CAN_RX, keys.CAN_TX):
+            for f in data["frames"]:
+                found = protocol.classify(f["arbitration_id"])
+                if found and found[1] in by_node and found[0] in (FrameKind.STATE, FrameKind.SETPOINT):
+                    frame = protocol.decode(can.Message(arbitration_id=f["arbitration_id"],
+                                                        data=bytes.fromhex(f["data_hex"]), is_extended_id=False))
+                    out["rx" if m.key == keys.CAN_RX else "tx"].setdefault(by_node[found[1]], []).append(
+                        (m.log_time_ns, frame.signals["position"]))
+    return out
+
+
 @pytest.mark.slow
-def test_calibrate_live_and_from_the_recording_then_the_loop_runs_in_the_models_convention(overrides, tmp_path):
+def test_calibrate_live_then_the_restarted_bridge_puts_the_loop_in_the_models_convention(overrides, tmp_path):
+    """`exo up --sim` on offset encoders; `exo calibrate` live while standing; the bridge killed and
+    restarted by the supervisor applies it: states on Zenoh in the models' convention, frames on the bus
+    in the encoders', and no joint moves at the change of frame. Then walking refuses a calibration, and
+    the recording gives the same offsets."""
+    cfg = load_config(overrides=overrides, environ={})
     argv = set_args({**overrides, "can.udp_port": free_udp_port(),
                      **{f"sim.zero_offset_deg.{name}": offset for name, offset in OFFSETS_DEG.items()}})
-    first, second = tmp_path / "uncalibrated.mcap", tmp_path / "calibrated.mcap"
-    up, log = _up(argv, first)
+    rec = tmp_path / "loop.mcap"
+    up, log = _up(argv, rec)
     try:
         time.sleep(1.0)  # standing upright, as the simulated pilot does before any walk
         done = run_exo(*argv, "calibrate", timeout=60)
         assert done.returncode == 0, done.stdout + done.stderr
         assert "the bridge applies it from its next start" in done.stdout
+        os.kill(int(log.text.split("process=bridge pid=")[1].split()[0]), signal.SIGKILL)
+        log.wait_for('service=bridge event="calibration applied"', timeout_s=60)
+        time.sleep(1.5)  # standing, calibrated
         walk = run_exo(*argv, "pilot", "command", "--mode", "walk", "--speed", "0.6", timeout=60)
         assert walk.returncode == 0, walk.stderr
         refused = run_exo(*argv, "calibrate", timeout=60)
@@ -355,40 +385,31 @@ def test_calibrate_live_and_from_the_recording_then_the_loop_runs_in_the_models_
         assert refused.stderr.strip().splitlines()[-1].startswith("exo calibrate: refused: the loop is walking")
     finally:
         _down(up, log)
-    stored = read_calibration(load_config(overrides=overrides, environ={}))
+    stored = read_calibration(cfg)
     assert stored is not None and stored["source"] == "live"
     for name, offset in OFFSETS_DEG.items():
         assert stored["zero_offset_deg"][name] == pytest.approx(offset, abs=TOLERANCE_DEG), name
-    replayed = run_exo(*argv, "calibrate", "--from", str(first), "--dry-run", timeout=60)
+    replayed = run_exo(*argv, "calibrate", "--from", str(rec), "--dry-run", timeout=60)
     assert replayed.returncode == 0, replayed.stderr
     assert _offsets(replayed.stdout) == pytest.approx(OFFSETS_DEG, abs=TOLERANCE_DEG)
 
-    up, log = _up(argv, second)  # every process restarted: the bridge applies the stored calibration
-    time.sleep(1.5)
-    _down(up, log)
-    messages, _scan = read_all(second)
-    by_node = {node_of(load_config(overrides=overrides, environ={}), leg, joint): (leg, joint)
-               for leg, joint in keys.ALL_JOINTS}
-    states, setpoints, rx, tx = {}, {}, {}, {}
-    for m in messages:
-        data = json.loads(m.data)
-        if m.key.startswith("exo/joint/") and m.key.endswith("/state"):
-            states.setdefault((data["leg"], data["joint"]), []).append(data["position_rad"])
-        elif m.key.startswith("exo/joint/") and m.key.endswith("/setpoint"):
-            setpoints.setdefault((data["leg"], data["joint"]), []).append(data["position_rad"])
-        elif m.key in (keys.CAN_RX, keys.CAN_TX):
-            for f in data["frames"]:
-                found = protocol.classify(f["arbitration_id"])
-                if found and found[1] in by_node and found[0] in (FrameKind.STATE, FrameKind.SETPOINT):
-                    frame = protocol.decode(can.Message(arbitration_id=f["arbitration_id"],
-                                                        data=bytes.fromhex(f["data_hex"]), is_extended_id=False))
-                    (rx if m.key == keys.CAN_RX else tx).setdefault(by_node[found[1]], []).append(
-                        frame.signals["position"])
-    for (leg, joint), offset in ((lj, OFFSETS_DEG[f"{lj[0]}_{lj[1]}"]) for lj in keys.ALL_JOINTS):
-        reference = REFERENCE_POSE_DEG[joint]
-        assert len(states[(leg, joint)]) > 50 and len(setpoints[(leg, joint)]) > 50, (leg, joint)
+    messages, _scan = read_all(rec)
+    t_walk = next(m.log_time_ns for m in messages if m.key == keys.PILOT_COMMAND)
+    t_cal = next(m.log_time_ns for m in messages if m.key == keys.health("bridge")
+                 and json.loads(m.data)["counters"].get("calibrated") == 1)
+    seen = _positions(messages, cfg)
+    for leg, joint in keys.ALL_JOINTS:
+        reference, offset = REFERENCE_POSE_DEG[joint], OFFSETS_DEG[f"{leg}_{joint}"]
+        standing = {kind: np.degrees([p for t, p in series[(leg, joint)] if t < t_walk])
+                    for kind, series in seen.items()}
+        calibrated = {kind: np.degrees([p for t, p in series[(leg, joint)] if t_cal + 5e8 < t < t_walk])
+                      for kind, series in seen.items()}
+        assert min(len(v) for v in calibrated.values()) > 20, (leg, joint, {k: len(v) for k, v in calibrated.items()})
         # Zenoh: the models' convention; the bus: the encoders'.
-        assert np.degrees(np.median(states[(leg, joint)])) == pytest.approx(reference, abs=TOLERANCE_DEG), (leg, joint)
-        assert np.degrees(np.median(rx[(leg, joint)])) == pytest.approx(reference + offset, abs=TOLERANCE_DEG)
-        assert np.degrees(np.median(setpoints[(leg, joint)])) == pytest.approx(reference, abs=TOLERANCE_DEG)
-        assert np.degrees(np.median(tx[(leg, joint)])) == pytest.approx(reference + offset, abs=TOLERANCE_DEG)
+        for kind, expected in (("state", reference), ("setpoint", reference), ("rx", reference + offset),
+                               ("tx", reference + offset)):
+            assert np.median(calibrated[kind]) == pytest.approx(expected, abs=TOLERANCE_DEG), (leg, joint, kind)
+        # No joint moved while standing, not at the bridge's restart either: a frame carried across it
+        # would have moved each by its offset (2.5 deg at the least here); noise and settling stay < 0.5.
+        assert np.ptp(standing["rx"]) < 0.5, (leg, joint, standing["rx"].min(), standing["rx"].max())
+        assert np.abs(standing["tx"] - (reference + offset)).max() < 0.5, (leg, joint)
