@@ -133,13 +133,14 @@ def _write(cfg: Config, profile: dict[str, Any] | None, calibration: dict[str, A
     path = state_path(cfg)
     path.parent.mkdir(parents=True, exist_ok=True)
     text = "# written by `exo pilot profile` (the last announced pilot) and `exo calibrate`\n"
-    if profile is not None:
+    if isinstance(profile, dict):
         text += "[profile]\n" + "".join(f"{k} = {_toml(profile[k])}\n" for k in PROFILE_FIELDS if k in profile)
-    if calibration is not None:
+    if isinstance(calibration, dict):  # a corrupt one stays corrupt (still reported), never healed
         text += "[calibration]\n# encoder reading = models' angle + zero offset, per joint (docs/calibration.md)\n"
-        text += "".join(f"{k} = {dump_toml_value(calibration[k])}\n" for k in CALIBRATION_META if k in calibration)
-        text += "[calibration.zero_offset_deg]\n"
-        text += "".join(f"{k} = {dump_toml_value(v)}\n" for k, v in calibration.get("zero_offset_deg", {}).items())
+        text += "".join(f"{k} = {_toml(calibration[k])}\n" for k in CALIBRATION_META if k in calibration)
+        offsets = calibration.get("zero_offset_deg")
+        if isinstance(offsets, dict):
+            text += "[calibration.zero_offset_deg]\n" + "".join(f"{k} = {_toml(v)}\n" for k, v in offsets.items())
     tmp = path.with_suffix(path.suffix + ".tmp")
     tmp.write_text(text)
     os.replace(tmp, path)

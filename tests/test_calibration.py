@@ -176,6 +176,18 @@ def test_a_corrupt_stored_calibration_is_reported_not_trusted(cfg, text, reason)
     assert reason in str(err.value), str(err.value)
 
 
+def test_a_new_profile_leaves_a_corrupt_calibration_reported_not_healed(cfg):
+    from shared.pilot_state import state_path
+
+    for text in ("[calibration]\nzero_offset_deg = 'zero'\n",
+                 "[calibration.zero_offset_deg]\nleft_knee_flexion = 90.0\n"):
+        state_path(cfg).write_text(text)
+        write_profile(cfg, {"age_years": 41.0, "sex": "F", "height_m": 1.66, "mass_kg": 58.0})
+        assert read_profile(cfg)[0]["age_years"] == 41.0
+        with pytest.raises(PilotStateError, match="invalid calibration"):
+            read_calibration(cfg)
+
+
 def test_pilot_show_lists_the_offsets_and_reports_a_corrupt_calibration(cfg, overrides):
     write_calibration(cfg, _calibration())
     shown = run_exo(*set_args(overrides), "pilot", "show", timeout=60)
