@@ -98,15 +98,15 @@ def test_eval_refuses_an_empty_robustness_slice(tmp_path: Path):
     assert done.returncode == 2 and "--robustness-persons" in done.stderr and not (tmp_path / "o.json").exists()
 
 
-def test_cross_pipeline_trains_on_one_pipeline_and_scores_the_shared_persons_on_both():
+def test_cross_pipeline_trains_on_one_pipeline_and_scores_the_shared_persons_on_both(tmp_path: Path):
     """Issue 16: the persons in both Rehazenter tables, their knee from two pipelines (here synthetic:
     the second pipeline reads the knee 4 deg more flexed)."""
     from exo.cross_pipeline import OTHER_PIPELINE, TRAIN_PIPELINE, cross_pipeline
 
     train = synthesize(n_subjects=4, speeds=(0.8, 1.2), cycles_per_speed=2, seed=1).assign(dataset=TRAIN_PIPELINE)
-    other = synthesize(n_subjects=2, speeds=(0.8, 1.2), cycles_per_speed=2, seed=1).assign(dataset=OTHER_PIPELINE)
+    other = train[train["subject_id"].isin(sorted(set(train["subject_id"]))[:2])].assign(dataset=OTHER_PIPELINE)
     other["knee_flexion_deg"] = [np.asarray(c) + 4.0 for c in other["knee_flexion_deg"]]
-    df = pd.concat([train, other], ignore_index=True)
+    df = _table(tmp_path, pd.concat([train, other], ignore_index=True))
     out = cross_pipeline(df, load_config(environ={}), ("phase", "trajectory"))
     assert out["persons"] == sorted(set(other["subject_id"])) and out["train_persons"] == 2
     assert out["pipeline_difference"]["offset_deg_median"] == pytest.approx(4.0, abs=1e-6)
@@ -114,4 +114,4 @@ def test_cross_pipeline_trains_on_one_pipeline_and_scores_the_shared_persons_on_
     assert phase["same_pipeline"]["cycles"] == phase["other_pipeline"]["cycles"] == 8
     assert phase["other_pipeline"]["rmse_pct"] != phase["same_pipeline"]["rmse_pct"]
     assert trajectory["same_pipeline"]["n"] > 0 and trajectory["other_pipeline"]["unsafe"] == 0
-    assert "skipped" in cross_pipeline(train, load_config(environ={}), ("phase",))
+    assert "skipped" in cross_pipeline(df[df["dataset"] == TRAIN_PIPELINE], load_config(environ={}), ("phase",))
