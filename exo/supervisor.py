@@ -10,6 +10,7 @@ router, sees everything from the first announcement to every process's final hea
 
 from __future__ import annotations
 
+import contextlib
 import os
 import signal
 import subprocess
@@ -18,6 +19,7 @@ import threading
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 from exo import registry
 from exo.supervised import PROCESS_NAME_ENV, SUPERVISED_ENV
@@ -66,6 +68,7 @@ class Supervisor:
         self.log = get_logger("supervisor")
         self._stop = threading.Event()
         self.node: Node | None = None
+        self._alive_sub: Any = None  # the liveliness subscriber, undeclared before the session closes
         self.alive: set[str] = set()
         self._alive_lock = threading.Lock()
         self._all_started = False
@@ -107,7 +110,8 @@ class Supervisor:
     def _open_observer(self) -> None:
         """After the router is up: watch liveliness (the supervisor's own faults go out through it)."""
         self.node = Node("supervisor", self.cfg)
-        self.node.session.liveliness().declare_subscriber(keys.ALL_ALIVE, self._on_liveliness, history=True)
+        self._alive_sub = self.node.session.liveliness().declare_subscriber(keys.ALL_ALIVE, self._on_liveliness,
+                                                                            history=True)
         self.node.health_extra.append(self._health)
         self.node.start_health()
 
@@ -171,13 +175,20 @@ class Supervisor:
 
     def stop_all(self) -> None:
         for m in reversed(self.managed):
-            if m.spec.name == "router" and self.node is not None:
-                self.node.close()  # last words before the router goes
-                self.node = None
+            if m.spec.name == "router":
+                self._close_observer()  # last words before the router goes
             self._terminate(m)
-        if self.node is not None:
-            self.node.close()
-            self.node = None
+        self._close_observer()
+
+    def _close_observer(self) -> None:
+        if self.node is None:
+            return
+        if self._alive_sub is not None:
+            with contextlib.suppress(Exception):  # a session already closed by the router's end
+                self._alive_sub.undeclare()
+            self._alive_sub = None
+        self.node.close()
+        self.node = None
 
     def _terminate(self, m: Managed) -> None:
         if m.proc is None or m.proc.poll() is not None:

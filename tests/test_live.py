@@ -12,11 +12,13 @@ import subprocess
 import threading
 import time
 from pathlib import Path
+from types import SimpleNamespace
 
 import jsonschema
 import pytest
 from conftest import exo_cmd, run_exo, set_args, wait_for
 from helpers.can_rig import free_udp_port
+from helpers.continuity import jumps, stalls
 from helpers.foxglove_client import FoxgloveClient
 from helpers.stderr_log import StderrLog
 
@@ -113,6 +115,7 @@ class _Observer:
     def __init__(self, node: Node) -> None:
         self.keys: set[str] = set()
         self.setpoints: list[tuple[int, str, str, int]] = []  # (arrival ns, key, mode, the sender's stamp_ns)
+        self.raw_setpoints: list[SimpleNamespace] = []  # as recorded messages (key, data): for continuity
         self.faults: list[dict] = []
         self._lock = threading.Lock()
         node.subscribe_raw(keys.EVERYTHING, self._on)
@@ -122,8 +125,10 @@ class _Observer:
         with self._lock:
             self.keys.add(key)
             if key.endswith("/setpoint"):
-                msg = json.loads(sample.payload.to_bytes())
+                data = sample.payload.to_bytes()
+                msg = json.loads(data)
                 self.setpoints.append((time.monotonic_ns(), key, msg["mode"], msg["stamp_ns"]))
+                self.raw_setpoints.append(SimpleNamespace(key=key, data=data))
             elif key == keys.FAULT:
                 self.faults.append(json.loads(sample.payload.to_bytes()))
 
@@ -197,7 +202,13 @@ def test_up_sim_serves_every_key_and_survives_a_killed_server(overrides):
             assert len(mine) > 100 and {m for _t, m in mine} == {"track"}, (leg, joint, len(mine))
             gap_ms = max(b - a for (a, _), (b, _) in itertools.pairwise(mine)) / 1e6
             assert gap_ms < 150, f"{leg} {joint}: {gap_ms:.0f} ms between setpoints after the kill"
-        assert not [f for f in seen.faults if f["source"] == "bridge" and f["stamp_ns"] > killed], seen.faults
+        # Nor did the bridge: no fault, but for one told apart by the setpoints themselves — a step
+        # the bridge limited after a stall of the stream (> its 10 ms step window: the machine busy
+        # with the restarted server), never a jump of the trajectory (tests/helpers/continuity.py).
+        assert not jumps(seen.raw_setpoints, load_config(overrides=overrides, environ={}))
+        excused = {"setpoint_step_limited"} if stalls(seen.raw_setpoints) else set()
+        assert not [f for f in seen.faults if f["source"] == "bridge" and f["stamp_ns"] > killed
+                    and f["code"] not in excused], seen.faults
     finally:
         text = _down(up, log)
     assert 'process exited, restarting" process=live' in text
