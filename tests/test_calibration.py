@@ -50,6 +50,7 @@ OFFSETS_DEG = {"left_hip_flexion": 4.0, "left_hip_abduction": -3.0, "left_knee_f
                "right_hip_flexion": -5.0, "right_hip_abduction": 2.5, "right_knee_flexion": -4.0}
 # Recovered within this: encoder noise 0.02 deg and quantisation 0.022 deg, medians over >= 50 samples.
 TOLERANCE_DEG = 0.1
+SETTLE_DEG = 0.5  # how far a standing simulated joint may settle (noise, holds re-latched at a restart)
 
 
 def standing_then_walking(offsets_deg, stand_s=1.5, walk_s=2.0, hz=200.0, seed=0) -> dict[str, Series]:
@@ -417,10 +418,15 @@ def test_calibrate_live_then_the_restarted_bridge_puts_the_loop_in_the_models_co
         calibrated = {kind: np.degrees([p for t, p in series[(leg, joint)] if t_cal + 5e8 < t < t_walk])
                       for kind, series in seen.items()}
         assert min(len(v) for v in calibrated.values()) > 20, (leg, joint, {k: len(v) for k, v in calibrated.items()})
-        # Zenoh: the models' convention; the bus: the encoders'.
+        # Zenoh: the models' convention; the bus: the encoders'. The pose itself may settle by a few
+        # tenths around the reference (holds re-latched at the bridge's restart); the frames' relation
+        # is exact: the bus reads the offset above Zenoh.
+        median = {kind: float(np.median(v)) for kind, v in calibrated.items()}
         for kind, expected in (("state", reference), ("setpoint", reference), ("rx", reference + offset),
                                ("tx", reference + offset)):
-            assert np.median(calibrated[kind]) == pytest.approx(expected, abs=TOLERANCE_DEG), (leg, joint, kind)
+            assert median[kind] == pytest.approx(expected, abs=SETTLE_DEG), (leg, joint, kind)
+        for bus, zenoh in (("rx", "state"), ("tx", "setpoint")):
+            assert median[bus] - median[zenoh] == pytest.approx(offset, abs=TOLERANCE_DEG), (leg, joint, bus)
         # No joint moved while standing, not at the bridge's restart either: a frame carried across it
         # would have moved each by its offset (2.5 deg at the least here); noise and settling stay < 0.5.
         assert np.ptp(standing["rx"]) < 0.5, (leg, joint, standing["rx"].min(), standing["rx"].max())
