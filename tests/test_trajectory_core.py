@@ -98,6 +98,18 @@ class Rig:
         return out
 
 
+def walking(model_dir, steps: int = 0) -> tuple[TrajectoryCore, Rig, dict[str, dict]]:
+    """A core told to walk, fed every input, after `steps` control steps: (core, rig, the last step's setpoints)."""
+    core = TrajectoryCore(load_config(environ={}), model_dir)
+    rig = Rig(core)
+    rig.start()
+    rig.feed()
+    last: dict[str, dict] = {}
+    for _ in range(steps):
+        last = setpoints(rig.step())
+    return core, rig, last
+
+
 def setpoints(out) -> dict[str, dict]:
     return {k: f for k, f in out if k.endswith("/setpoint")}
 
@@ -175,13 +187,8 @@ def test_walk_generates_trajectories_streams_tracking_setpoints_without_a_jump(m
 
 
 def test_setpoint_is_the_trajectory_at_extrapolated_phase_plus_lookahead(model_dir):
-    cfg = load_config(environ={})
-    core = TrajectoryCore(cfg, model_dir)
-    rig = Rig(core)
-    rig.start()
-    rig.feed()
-    for _ in range(220):  # 1.1 s: past the blend of the right leg's new cycle at 0.48 s
-        rig.step()
+    core, rig, _ = walking(model_dir, 220)  # 1.1 s: past the blend of the right leg's new cycle at 0.48 s
+    cfg = core.cfg
     key = keys.trajectory("right", "hip_flexion")
     traj = [f for _, k, f in rig.outputs if k == key][-1]
     spline = KeypointSpline(np.column_stack([traj["knot_phase"], traj["knot_angle_rad"]]))
@@ -198,13 +205,8 @@ def test_setpoint_is_the_trajectory_at_extrapolated_phase_plus_lookahead(model_d
 def test_phase_is_extrapolated_and_aged_from_its_input_sample(model_dir):
     """A phase published 12 ms after its knee sample arrived is the phase of that arrival: it is
     extrapolated from there (no lag by the phase service's latency) and its age counts from there."""
-    cfg = load_config(environ={})
-    core = TrajectoryCore(cfg, model_dir)
-    rig = Rig(core)
-    rig.start()
-    rig.feed()
-    for _ in range(220):
-        rig.step()
+    core, rig, _ = walking(model_dir, 220)
+    cfg = core.cfg
     rig.t += 20 * MS  # the rig's last sample was measured before this one (an older one is ignored)
     measured_at = rig.t - 12 * MS
     phase = 0.4
@@ -230,10 +232,7 @@ def test_setpoints_go_out_on_fresh_phase_samples_at_the_control_rate(model_dir, 
     """Whatever the phase samples' offset to the control grid, each slot sends the setpoints of a fresh
     sample (not a timer re-send of one several ms old), never two sends back to back, at the control
     rate (or the samples' rate where the PCBs run slower, never faster)."""
-    core = TrajectoryCore(load_config(environ={}), model_dir)
-    rig = Rig(core)
-    rig.start()
-    rig.feed()
+    core, rig, _ = walking(model_dir)
     t0 = rig.t
     pattern = SAMPLE_SPACINGS_MS[spacing]
     samples = t0 + int(offset_ms * MS) + np.cumsum(np.tile(pattern, 400 // len(pattern))) * MS  # 2 s
@@ -283,12 +282,7 @@ def test_speed_change_blends_without_a_jump(model_dir):
 
 
 def test_stale_inputs_never_drive_the_joints(model_dir):
-    core = TrajectoryCore(load_config(environ={}), model_dir)
-    rig = Rig(core)
-    rig.start()
-    rig.feed()
-    for _ in range(10):
-        rig.step()
+    core, rig, _ = walking(model_dir, 10)
     for _ in range(15):  # phases stop arriving: 75 ms > 50 ms
         out = setpoints(rig.step(phases=False))
     assert all(f["mode"] == "hold" for f in out.values()) and core.counters["hold:stale_phase"] > 0
@@ -465,13 +459,7 @@ def test_no_valid_estimate_for_too_long_holds_until_one_comes(model_dir):
 
 
 def test_stand_and_estop_from_walking_hold_where_the_setpoints_were(model_dir):
-    cfg = load_config(environ={})
-    core = TrajectoryCore(cfg, model_dir)
-    rig = Rig(core)
-    rig.start()
-    rig.feed()
-    for _ in range(200):
-        last = setpoints(rig.step())
+    core, rig, last = walking(model_dir, 200)
     rig.send(keys.PILOT_COMMAND, WalkCommand(**header(rig.t), mode="stand", speed_m_s=0.8))
     held = setpoints(rig.step())
     for key, f in held.items():  # the pose commanded last, not the measured one (which lags it): no step
@@ -541,13 +529,7 @@ def test_a_joint_without_fresh_states_does_not_make_its_leg_regenerate_on_every_
     """A drill found it: left hip flexion's states stale (CAN delay) made every phase sample
     regenerate the whole leg; the knee got a new blend each 5 ms, the chain was cut, the knee's
     setpoint jumped 52 deg in 5 ms. Now only the joint that needs a cycle is regenerated."""
-    cfg = load_config(environ={})
-    core = TrajectoryCore(cfg, model_dir)
-    rig = Rig(core)
-    rig.start()
-    rig.feed()
-    for _ in range(int(1.2 * PERIOD / 0.005)):
-        rig.step()
+    core, rig, _ = walking(model_dir, int(1.2 * PERIOD / 0.005))
     n = len(rig.outputs)
     silent = {("left", "hip_flexion")}
     prev = None
@@ -568,13 +550,8 @@ def test_late_phase_samples_neither_stop_the_clock_nor_make_the_joints_jump(mode
     at the estimate (which in a closed loop lags the clock) while the cycle kept its reference: every
     joint jumped (hip 42 deg in 5 ms). A late sample is now counted and ignored; a clock that stops
     for any reason holds the leg where it was commanded, and walking resumes blended from there."""
-    cfg = load_config(environ={})
-    core = TrajectoryCore(cfg, model_dir)
-    rig = Rig(core)
-    rig.start()
-    rig.feed()
-    for _ in range(int(1.5 * PERIOD / 0.005)):
-        last = setpoints(rig.step())
+    core, rig, last = walking(model_dir, int(1.5 * PERIOD / 0.005))
+    cfg = core.cfg
     prev = {k: f["position_rad"] for k, f in last.items()}
 
     def check(out) -> None:
