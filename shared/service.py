@@ -126,11 +126,14 @@ def run_service(core: ServiceCore, cfg: Config, duration_s: float | None = None)
 def run_core(core_class: Callable[[Config], ServiceCore], cfg: Config, duration_s: float | None = None) -> int:
     """`exo service NAME`: build the core (its model loaded) and run it; a model that cannot load
     (missing, corrupt, incompatible: `ModelLoadError`) refuses the start with one error line, exit 2."""
+    log = get_logger(getattr(core_class, "name", "service"))
     try:
         core = core_class(cfg)
     except ModelLoadError as exc:
-        get_logger(getattr(core_class, "name", "service")).error("cannot start", error=str(exc))
+        log.error("cannot start", error=str(exc))
         return 2
+    if core.name in cfg.models.__struct_fields__:  # a model service (the models' table names its file)
+        log.info("model loaded", path=str(cfg.model_path(core.name)))  # type: ignore[arg-type]
     return run_service(core, cfg, duration_s)
 
 
