@@ -11,8 +11,10 @@ time come before a message at that time).
 Faithful to the live run (`delivery_times`): times are CLOCK_MONOTONIC like the messages'
 `stamp_ns`, and a recorded input reaches the cores when the live services had it, not when the
 recorder did (the recorder is nice +5 and lags by up to seconds on a loaded machine, which made
-every input look stale). A joint sample that the live phase service turned into an estimate
-arrives at that estimate's `stamp_ns` (its `input_stamp_ns` names the sample), so the phase core
+every input look stale). Where a live service could not run at all (its health messages'
+`stalls_ns`), its core is held still over the same window (`run_cores`). A joint sample that the
+live phase service turned into an estimate arrives at that estimate's `stamp_ns` (its
+`input_stamp_ns` names the sample), so the phase core
 sees exactly the age it saw live; every other input arrives at its own `stamp_ns`. The cores run on
 the recording's own configuration (its `config` metadata) and start with the recording's pilot
 (`recorded_config`), never the local user's pilot state file; the profiles and the walk commands
@@ -26,6 +28,7 @@ the original file in Foxglove).
 
 from __future__ import annotations
 
+import bisect
 import collections
 import heapq
 import math
@@ -45,12 +48,13 @@ from recorder.recorder import model_versions
 from recorder.writer import RecordingWriter
 from shared import keys
 from shared.config import Config
-from shared.messages import GaitPhase, JointState, Message, PayloadError, decode, encode, matches, message_type
+from shared.messages import GaitPhase, Health, JointState, Message, PayloadError, decode, encode, matches, message_type
 from shared.pilot_state import PilotStateError, validate_profile
 from shared.service import Output, ServiceCore
 
-# Event kinds, in the order they run when they fall on the same nanosecond.
-_TICK, _INPUT = 0, 1
+# Event kinds, in the order they run when they fall on the same nanosecond: what a stalled core
+# missed comes first (it was waiting), then ticks, then inputs.
+_DEFERRED, _TICK, _INPUT = 0, 1, 2
 # The offline cores read no pilot state file: the pilot comes from the recording (module docstring).
 NO_PILOT_STATE = "/nonexistent/exo-offline/pilot.toml"
 
@@ -159,10 +163,14 @@ def load_inputs(paths: Iterable[str | Path]) -> tuple[list[Recorded], int, ScanR
 
 
 def run_cores(cores: Sequence[ServiceCore], inputs: list[tuple[int, str, Message]], progress: bool = False,
-              spans: dict[str, tuple[int, int, int]] | None = None):
+              spans: dict[str, tuple[int, int, int]] | None = None,
+              stalls: dict[str, list[tuple[int, int]]] | None = None):
     """Yield `(t_ns, core_name, key, msg, payload)` for every output, in time order, deterministically.
     `spans`: per core name, (when it started: it sees nothing before, its first tick, when it ended:
-    nothing after); default: from the first input to the last."""
+    nothing after); default: from the first input to the last. `stalls`: per core name, sorted
+    windows (from, to) in which its live service could not run (`live_stalls`): the core neither
+    ticks nor handles inputs there; what reached it meanwhile it handles at the window's end, in
+    order, then ticks, as the live service did when it ran again."""
     queue: list[tuple[int, int, int, Any]] = []
     order = 0
 
@@ -183,6 +191,7 @@ def run_cores(cores: Sequence[ServiceCore], inputs: list[tuple[int, str, Message
         return
     start, end = inputs[0][0], inputs[-1][0]
     live = {c.name: (spans or {}).get(c.name, (start, start, end)) for c in cores}
+    windows = {c.name: _Windows((stalls or {}).get(c.name, [])) for c in cores}
     for c in cores:
         if c.tick_hz:
             push(live[c.name][1], _TICK, (c, int(1e9 / c.tick_hz)))
@@ -222,10 +231,16 @@ def run_cores(cores: Sequence[ServiceCore], inputs: list[tuple[int, str, Message
         if not queue:
             break
         t_ns, kind, _order, item = heapq.heappop(queue)
-        if kind == _TICK:
+        if kind == _DEFERRED:
+            core, key, msg = item
+            yield from emit(core, t_ns, core.handle(key, msg, t_ns))
+        elif kind == _TICK:
             core, period_ns = item
             if t_ns > min(end, live[core.name][2]):
                 continue  # stop ticking after the last recorded input, or when the live service ended
+            if (resume := windows[core.name].end_of(t_ns)) is not None:
+                push(resume, _TICK, item)  # the live tick loop skips what it missed (no burst)
+                continue
             if core.name not in started:
                 yield from start(core, t_ns)
             yield from emit(core, t_ns, core.tick(t_ns))
@@ -236,10 +251,31 @@ def run_cores(cores: Sequence[ServiceCore], inputs: list[tuple[int, str, Message
                 if live[core.name][0] <= t_ns <= live[core.name][2]:
                     if core.name not in started:
                         yield from start(core, t_ns)
+                    if (resume := windows[core.name].end_of(t_ns)) is not None:
+                        push(resume, _DEFERRED, (core, key, msg))
+                        continue
                     yield from emit(core, t_ns, core.handle(key, msg, t_ns))
                 elif t_ns < live[core.name][0] and key in keys.LATCHED:
                     latched[core.name][key] = msg
     bar.close()
+
+
+class _Windows:
+    """Sorted, merged (from, to) windows; `end_of(t)`: the end of the one strictly holding t, else None."""
+
+    def __init__(self, windows: Iterable[tuple[int, int]]) -> None:
+        merged: list[list[int]] = []
+        for a, b in sorted(windows):
+            if merged and a <= merged[-1][1]:
+                merged[-1][1] = max(merged[-1][1], b)
+            else:
+                merged.append([a, b])
+        self.starts = [a for a, _ in merged]
+        self.ends = [b for _, b in merged]
+
+    def end_of(self, t_ns: int) -> int | None:
+        i = bisect.bisect_left(self.starts, t_ns) - 1
+        return self.ends[i] if i >= 0 and t_ns < self.ends[i] else None
 
 
 def _circular_abs_diff(a: np.ndarray, b: np.ndarray) -> np.ndarray:
@@ -358,6 +394,16 @@ def live_spans(recorded: list[Recorded], names: set[str]) -> dict[str, tuple[int
     return {name: (t, first_output.get(name, t), last[name]) for name, t in first.items()}
 
 
+def live_stalls(recorded: list[Recorded], names: set[str]) -> dict[str, list[tuple[int, int]]]:
+    """Per live service, the windows in which it could not run (its health messages' `stalls_ns`)."""
+    out: dict[str, list[tuple[int, int]]] = collections.defaultdict(list)
+    for r in recorded:
+        m = r.msg
+        if isinstance(m, Health) and m.source in names:
+            out[m.source] += [(int(a), int(b)) for a, b in m.stalls_ns if b > a]
+    return dict(out)
+
+
 def recorded_config(meta: dict[str, dict[str, str]], local: Config) -> tuple[Config, str, str]:
     """The configuration the live run had (its `config` metadata over the local one, so keys added
     since keep their defaults), and no pilot state file: the services start with the recording's
@@ -409,6 +455,7 @@ def rerun(cfg: Config, files: Sequence[str | Path], model_dir: Path, out_path: P
         consumed[key] = any(matches(p, key) for c in cores for p in c.inputs)
     times = delivery_times(recorded, names)
     spans = live_spans(recorded, names)
+    stalls = live_stalls(recorded, names)
     inputs = sorted(((t, r.key, r.msg) for t, r in zip(times, recorded, strict=True)
                      if r.msg is not None and r.msg.source not in names and consumed[r.key]),
                     key=lambda item: item[0])  # stable: equal times keep the recorded order
@@ -430,7 +477,7 @@ def rerun(cfg: Config, files: Sequence[str | Path], model_dir: Path, out_path: P
     writer.open_next()
     new_outputs: dict[str, list[tuple[int, Message]]] = collections.defaultdict(list)
     n_out = 0
-    for t_ns, _core, key, msg, payload in run_cores(cores, inputs, progress=progress, spans=spans):
+    for t_ns, _core, key, msg, payload in run_cores(cores, inputs, progress=progress, spans=spans, stalls=stalls):
         writer.write(t_ns + offset, key, payload)
         new_outputs[key].append((t_ns, msg))
         n_out += 1

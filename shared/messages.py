@@ -128,6 +128,10 @@ class Health(Message):
     rate_hz: dict[str, NonNegative] = {}
     latency_us: dict[str, NonNegative] = {}
     counters: dict[str, int] = {}
+    # Since the previous health message: each time the service's core ran a tick `STALL_NS` or more
+    # after it was due, (due, ran) in CLOCK_MONOTONIC ns. The process could not run meanwhile (a
+    # loaded machine): `exo replay --offline` holds the re-run core still over the same windows.
+    stalls_ns: list[tuple[int, int]] = []
 
 
 Severity = Literal["info", "warning", "hold", "stop"]

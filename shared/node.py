@@ -378,6 +378,7 @@ class Node:
             "rate_hz": rates,
             "latency_us": dict(self.latency_us),
             "counters": counters,
+            "stalls_ns": extra.pop("stalls_ns", []),
         }
 
     def publish_health(self) -> Health:

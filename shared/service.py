@@ -27,6 +27,10 @@ from shared.messages import Message, matches, now_ns
 from shared.node import Inbox, InboxClosedError, Node
 
 Output = tuple[str, dict[str, Any]]  # (key, message fields without the header)
+# A tick that runs this late (ns) marks a stall of the service (`Health.stalls_ns`): long enough to
+# matter (a fifth of the trajectory's staleness limit), short enough to see a scheduler's hiccup.
+STALL_NS = 10_000_000
+MAX_STALLS = 1000  # per health message: a health thread that cannot publish must not grow it
 
 
 class ServiceCore(Protocol):
@@ -100,15 +104,19 @@ def run_service(core: ServiceCore, cfg: Config, duration_s: float | None = None)
             node.watchdog_checks.append(reader.is_alive)
         _take_latched(node, core, process)
 
+        stalls: list[tuple[int, int]] = []  # since the last health message (under the lock)
+
         def health() -> dict[str, Any]:
             with lock:  # the core's counters change under it
                 node.latency_us.update(latency.summary("input_to_output"))
-                return core.health()
+                out = {**core.health(), "stalls_ns": stalls.copy()}
+                stalls.clear()
+                return out
 
         node.health_extra.append(health)
         ticker = None
         if core.tick_hz:
-            ticker = threading.Thread(target=_tick_loop, args=(core, node, lock, publish), daemon=True)
+            ticker = threading.Thread(target=_tick_loop, args=(core, node, lock, publish, stalls), daemon=True)
             ticker.start()
             node.watchdog_checks.append(ticker.is_alive)
         node.install_signal_handlers()
@@ -167,12 +175,14 @@ def _read_inbox(node: Node, inbox: Inbox, newest_only: bool, process, failed: th
                 node.log.error("input failed", key=key, exc_info=True)
 
 
-def _tick_loop(core: ServiceCore, node: Node, lock: threading.Lock, publish) -> None:
-    """Absolute deadlines: the rate does not drift with the work done per tick."""
+def _tick_loop(core: ServiceCore, node: Node, lock: threading.Lock, publish, stalls: list[tuple[int, int]]) -> None:
+    """Absolute deadlines: the rate does not drift with the work done per tick. A tick that runs
+    `STALL_NS` late (the core could not run: no CPU, or the lock held) is noted in `stalls`."""
     period_ns = int(1e9 / core.tick_hz)  # type: ignore[operator]
     deadline = time.monotonic_ns()
     while not node.stopping:
         deadline += period_ns
+        due_ns = deadline
         delay = deadline - time.monotonic_ns()
         if delay > 0:
             time.sleep(delay / 1e9)
@@ -183,7 +193,10 @@ def _tick_loop(core: ServiceCore, node: Node, lock: threading.Lock, publish) -> 
             with lock:
                 if node.stopping:
                     return
-                publish(core.tick(now_ns()))
+                t_ns = now_ns()
+                if t_ns - due_ns >= STALL_NS and len(stalls) < MAX_STALLS:
+                    stalls.append((due_ns, t_ns))
+                publish(core.tick(t_ns))
         except Exception:
             node.count("errors:tick")
             node.log.error("tick failed", exc_info=True)

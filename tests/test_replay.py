@@ -6,6 +6,7 @@ from __future__ import annotations
 import collections
 import importlib
 import importlib.util
+import itertools
 import json
 import math
 import signal
@@ -228,11 +229,12 @@ class FakeTrajectory:
         return {}
 
 
-def _synthetic_recording(path, cfg, seconds=3.0, hz=100.0, recorded_shift=0.1):
+def _synthetic_recording(path, cfg, seconds=3.0, hz=100.0, recorded_shift=0.1, trajectory_stall=None):
     """A recording as the recorder writes it: pilot profile and command, joint states of a walk
-    (bridge, 1.1 s cycles within the joint limits), the old services' phases and setpoints."""
+    (bridge, 1.1 s cycles within the joint limits), the old services' phases and setpoints; with
+    `trajectory_stall` (from_s, to_s after the start), the trajectory service's health reports it."""
     from recorder.writer import RecordingWriter
-    from shared.messages import GaitPhase, JointSetpoint, JointState, PilotProfile, WalkCommand, encode
+    from shared.messages import GaitPhase, Health, JointSetpoint, JointState, PilotProfile, WalkCommand, encode
 
     mono0, offset = 10_000_000_000, 1_700_000_000_000_000_000
     amplitude = {"hip_flexion": (0.2, 0.35), "hip_abduction": (0.0, 0.05), "knee_flexion": (0.6, 0.5)}
@@ -263,6 +265,11 @@ def _synthetic_recording(path, cfg, seconds=3.0, hz=100.0, recorded_shift=0.1):
             sp = JointSetpoint(stamp_ns=stamp, source="trajectory", seq=i // 2, leg="left", joint="knee_flexion",
                                position_rad=0.0, velocity_rad_s=0.0)
             writer.write(stamp + 1_000_000 + offset, keys.joint_setpoint("left", "knee_flexion"), encode(sp))
+    if trajectory_stall is not None:
+        window = tuple(mono0 + int(t * 1e9) for t in trajectory_stall)
+        health = Health(stamp_ns=window[1] + 1, source="trajectory", seq=0, service="trajectory", state="ok",
+                        uptime_s=1.0, stalls_ns=[window])
+        writer.write(window[1] + 1 + offset, keys.health("trajectory"), encode(health))
     writer.close()
     return n
 
@@ -309,6 +316,34 @@ def test_offline_rerun_feeds_outputs_between_cores_deterministically(cfg, tmp_pa
     assert {m.key for m in messages} == _OUTPUT_KEYS
     assert wall_minus_monotonic_ns(found) == 1_700_000_000_000_000_000
     assert "offline" in result.describe() and "circular MAE" in result.describe()
+
+
+def test_offline_rerun_holds_a_core_still_where_its_live_service_stalled(cfg, tmp_path):
+    """A CI run found it: on a loaded machine the live trajectory service stalled 100 ms; it never
+    saw its inputs go stale, the re-run did, held the legs and disagreed for seconds. A stall the
+    live service reported (`Health.stalls_ns`) now holds the re-run core still: no tick and no input
+    in the window; what reached it meanwhile it handles at the window's end, then ticks again."""
+    from exo.offline import rerun
+
+    source = tmp_path / "run.mcap"
+    _synthetic_recording(source, cfg, trajectory_stall=(1.0, 1.3))
+    trajectory = FakeTrajectory()
+    handled: list[int] = []
+    handle = trajectory.handle
+    trajectory.handle = lambda key, msg, t_ns: (handled.append(t_ns), handle(key, msg, t_ns))[1]
+    rerun(cfg, [source], tmp_path, tmp_path / "new.mcap", cores=[FakePhase(), FakePeriod(), trajectory],
+          progress=False)
+    messages, _ = read_all(tmp_path / "new.mcap")
+    mono0 = 10_000_000_000
+    setpoints = sorted(json.loads(m.data)["stamp_ns"] - mono0 for m in messages if m.key.endswith("/setpoint"))
+    inside = [t for t in setpoints if 1.0e9 < t < 1.3e9]
+    assert not inside, f"{len(inside)} setpoints while the live service stalled"
+    gap = max(b - a for a, b in itertools.pairwise(setpoints))
+    assert 0.29e9 < gap < 0.33e9  # before it, a 50 Hz tick; after it, the tick at its end
+    assert 1.3e9 in setpoints
+    deferred = [t - mono0 for t in handled if t - mono0 == 1.3e9]
+    assert len(deferred) > 2 * 0.3 * 100 * 0.9, "the phases of the window, handled at its end"
+    assert not [t for t in handled if 1.0e9 < t - mono0 < 1.3e9]
 
 
 def test_offline_loop_with_one_core_matches_drive_offline(cfg, tmp_path):

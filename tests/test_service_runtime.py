@@ -1,5 +1,6 @@
 """The shared service runtime, with a real child process and the offline driver on the same core."""
 
+import signal
 import subprocess
 import sys
 import time
@@ -33,6 +34,30 @@ def test_runner_handles_inputs_ticks_and_reports_health(router, cfg):
             assert all(p.period_s == 1.5 for p in periods)
             assert wait_for(lambda: healths[-1].counters.get("ticks", 0) > 40)
             assert "input_to_output_p99" in healths[-1].latency_us
+    finally:
+        child.terminate()
+        assert child.wait(10) == 0
+
+
+def test_a_stalled_service_reports_the_stall_in_its_health(router, cfg):
+    """`exo replay --offline` holds a re-run core still where its live service could not run: the
+    service itself reports those windows (a tick that ran late), here a real process stopped 150 ms."""
+    child = subprocess.Popen([sys.executable, str(TOY), cfg.zenoh.connect[0], "20"])
+    try:
+        with Node("tester", cfg) as node:
+            healths = []
+            node.subscribe(keys.health("toy"), lambda m, k: healths.append(m))
+            assert wait_for(lambda: len(healths) > 0, 20)
+            stopped = time.monotonic_ns()
+            child.send_signal(signal.SIGSTOP)
+            time.sleep(0.15)
+            child.send_signal(signal.SIGCONT)
+            resumed = time.monotonic_ns()
+            assert wait_for(lambda: any(h.stalls_ns for h in healths), 5)
+            windows = [w for h in healths for w in h.stalls_ns]
+            longest = max(windows, key=lambda w: w[1] - w[0])
+            assert stopped - 25_000_000 <= longest[0] and longest[1] <= resumed + 200_000_000
+            assert longest[1] - longest[0] >= 100_000_000, windows
     finally:
         child.terminate()
         assert child.wait(10) == 0

@@ -572,3 +572,35 @@ def test_late_phase_samples_neither_stop_the_clock_nor_make_the_joints_jump(mode
     assert core.counters["phase_late"] == 2
     for _ in range(int(2.0 / 0.005)):  # then fresh samples, lagging
         check(rig.step())
+
+
+def _cycle_generated_late(model_dir, delay_ms: float) -> tuple[TrajectoryCore, dict]:
+    """A walking core past its first wrap (cycles anchor where the joints are) regenerates the left
+    knee from one sample of every joint and phase, handled `delay_ms` after it was measured."""
+    core, rig, _ = walking(model_dir, int(1.3 * PERIOD / 0.005))
+    while not 0.55 < rig.phase["left"] < 0.65:  # the knee's swing, where it moves fastest
+        rig.step()
+    core.legs["left"].dirty.add("knee_flexion")
+    measured = rig.t + 5 * MS
+    rig.phase["left"] += 0.005 / PERIOD
+    rig.t = measured + int(delay_ms * MS)  # everything measured at `measured` arrives now
+    for joint in JOINTS:
+        rig.send(keys.joint_state("left", joint), JointState(
+            **header(measured), leg="left", joint=joint, position_rad=rig.angle(joint, rig.phase["left"]),
+            velocity_rad_s=0.0))
+    rig.send(keys.gait_phase("left"), GaitPhase(**header(measured), leg="left", phase=rig.phase["left"],
+                                                uncertainty=0.01, valid=True, cycle=rig.cycle["left"]))
+    cycles = [f for _t, k, f in rig.outputs if k == keys.trajectory("left", "knee_flexion")]
+    return core, cycles[-1]
+
+
+def test_a_cycle_anchors_the_measured_angle_at_the_phase_it_was_measured_not_when_it_arrived(model_dir):
+    """A CI run found it (the offline re-run disagreed with the live one by 0.07 rad): under load the
+    trajectory service read a joint sample late and bent the new cycle through the angle the knee had
+    then, at the phase the clock had now. Anchored at the sample's own phase, the cycle does not
+    depend on how late the sample was read."""
+    _core, on_time = _cycle_generated_late(model_dir, 0.0)
+    core, late = _cycle_generated_late(model_dir, 30.0)
+    assert core.cfg.trajectory.stale_after_ms > 30  # still fresh: it is used
+    difference = np.abs(np.array(late["position_rad"]) - np.array(on_time["position_rad"]))
+    assert difference.max() < math.radians(0.3), math.degrees(difference.max())

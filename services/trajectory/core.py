@@ -343,6 +343,10 @@ class TrajectoryCore:
         period = self.period.period_s
         speed = float(np.clip(self.speed, *self.speed_range))
         current = track.state.position_rad
+        # The measured angle pairs with the clock at its sample's time, not now: a sample that reached
+        # this process late (a loaded machine) would otherwise bend the cycle through the angle the
+        # joint had then, at the phase it has now (knee: ~0.04 rad per 10 ms of delay).
+        measured_phase = (phase - (t_ns - track.state_t_ns) / 1e9 / period) % 1.0
         # Starting from rest, the held pose is not a point of the gait: a cycle anchored to it would
         # carry the pose's offset into every following cycle. Likewise, after a speed or profile
         # change, the old gait's position is not a point of the new one: forced through it, the new
@@ -350,8 +354,10 @@ class TrajectoryCore:
         # (and any a period change regenerates meanwhile) anchor to the population's gait at the
         # clock's phase; the blend from what was commanded connects them. At the wrap the joints are
         # on the new gait, and cycles anchor where the joints are again.
-        anchor = self._gait_angle(joint, speed, phase) if self.legs[leg].gait_anchor else current
-        x = make_inputs(*self.profile, speed, phase, anchor)
+        if self.legs[leg].gait_anchor:
+            x = make_inputs(*self.profile, speed, phase, self._gait_angle(joint, speed, phase))
+        else:
+            x = make_inputs(*self.profile, speed, measured_phase, current)
         result = self.model.generate(joint, x, period)
         self.counters["generated"] += 1
         self.counters["repaired"] += result.repaired
