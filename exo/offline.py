@@ -42,6 +42,8 @@ import msgspec
 import numpy as np
 from tqdm import tqdm
 
+from bridge_can import protocol
+from bridge_can.offline import OfflineBridge, one_per_frame, to_can
 from exo import registry
 from recorder.reader import ScanResult, SeqCheck, metadata_dict, scan, wall_minus_monotonic_ns
 from recorder.recorder import model_versions
@@ -439,9 +441,11 @@ def recorded_config(meta: dict[str, dict[str, str]], local: Config) -> tuple[Con
 
 
 def rerun(cfg: Config, files: Sequence[str | Path], model_dir: Path, out_path: Path,
-          cores: Sequence[ServiceCore] | None = None, progress: bool = True) -> OfflineResult:
+          cores: Sequence[ServiceCore] | None = None, progress: bool = True, with_bridge: bool = True,
+          ) -> OfflineResult:
     """Re-run `cores` (default: the three services on `model_dir`, configured as the recording was)
-    on the recording `files`."""
+    on the recording `files`; and, `with_bridge` where the recording has the frames the live bridge
+    received, the bridge's core on them and on the recorded setpoints (`bridge_pass`)."""
     started = time.perf_counter()
     recorded, offset, found = load_inputs(files)
     if not recorded:
@@ -454,7 +458,7 @@ def rerun(cfg: Config, files: Sequence[str | Path], model_dir: Path, out_path: P
     for key in {r.key for r in recorded}:
         consumed[key] = any(matches(p, key) for c in cores for p in c.inputs)
     times = delivery_times(recorded, names)
-    spans = live_spans(recorded, names)
+    spans = live_spans(recorded, names | {OfflineBridge.name})
     stalls = live_stalls(recorded, names)
     inputs = sorted(((t, r.key, r.msg) for t, r in zip(times, recorded, strict=True)
                      if r.msg is not None and r.msg.source not in names and consumed[r.key]),
@@ -476,18 +480,98 @@ def rerun(cfg: Config, files: Sequence[str | Path], model_dir: Path, out_path: P
     writer = RecordingWriter(out_path, one_file, meta_out, [], clock=lambda: (first_t + offset, first_t))
     writer.open_next()
     new_outputs: dict[str, list[tuple[int, Message]]] = collections.defaultdict(list)
+    bridge_outputs: dict[str, list[tuple[int, Message]]] = collections.defaultdict(list)
+    passes = [run_cores(cores, inputs, progress=progress, spans=spans, stalls=stalls)]
+    bridge = bridge_pass(run_cfg, recorded, meta, spans) if with_bridge else None
+    if bridge is not None:
+        bridge_core, bridge_inputs = bridge
+        passes.append(run_cores([bridge_core], bridge_inputs, spans=spans))
+        inputs += bridge_inputs
     n_out = 0
-    for t_ns, _core, key, msg, payload in run_cores(cores, inputs, progress=progress, spans=spans, stalls=stalls):
+    for t_ns, core, key, msg, payload in heapq.merge(*passes, key=lambda output: output[0]):
         writer.write(t_ns + offset, key, payload)
-        new_outputs[key].append((t_ns, msg))
+        (bridge_outputs if core == OfflineBridge.name else new_outputs)[key].append((t_ns, msg))
         n_out += 1
     writer.close()
+    comparisons = compare(recorded_outputs, new_outputs)
+    if bridge is not None:
+        comparisons += compare_bridge(recorded, bridge_outputs)
     return OfflineResult(
         out_path=out_path, inputs=len(inputs), outputs=n_out,
         recorded_s=(recorded[-1].t_ns - recorded[0].t_ns) / 1e9, wall_s=time.perf_counter() - started,
-        cores=[c.name for c in cores], keys=compare(recorded_outputs, new_outputs), pilot=pilot,
-        config_source=config_source,
+        cores=[c.name for c in cores] + ([OfflineBridge.name] if bridge is not None else []), keys=comparisons,
+        pilot=pilot, config_source=config_source,
     )
+
+
+def bridge_pass(cfg: Config, recorded: list[Recorded], meta: dict[str, dict[str, str]],
+                spans: dict[str, tuple[int, int, int]]) -> tuple[OfflineBridge, list[tuple[int, str, Message]]] | None:
+    """The bridge core and its inputs, where the recording has the live bridge's received frames:
+    each frame at the time the bridge saw it; setpoints and commands at their `stamp_ns`."""
+    if OfflineBridge.name not in spans:
+        return None
+    inputs: list[tuple[int, str, Message]] = []
+    for r in recorded:
+        m = r.msg
+        if m is None:
+            continue
+        if r.key == keys.CAN_RX and m.source == OfflineBridge.name:
+            inputs += one_per_frame(r.t_ns, r.key, m)
+        elif matches(keys.ALL_JOINT_SETPOINTS, r.key) or r.key == keys.PILOT_COMMAND:
+            inputs.append((m.stamp_ns, r.key, m))
+    if not any(k == keys.CAN_RX for _t, k, _m in inputs):
+        return None
+
+    inputs.sort(key=lambda item: item[0])
+    offsets = {lj: math.radians(float(meta.get("calibration", {}).get(f"{lj[0]}_{lj[1]}", 0.0)))
+               for lj in keys.ALL_JOINTS}
+    return OfflineBridge(cfg, spans[OfflineBridge.name][0], offsets), inputs
+
+
+def _setpoint_frames(batches: list[tuple[int, Message]]) -> dict[int, list[tuple[int, float, str]]]:
+    """Per node, (t_ns, position, mode) of every setpoint frame in `exo/can/tx` batches."""
+    out: dict[int, list[tuple[int, float, str]]] = collections.defaultdict(list)
+    for _t, batch in batches:
+        for f in batch.frames:  # type: ignore[attr-defined]
+            found = protocol.classify(f.arbitration_id)
+            if found is None or found[0] is not protocol.FrameKind.SETPOINT:
+                continue
+            frame = protocol.decode(to_can(f))
+            out[frame.node].append((f.t_ns, frame.signals["position"], protocol.MODE_NAMES[int(frame.signals["mode"])]))
+    return out
+
+
+def compare_bridge(recorded: list[Recorded], new: dict[str, list[tuple[int, Message]]]) -> list[KeyComparison]:
+    """The re-run bridge against the live one: setpoint frames (count), and for each tracking frame
+    the first recorded frame of its node sent at or after it: the share equal in mode and within the
+    encoding's resolution in position, and the RMS position difference; faults raised (count)."""
+    live_tx = [(r.t_ns, r.msg) for r in recorded if r.key == keys.CAN_TX and r.msg is not None]
+    live_faults = [r for r in recorded if r.key == keys.FAULT and r.msg is not None
+                   and r.msg.source == OfflineBridge.name and getattr(r.msg, "active", False)]
+    ours, theirs = _setpoint_frames(new.get(keys.CAN_TX, [])), _setpoint_frames(live_tx)
+    item = KeyComparison(f"{keys.CAN_TX} setpoint frames", sum(map(len, theirs.values())), sum(map(len, ours.values())))
+    diffs, same_mode = [], []
+    for node, frames in ours.items():
+        live = theirs.get(node)
+        if not live:
+            continue
+        # The live frame of the same setpoint is the first one sent at or after its stamp (the time
+        # the re-run sent it): the live bridge sent it on arrival.
+        t_live = np.array([t for t, _p, _m in live], dtype=np.int64)
+        t_ours = np.array([t for t, _p, _m in frames], dtype=np.int64)
+        idx = np.minimum(np.searchsorted(t_live, t_ours, side="left"), len(live) - 1)
+        # Scored: the frames of setpoints (the inputs are the same). A watchdog's hold repeats the
+        # position latched when the hold began, from whichever state frame the live bridge had read.
+        tracked = [k for k, f in enumerate(frames) if f[2] == "track"]
+        diffs += [frames[k][1] - live[idx[k]][1] for k in tracked]
+        same_mode += [live[idx[k]][2] == "track" for k in tracked]
+    if diffs:
+        d = np.abs(np.array(diffs))
+        item.metric, item.scored = "RMS position of tracking frames (rad)", len(d)
+        item.difference = float(np.sqrt(np.mean(d**2)))
+        item.agreement = float(np.mean((d <= protocol.POSITION_RESOLUTION_RAD + 1e-12) & np.array(same_mode)))
+    new_faults = [m for _t, m in new.get(keys.FAULT, []) if getattr(m, "active", False)]
+    return [item, KeyComparison(f"{keys.FAULT} (bridge, raised)", len(live_faults), len(new_faults))]
 
 
 def model_versions_in(cfg: Config, model_dir: Path) -> dict[str, str]:

@@ -97,6 +97,21 @@ def pilot_metadata(cfg: Config) -> dict[str, str]:
     return {k: str(v) for k, v in profile.items()} | {"source": source}
 
 
+def calibration_metadata(cfg: Config) -> dict[str, str]:
+    """The encoders' zero offsets (deg, `leg_joint`) the bridge applies, as the state file held them when
+    recording began (the bridge reads them at its start); empty without a usable calibration."""
+    from shared.pilot_state import PilotStateError, read_calibration
+
+    try:
+        calibration = read_calibration(cfg)
+    except PilotStateError:
+        return {}
+    if calibration is None:
+        return {}
+    return {k: str(v) for k, v in calibration["zero_offset_deg"].items()} | {
+        "source": str(calibration["source"]), "calibrated_at": str(calibration["calibrated_at"])}
+
+
 def recording_metadata(cfg: Config) -> dict[str, dict[str, str]]:
     return {
         "software": {"name": "exo-hlc", "version": shared.__version__, "git_commit": git_commit()},
@@ -104,6 +119,7 @@ def recording_metadata(cfg: Config) -> dict[str, dict[str, str]]:
                    "sources": ", ".join(cfg.source_files)},
         "models": model_versions(cfg),
         "pilot": pilot_metadata(cfg),
+        "calibration": calibration_metadata(cfg),
     }
 
 

@@ -333,7 +333,7 @@ def test_virtual_nan_setpoint_and_bus_failure_reconnect(router, cfg, overrides):
         nan = JointSetpoint(stamp_ns=now_ns(), source="t", seq=0, leg="left", joint="hip_flexion",
                             position_rad=math.nan, velocity_rad_s=0.0)
         bridge.on_setpoint(nan, keys.joint_setpoint("left", "hip_flexion"))
-        assert bridge.node.counters["rejected"] == 1
+        assert bridge.core.counters["rejected"] == 1
         assert wait_for(lambda: rig.faults("setpoint_nonfinite"))
         assert "track" not in modes(rig.observer.of(FrameKind.SETPOINT, {node}, since=t0))
         bridge.bus.shutdown()  # the interface goes away under the bridge

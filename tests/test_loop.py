@@ -32,6 +32,10 @@ PHASE_GAP_PP = 1.0  # online vs offline phase error, percentage points: issue 7'
 OFFLINE_PHASE_MAE_CYCLES = 0.01
 OFFLINE_SETPOINT_RMS_RAD = 0.05
 OFFLINE_AGREEMENT = 0.95
+# The bridge's re-run (issue 21): setpoint frames within 2 % in count, and equal to the recorded frame
+# nearest in time (position within the encoding's resolution, same mode) for 95 % of them.
+OFFLINE_TX_COUNT = 0.02
+OFFLINE_TX_AGREEMENT = 0.95
 
 
 def udp_port() -> int:
@@ -156,6 +160,10 @@ def offline_rerun_reproduces_the_run(rec, cfg, tmp_path) -> None:
         assert k.scored >= 0.5 * k.rerun and k.difference <= tolerance, k
         checked += 1
     assert checked == 8  # two legs' phases, six joints' setpoints
+    # The bridge core re-run on the recorded frames and setpoints sends what the live bridge sent.
+    (tx,) = [k for k in result.keys if k.key.startswith(keys.CAN_TX)]
+    assert abs(tx.rerun - tx.recorded) <= OFFLINE_TX_COUNT * tx.recorded, tx
+    assert tx.agreement >= OFFLINE_TX_AGREEMENT, tx
 
 
 def online_vs_offline_phase(recorded, cfg) -> None:

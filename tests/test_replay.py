@@ -12,6 +12,7 @@ import math
 import signal
 import time
 
+import can
 import msgspec
 import pytest
 from conftest import run_exo, set_args, wait_for
@@ -432,3 +433,47 @@ def test_exo_replay_offline_without_models_says_why(overrides, cfg, tmp_path):
     assert done.returncode == 2
     assert "exo replay --offline:" in done.stderr and ("missing" in done.stderr or "not available" in done.stderr)
     assert "Traceback" not in done.stderr and not (tmp_path / "new.mcap").exists()
+
+
+def test_offline_rerun_reruns_the_bridge_on_the_recorded_frames_with_the_recorded_calibration(cfg, tmp_path):
+    """Issue 21: the bridge core re-runs on a recording's received frames and setpoints: it sends the
+    setpoint frames (model angle + the recorded calibration's offset, on the encoders' bus) and
+    publishes the states (encoder − offset), as the live bridge did."""
+    from bridge_can import protocol
+    from bridge_can.offline import raw
+    from exo.offline import rerun
+    from recorder.writer import RecordingWriter
+    from shared.messages import CanFrames, JointSetpoint, encode
+
+    mono0, offset_wall = 10_000_000_000, 1_700_000_000_000_000_000
+    knee = ("left", "knee_flexion")
+    meta = {"calibration": {"left_knee_flexion": "2.0", "source": "test", "calibrated_at": "now"}}
+    path = tmp_path / "run.mcap"
+    writer = RecordingWriter(path, cfg.record, meta, [], clock=lambda: (mono0 + offset_wall, mono0))
+    writer.open_next()
+    encoder = 0.5
+    for i in range(200):  # 1 s: state frames at 200 Hz, batched per 10 ms as the bridge records them
+        t = mono0 + i * 5_000_000
+        frames = [raw(protocol.encode_state(cfg.limits(j).node_id(leg), encoder, 0.0, 0, i % 16), t)
+                  for leg, j in keys.ALL_JOINTS]
+        batch = CanFrames(stamp_ns=t, source="bridge", seq=i, frames=frames)
+        writer.write(t + 1_000_000 + offset_wall, keys.CAN_RX, encode(batch))
+        sp = JointSetpoint(stamp_ns=t + 2_000_000, source="trajectory", seq=i, leg=knee[0], joint=knee[1],
+                           position_rad=encoder - math.radians(2.0), velocity_rad_s=0.0)
+        writer.write(t + 3_000_000 + offset_wall, keys.joint_setpoint(*knee), encode(sp))
+    writer.close()
+    result = rerun(cfg, [path], tmp_path, tmp_path / "new.mcap", cores=[FakePhase()], progress=False)
+    assert "bridge" in result.cores
+    messages, _ = read_all(tmp_path / "new.mcap")
+    states = [json.loads(m.data) for m in messages if m.key == keys.joint_state(*knee)]
+    assert len(states) >= 190
+    assert all(abs(s["position_rad"] - (encoder - math.radians(2.0))) < 2e-4 for s in states)
+    node = cfg.limits(knee[1]).node_id(knee[0])
+    sent = [f for m in messages if m.key == keys.CAN_TX for f in json.loads(m.data)["frames"]
+            if protocol.classify(f["arbitration_id"]) == (protocol.FrameKind.SETPOINT, node)]
+    tracking = [protocol.decode(can.Message(arbitration_id=f["arbitration_id"], data=bytes.fromhex(f["data_hex"]),
+                                                  is_extended_id=False))
+                for f in sent]
+    tracking = [f.signals["position"] for f in tracking if protocol.MODE_NAMES[int(f.signals["mode"])] == "track"]
+    assert len(tracking) >= 150, len(sent)
+    assert all(abs(p - encoder) < 2e-4 for p in tracking), "the model angle + offset, on the bus"

@@ -1,0 +1,83 @@
+"""The bridge core in the `ServiceCore` shape, for `exo replay --offline`: recorded frames
+(`exo/can/rx`, one frame per input at the time the bridge saw it), setpoints and commands in, the
+frames it sends (`exo/can/tx`, batched per watchdog tick as the live bridge records them), joint
+states and faults out. Every frame is taken as sent: the bus here is the recording."""
+
+from __future__ import annotations
+
+from collections.abc import Iterable, Iterator
+from typing import Any
+
+import can
+import msgspec
+
+from bridge_can import protocol
+from bridge_can.core import WATCHDOG_HZ, Action, BridgeCore, Publish, Report, Send
+from shared import keys
+from shared.config import Config
+from shared.keys import JointName, Leg
+from shared.messages import CanFrames, JointSetpoint, Message, RawCanFrame, WalkCommand
+
+Output = tuple[str, dict[str, Any]]
+
+
+def to_can(frame: RawCanFrame) -> can.Message:
+    return can.Message(arbitration_id=frame.arbitration_id, data=bytes.fromhex(frame.data_hex), dlc=frame.dlc,
+                       is_extended_id=frame.is_extended, is_error_frame=frame.is_error, timestamp=frame.t_ns / 1e9)
+
+
+def raw(msg: can.Message, t_ns: int) -> RawCanFrame:
+    return RawCanFrame(t_ns=t_ns, arbitration_id=msg.arbitration_id, data_hex=bytes(msg.data).hex(), dlc=msg.dlc,
+                       is_extended=msg.is_extended_id, is_error=msg.is_error_frame,
+                       name=protocol.frame_name(msg.arbitration_id))
+
+
+def one_per_frame(t_ns: int, key: str, msg: Message) -> Iterator[tuple[int, str, Message]]:
+    """A recorded `exo/can/rx` batch as one input per frame, at the time the bridge saw it."""
+    assert isinstance(msg, CanFrames)
+    for frame in msg.frames:
+        yield frame.t_ns, key, msgspec.structs.replace(msg, frames=[frame], dropped=0)
+
+
+class OfflineBridge:
+    name = "bridge"
+    inputs = (keys.CAN_RX, keys.ALL_JOINT_SETPOINTS, keys.PILOT_COMMAND)
+    tick_hz = WATCHDOG_HZ
+
+    def __init__(self, cfg: Config, started_ns: int,
+                 offsets_rad: dict[tuple[Leg, JointName], float] | None = None) -> None:
+        self.core = BridgeCore(cfg, started_ns, offsets_rad)
+        self._tx: list[RawCanFrame] = []
+
+    def handle(self, key: str, msg: Message, t_ns: int) -> list[Output]:
+        if isinstance(msg, CanFrames):
+            return [o for frame in msg.frames for o in self._outputs(self.core.on_frame(to_can(frame), t_ns)[0], t_ns)]
+        if isinstance(msg, JointSetpoint):
+            return self._outputs(self.core.on_setpoint(msg, key, t_ns), t_ns)
+        if isinstance(msg, WalkCommand):
+            return self._outputs(self.core.on_command(msg, t_ns), t_ns)
+        return []
+
+    def tick(self, t_ns: int) -> list[Output]:
+        out = self._outputs(self.core.tick(t_ns), t_ns)
+        if self._tx:
+            out.append((keys.CAN_TX, {"frames": self._tx, "dropped": 0}))
+            self._tx = []
+        return out
+
+    def _outputs(self, actions: Iterable[Action], t_ns: int) -> list[Output]:
+        out: list[Output] = []
+        for action in actions:
+            if isinstance(action, Send):
+                self.core.sent(action, t_ns)
+                self._tx.append(raw(action.frame, t_ns))
+            elif isinstance(action, Publish):  # a joint state, stamped with its frame's arrival: now
+                out.append((action.key, {k: v for k, v in action.fields.items() if k != "stamp_ns"}))
+            elif isinstance(action, Report):
+                out.append((keys.FAULT, {"service": self.name, "code": action.code, "severity": action.severity,
+                                         "message": action.message, "active": action.active, "leg": action.leg,
+                                         "joint": action.joint}))
+        return out
+
+    def health(self) -> dict[str, Any]:
+        return self.core.health()
