@@ -48,7 +48,7 @@ SETPOINT_REASONS = {NONFINITE: ("setpoint_nonfinite", "rejected"), STALE: ("setp
                     CLAMPED: ("setpoint_clamped", "clamped"), STEP_LIMITED: ("setpoint_step_limited", "step_limited")}
 
 
-@dataclass(frozen=True)
+@dataclass(slots=True)
 class Send:
     """A frame for the bus. `kind`: "setpoint", "hold" (a setpoint frame of a hold) or "stop"."""
 
@@ -59,13 +59,13 @@ class Send:
     input_stamp_ns: int | None = None  # the joint sample behind a tracked setpoint (end-to-end latency)
 
 
-@dataclass(frozen=True)
+@dataclass(slots=True)
 class Publish:
     key: str
     fields: dict[str, Any]
 
 
-@dataclass(frozen=True)
+@dataclass(slots=True)
 class Report:
     """A fault raised (`active`) or cleared, as `Node.fault` publishes it."""
 
