@@ -53,10 +53,10 @@ def bench_bridge(seconds: float = 60.0, can: str | None = None,
     base = load_config(environ={})
     overrides: dict[str, Any] = {
         "zenoh.router_listen": [endpoint], "zenoh.connect": [endpoint], "rates.health_hz": 2.0,
-        **can_overrides(can or "udp_multicast", base.can), **(settings or {}),
+        **can_overrides(can or "udp_multicast", base.sim.udp_channel), **(settings or {}),
     }
     if overrides["can.interface"] == "udp_multicast":
-        overrides["can.udp_port"] = _free_port(socket.AF_INET6, socket.SOCK_DGRAM)
+        overrides["can.options.port"] = _free_port(socket.AF_INET6, socket.SOCK_DGRAM)
     cfg = load_config(overrides=overrides, environ={})
     exo = [sys.executable, "-m", "exo", *_set_args(overrides), "--log-level", "WARNING"]
     health: dict[str, Health] = {}

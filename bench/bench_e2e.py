@@ -60,7 +60,7 @@ def _bench_e2e(seconds: float, warmup_s: float, live_client: bool, extra: dict[s
     endpoint = f"tcp/127.0.0.1:{port}"
     overrides: dict[str, Any] = {
         "zenoh.router_listen": [endpoint], "zenoh.connect": [endpoint], "rates.health_hz": 2.0,
-        "can.udp_port": _free_port(socket.AF_INET6, socket.SOCK_DGRAM), "live.port": _free_port(), **extra,
+        "can.options.port": _free_port(socket.AF_INET6, socket.SOCK_DGRAM), "live.port": _free_port(), **extra,
     }
     cfg = load_config(overrides=overrides, environ={})
     cmd = [sys.executable, "-m", "exo", *_set_args(overrides), "up", "--sim", "--no-record",

@@ -60,7 +60,7 @@ def bench_estop(runs: int = 50) -> dict[str, Any]:
     port = _free_port()
     endpoint = f"tcp/127.0.0.1:{port}"
     overrides: dict[str, Any] = {"zenoh.router_listen": [endpoint], "zenoh.connect": [endpoint],
-                                 "can.udp_port": _free_port(socket.AF_INET6, socket.SOCK_DGRAM),
+                                 "can.options.port": _free_port(socket.AF_INET6, socket.SOCK_DGRAM),
                                  "live.port": _free_port()}
     cfg = load_config(overrides=overrides, environ={})
     exo = [sys.executable, "-m", "exo", *_set_args(overrides)]
@@ -70,7 +70,7 @@ def bench_estop(runs: int = 50) -> dict[str, Any]:
     try:
         _wait_until_up(up, _realtime_processes(cfg))
         can_cfg = load_config(overrides={**overrides, "can.interface": "udp_multicast",
-                                         "can.channel": cfg.can.udp_channel}, environ={}).can
+                                         "can.channel": cfg.sim.udp_channel}, environ={}).can
         bus = open_bus(can_cfg)
         notifier = can.Notifier(bus, [tap], timeout=0.1)
         try:

@@ -98,7 +98,7 @@ def bench_soak(minutes: float, busy_core: bool = True, out_dir: Path | None = No
     endpoint = f"tcp/127.0.0.1:{port}"
     overrides: dict[str, Any] = {"zenoh.router_listen": [endpoint], "zenoh.connect": [endpoint],
                                  "rates.health_hz": 1.0,
-                                 "can.udp_port": _free_port(socket.AF_INET6, socket.SOCK_DGRAM),
+                                 "can.options.port": _free_port(socket.AF_INET6, socket.SOCK_DGRAM),
                                  "live.port": _free_port()}
     work = Path(out_dir or tempfile.mkdtemp(prefix="exo-soak-"))
     work.mkdir(parents=True, exist_ok=True)

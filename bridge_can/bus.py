@@ -10,19 +10,27 @@ from typing import Any
 import can
 
 from shared.config import CanConfig, ConfigError
+from shared.log import get_logger
+
+_log = get_logger("can")
+
+
+# Interfaces that take no bitrate: socketcan's is set with `ip link` (checked by `exo systemd check`).
+NO_BITRATE = ("virtual", "socketcan", "udp_multicast")
 
 
 def bus_kwargs(can_cfg: CanConfig) -> dict[str, Any]:
+    """`can.Bus` arguments: interface, channel, the bitrate where the interface takes one, and the
+    `[can.options]` table as it is (an option there wins)."""
     kwargs: dict[str, Any] = {"interface": can_cfg.interface, "channel": can_cfg.channel}
-    if can_cfg.interface == "udp_multicast":
-        kwargs["port"] = can_cfg.udp_port  # a private port per test run keeps parallel runs apart
-    elif can_cfg.interface not in ("virtual", "socketcan"):
-        kwargs["bitrate"] = can_cfg.bitrate  # socketcan's bitrate is set with `ip link`, not here
-    return kwargs
+    if can_cfg.interface not in NO_BITRATE:
+        kwargs["bitrate"] = can_cfg.bitrate
+    return {**kwargs, **can_cfg.options}
 
 
-def can_overrides(spec: str, can_cfg: CanConfig) -> dict[str, Any]:
-    """`--can INTERFACE[:CHANNEL]` (socketcan:vcan0, socketcan:can0, udp_multicast) as config overrides."""
+def can_overrides(spec: str, udp_channel: str) -> dict[str, Any]:
+    """`--can INTERFACE[:CHANNEL]` (socketcan:vcan0, socketcan:can0, udp_multicast) as config overrides;
+    udp_multicast without a channel takes `udp_channel` (the simulator's, `sim.udp_channel`)."""
     interface, _, channel = spec.partition(":")
     interface, channel = interface.strip(), channel.strip()
     if not interface:
@@ -30,7 +38,7 @@ def can_overrides(spec: str, can_cfg: CanConfig) -> dict[str, Any]:
     if not channel:
         if interface != "udp_multicast":
             raise ConfigError(f"--can {spec!r}: name the channel, e.g. {interface}:vcan0")
-        channel = can_cfg.udp_channel
+        channel = udp_channel
     return {"can.interface": interface, "can.channel": channel}
 
 
@@ -74,8 +82,12 @@ def tx_queue_full(exc: BaseException) -> bool:
 
 
 def _enlarge_receive_buffer(bus: can.BusABC) -> None:
+    """python-can has no option for it: its socket (socketcan's public `socket`; udp_multicast's
+    private one) gets the larger buffer where found, and a warning where it cannot."""
     sock = getattr(bus, "socket", None) or getattr(getattr(bus, "_multicast", None), "_socket", None)
     if sock is None:
+        _log.warning("receive buffer left as it is: no socket found on this python-can bus",
+                     bus=type(bus).__name__)
         return
     for option in (getattr(socket, "SO_RCVBUFFORCE", None), socket.SO_RCVBUF):  # FORCE needs CAP_NET_ADMIN
         if option is None:
@@ -85,3 +97,4 @@ def _enlarge_receive_buffer(bus: can.BusABC) -> None:
             return
         except OSError:
             continue
+    _log.warning("receive buffer left as it is: the socket refused a larger one", bytes=UDP_RCVBUF_BYTES)

@@ -9,7 +9,6 @@ from collections.abc import Iterable, Iterator
 from typing import Any
 
 import can
-import msgspec
 
 from bridge_can import protocol
 from bridge_can.core import WATCHDOG_HZ, Action, BridgeCore, Publish, Report, Send
@@ -17,8 +16,7 @@ from shared import keys
 from shared.config import Config
 from shared.keys import JointName, Leg
 from shared.messages import CanFrames, JointSetpoint, Message, RawCanFrame, WalkCommand
-
-Output = tuple[str, dict[str, Any]]
+from shared.service import Output
 
 
 def to_can(frame: RawCanFrame) -> can.Message:
@@ -32,11 +30,11 @@ def raw(msg: can.Message, t_ns: int) -> RawCanFrame:
                        name=protocol.frame_name(msg.arbitration_id))
 
 
-def one_per_frame(t_ns: int, key: str, msg: Message) -> Iterator[tuple[int, str, Message]]:
+def one_per_frame(key: str, msg: Message) -> Iterator[tuple[int, str, RawCanFrame]]:
     """A recorded `exo/can/rx` batch as one input per frame, at the time the bridge saw it."""
     assert isinstance(msg, CanFrames)
     for frame in msg.frames:
-        yield frame.t_ns, key, msgspec.structs.replace(msg, frames=[frame], dropped=0)
+        yield frame.t_ns, key, frame
 
 
 class OfflineBridge:
@@ -49,7 +47,9 @@ class OfflineBridge:
         self.core = BridgeCore(cfg, started_ns, offsets_rad)
         self._tx: list[RawCanFrame] = []
 
-    def handle(self, key: str, msg: Message, t_ns: int) -> list[Output]:
+    def handle(self, key: str, msg: Message | RawCanFrame, t_ns: int) -> list[Output]:
+        if isinstance(msg, RawCanFrame):  # one frame of `exo/can/rx` (`one_per_frame`)
+            return self._outputs(self.core.on_frame(to_can(msg), t_ns)[0], t_ns)
         if isinstance(msg, CanFrames):
             return [o for frame in msg.frames for o in self._outputs(self.core.on_frame(to_can(frame), t_ns)[0], t_ns)]
         if isinstance(msg, JointSetpoint):

@@ -418,7 +418,9 @@ def recorded_config(meta: dict[str, dict[str, str]], local: Config) -> tuple[Con
     if text:
         try:
             stored = msgspec.json.decode(text)
-            merged = {**raw, **{k: ({**raw[k], **v} if isinstance(v, dict) and isinstance(raw.get(k), dict) else v)
+            # Keys renamed or dropped since the recording (e.g. can.udp_port) are left out, not fatal.
+            merged = {**raw, **{k: ({**raw[k], **{kk: vv for kk, vv in v.items() if kk in raw[k] or k == "joints"}}
+                                    if isinstance(v, dict) and isinstance(raw.get(k), dict) else v)
                                 for k, v in stored.items() if k in raw}}
             cfg = msgspec.convert(merged, Config, strict=False)
             raw, source = msgspec.to_builtins(cfg), "the recording's"
@@ -516,7 +518,7 @@ def bridge_pass(cfg: Config, recorded: list[Recorded], meta: dict[str, dict[str,
         if m is None:
             continue
         if r.key == keys.CAN_RX and m.source == OfflineBridge.name:
-            inputs += one_per_frame(r.t_ns, r.key, m)
+            inputs += one_per_frame(r.key, m)  # type: ignore[arg-type]
         elif matches(keys.ALL_JOINT_SETPOINTS, r.key) or r.key == keys.PILOT_COMMAND:
             inputs.append((m.stamp_ns, r.key, m))
     if not any(k == keys.CAN_RX for _t, k, _m in inputs):

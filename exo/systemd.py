@@ -233,6 +233,7 @@ channel = {v(cfg.can.channel)}
 # SET: the bus bitrate. SocketCAN takes it from the link (`ip link` / systemd-networkd), not from
 # here; `exo systemd check` compares the two.
 bitrate = {v(cfg.can.bitrate)}
+# [can.options]: passed to python-can's Bus as they are (e.g. fd = true, data_bitrate = 2000000).
 
 [models]
 # The models the services load; update them by copying new ones here (docs/deploy.md).

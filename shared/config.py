@@ -93,8 +93,9 @@ class CanConfig(_Section):
     interface: str
     channel: str
     bitrate: int
-    udp_channel: str
-    udp_port: int = 43113
+    # Passed to `can.Bus` as they are: the interface's own options (CAN FD's `fd`, `data_bitrate`,
+    # udp_multicast's `port`, a vendor adapter's settings) need no code here.
+    options: dict[str, Any] = {}
 
 
 class JointLimits(_Section):
@@ -137,6 +138,9 @@ class DataConfig(_Section):
 
 
 class SimConfig(_Section):
+    # The bus of `exo up --sim` (separate processes cannot share python-can's in-process `virtual`):
+    # udp_multicast on an interface-local IPv6 group (ff11::/16), so traffic never leaves the host.
+    udp_channel: str
     mode: Literal["replay", "track"]
     subject: str
     speed_m_s: float
@@ -222,11 +226,15 @@ def default_config_text() -> str:
     return resources.files("shared").joinpath("default_config.toml").read_text()
 
 
+# Tables whose keys are the user's (joint types; the CAN interface's own options), not this schema's.
+OPEN_TABLES = ("joints.", "can.options.")
+
+
 def _merge(base: dict[str, Any], override: Mapping[str, Any], path: str = "") -> dict[str, Any]:
     out = dict(base)
     for key, value in override.items():
         where = f"{path}{key}"
-        if key not in base and path.split(".")[0] != "joints":
+        if key not in base and not path.startswith(OPEN_TABLES):
             raise ConfigError(f"unknown config key {where!r}")
         if isinstance(value, Mapping) and isinstance(base.get(key), dict):
             out[key] = _merge(base[key], value, f"{where}.")

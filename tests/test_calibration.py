@@ -379,7 +379,7 @@ def test_calibrate_live_then_the_restarted_bridge_puts_the_loop_in_the_models_co
     in the encoders', and no joint moves at the change of frame. Then walking refuses a calibration, and
     the recording gives the same offsets."""
     cfg = load_config(overrides=overrides, environ={})
-    argv = set_args({**overrides, "can.udp_port": free_udp_port(),
+    argv = set_args({**overrides, "can.options.port": free_udp_port(),
                      **{f"sim.zero_offset_deg.{name}": offset for name, offset in OFFSETS_DEG.items()}})
     rec = tmp_path / "loop.mcap"
     up, log = _up(argv, rec)

@@ -29,7 +29,7 @@ REST_DEG_S = 3.0  # a joint "at rest": encoder noise, quantisation and the drive
 
 
 def test_walk_from_standing_and_back_in_the_closed_loop(overrides, tmp_path):
-    argv = set_args({**overrides, "can.udp_port": free_udp_port()})
+    argv = set_args({**overrides, "can.options.port": free_udp_port()})
     rec = tmp_path / "closed.mcap"
     up = subprocess.Popen(exo_cmd(*argv, "up", "--sim", "--sim-mode", "track", "--no-announce", "--record", str(rec)),
                           stderr=subprocess.PIPE, text=True)

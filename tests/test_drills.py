@@ -117,10 +117,10 @@ class Walk:
     """The system under test: `exo up` as a child, PCBs + pilot + drill tools in this process."""
 
     def __init__(self, tmp: Path) -> None:
-        udp_channel = load_config(environ={}).can.udp_channel
+        udp_channel = load_config(environ={}).sim.udp_channel
         self.overrides = {**overrides_for_port(free_port()), "record.dir": str(tmp / "rec"),
                           "pilot.state_file": str(tmp / "pilot.toml"), "can.interface": "udp_multicast",
-                          "can.channel": udp_channel, "can.udp_port": free_udp_port()}
+                          "can.channel": udp_channel, "can.options.port": free_udp_port()}
         self.cfg = load_config(overrides=self.overrides, environ={})
         self.record = tmp / "walk.mcap"
         self.log_lines: list[str] = []

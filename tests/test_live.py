@@ -149,7 +149,7 @@ def _down(up: subprocess.Popen, log: StderrLog) -> str:
 
 @pytest.mark.slow
 def test_up_sim_serves_every_key_and_survives_a_killed_server(overrides):
-    overrides = {**overrides, "can.udp_port": free_udp_port(), "rates.health_hz": 4.0}
+    overrides = {**overrides, "can.options.port": free_udp_port(), "rates.health_hz": 4.0}
     url = f"ws://127.0.0.1:{overrides['live.port']}"
     up, log = _up(overrides)
     try:
@@ -240,7 +240,7 @@ class _SetpointLatency:
 
 @pytest.mark.slow
 def test_a_stalled_client_neither_slows_the_loop_nor_grows_the_server(overrides):
-    overrides = {**overrides, "can.udp_port": free_udp_port(), "rates.health_hz": 4.0}
+    overrides = {**overrides, "can.options.port": free_udp_port(), "rates.health_hz": 4.0}
     url = f"ws://127.0.0.1:{overrides['live.port']}"
     up, log = _up(overrides)
     stalled = None

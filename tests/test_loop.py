@@ -46,7 +46,7 @@ def udp_port() -> int:
 
 @pytest.fixture
 def loop_overrides(overrides):
-    return {**overrides, "can.udp_port": udp_port()}
+    return {**overrides, "can.options.port": udp_port()}
 
 
 def by_key(messages) -> dict[str, list[dict]]:

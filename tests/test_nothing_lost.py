@@ -40,7 +40,7 @@ def _seqs(paths: list[Path], key: str) -> list[int]:
 @pytest.mark.slow
 def test_killed_recorder_leaves_no_gap_in_the_joint_streams_of_exo_up(overrides, tmp_path):
     # A horizon above the restart time on a loaded 2-core machine (measured 1-13 s).
-    overrides = {**overrides, "can.udp_port": free_udp_port(), "live.enabled": False, "record.cache_s": 20.0}
+    overrides = {**overrides, "can.options.port": free_udp_port(), "live.enabled": False, "record.cache_s": 20.0}
     out = tmp_path / "walk.mcap"
     up = subprocess.Popen(exo_cmd(*set_args(overrides), "up", "--sim", "--record", str(out)),
                           stderr=subprocess.PIPE, text=True)

@@ -30,7 +30,7 @@ def _status(argv) -> tuple[int, dict]:
 
 @needs_data(SCHREIBER)
 def test_commands_stick_estop_latches_and_nothing_walks_without_a_walk_command(overrides, tmp_path):
-    overrides = {**overrides, "can.udp_port": free_udp_port(), "rates.health_hz": 4.0}
+    overrides = {**overrides, "can.options.port": free_udp_port(), "rates.health_hz": 4.0}
     argv = set_args(overrides)
     out = tmp_path / "day.mcap"
     up = subprocess.Popen(exo_cmd(*argv, "up", "--sim", "--record", str(out)), stderr=subprocess.PIPE, text=True)

@@ -164,7 +164,7 @@ def _status(argv: list[str]) -> dict:
 def test_secure_loop_walks_refuses_an_intruder_and_obeys_the_pilot(certs, overrides, tmp_path):
     from recorder.reader import read_all
 
-    secure = {**_secure(overrides, certs), "can.udp_port": free_udp_port(), "rates.health_hz": 4.0}
+    secure = {**_secure(overrides, certs), "can.options.port": free_udp_port(), "rates.health_hz": 4.0}
     argv = set_args(secure)
     out = tmp_path / "secure.mcap"
     up = subprocess.Popen(exo_cmd(*set_args({k: v for k, v in secure.items() if k != "security.enabled"}),

@@ -44,7 +44,7 @@ def live_frames(cfg: Any, duration_s: float) -> list:
     """Raw frames from exo/can/rx for `duration_s`; CalibrationError where the loop walks or has walked
     (a stand holds the pose it stopped in, which is no upright stance)."""
     from bridge_can.calibration import CalibrationError
-    from exo.commands.pilot import _connect
+    from exo.commands.pilot import connect
     from shared import keys
 
     frames: list = []
@@ -55,7 +55,7 @@ def live_frames(cfg: Any, duration_s: float) -> list:
         with lock:
             frames.extend(msg.frames)
 
-    with _connect(cfg, "calibrate") as node:
+    with connect(cfg, "calibrate") as node:
         for _key, cmd in node.latest(keys.PILOT_COMMAND):
             if cmd.mode == "walk":
                 raise CalibrationError(f"the loop is walking ({keys.PILOT_COMMAND} mode=walk from {cmd.source}): "

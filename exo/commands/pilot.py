@@ -64,7 +64,7 @@ class NoRouterError(ConnectionError):
     pass
 
 
-def _connect(cfg, name: str):
+def connect(cfg, name: str):
     from shared.node import Node
     from shared.zenoh_session import TOOL_CONNECT_TIMEOUT_MS
 
@@ -77,7 +77,7 @@ def _connect(cfg, name: str):
 
 def publish_once(cfg, key: str, fields: dict, wait_s: float) -> bool:
     """Publish one message on `key`; True when a subscriber was matched before sending."""
-    with _connect(cfg, "pilot") as node:
+    with connect(cfg, "pilot") as node:
         pub = node.publisher(key)
         matched = pub.wait_matched(wait_s)
         if not matched:
@@ -157,7 +157,7 @@ def on_the_bus(cfg) -> dict[str, dict] | None:
     from shared import keys
 
     try:
-        node = _connect(cfg, "pilot-show")
+        node = connect(cfg, "pilot-show")
     except NoRouterError:
         return None
     with node:
@@ -243,7 +243,7 @@ def run_console(args: argparse.Namespace) -> int:
 
     cfg = config_from_args(args)
     try:
-        node = _connect(cfg, "pilot")
+        node = connect(cfg, "pilot")
     except NoRouterError as exc:
         print(f"exo pilot console: {exc}", file=sys.stderr)
         return 1

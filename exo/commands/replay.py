@@ -1,5 +1,6 @@
 """`exo replay FILE.mcap`: publish a recording into Zenoh with its original timing, or with
-`--offline` re-run phase, period and trajectory on its inputs and write their outputs to a new file."""
+`--offline` re-run phase, period and trajectory on its inputs, and the bridge on its CAN frames and
+setpoints (unless `--no-bridge`), and write their outputs to a new file."""
 
 from __future__ import annotations
 
@@ -26,6 +27,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--models", metavar="DIR", help="(--offline) model directory (default: the configured one)")
     p.add_argument("--out", metavar="NEW.mcap", help="(--offline) where to write the re-run outputs")
     p.add_argument("--json", metavar="PATH", help="(--offline) also write the comparison summary as JSON")
+    p.add_argument("--no-bridge", action="store_true",
+                   help="(--offline) re-run the models only, not the bridge on the recorded CAN frames (faster)")
     p.set_defaults(func=run)
 
 
@@ -49,7 +52,7 @@ def run(args: argparse.Namespace) -> int:
             boundary.output_file(args.json, "--json")
         models = boundary.input_dir(Path(args.models) if args.models else cfg.resolve(cfg.models.dir), "--models")
         try:
-            result = rerun(cfg, files, models, Path(args.out))
+            result = rerun(cfg, files, models, Path(args.out), with_bridge=not args.no_bridge)
         except OfflineError as exc:
             print(f"exo replay --offline: {exc}", file=sys.stderr)
             return 2

@@ -37,11 +37,11 @@ def run(args: argparse.Namespace) -> int:
     cfg = config_from_args(args, secure)
     if args.record and not args.no_record:  # an explicit path must be writable; record.dir may appear later
         output_file(args.record, "--record")
-    can = can_overrides(args.can, cfg.can) if args.can else {}
+    can = can_overrides(args.can, cfg.sim.udp_channel) if args.can else {}
     if args.sim and not can and cfg.can.interface == "virtual":
         # Separate processes cannot share python-can's in-process `virtual` bus: the simulated PCBs
         # and the bridge meet on an interface-local IPv6 multicast group that never leaves the host.
-        can = {"can.interface": "udp_multicast", "can.channel": cfg.can.udp_channel}
+        can = {"can.interface": "udp_multicast", "can.channel": cfg.sim.udp_channel}
     cfg = config_from_args(args, {**secure, **can})
     record = None if args.no_record else (args.record or default_recording_path(cfg))
     sim_args = []

@@ -19,6 +19,7 @@ from shared.config import Config
 from shared.log import get_logger
 from shared.messages import GaitPhase, Message, PilotProfile, WalkCommand
 from shared.pilot_state import PROFILE_FIELDS, PilotStateError, config_profile, read_profile
+from shared.service import Output
 
 __all__ = ["ModelLoadError", "PeriodCore"]
 
@@ -60,7 +61,7 @@ class PeriodCore:
         self.counters["resets"] += 1
 
     # -- inputs --------------------------------------------------------------------------------
-    def handle(self, key: str, msg: Message, t_ns: int) -> list[tuple[str, dict[str, Any]]]:
+    def handle(self, key: str, msg: Message, t_ns: int) -> list[Output]:
         if isinstance(msg, PilotProfile):
             profile = {k: getattr(msg, k) for k in PROFILE_FIELDS}
             if profile == self.profile:
@@ -78,7 +79,7 @@ class PeriodCore:
             return self._on_phase(msg, t_ns)
         return []
 
-    def _on_phase(self, msg: GaitPhase, t_ns: int) -> list[tuple[str, dict[str, Any]]]:
+    def _on_phase(self, msg: GaitPhase, t_ns: int) -> list[Output]:
         previous = self._last_cycle.get(msg.leg)
         self._last_cycle[msg.leg] = msg.cycle
         if previous is None or msg.cycle <= previous or msg.last_cycle_s is None:
@@ -95,10 +96,10 @@ class PeriodCore:
         self.counters["fused"] += 1
         return [self._output()]
 
-    def tick(self, t_ns: int) -> list[tuple[str, dict[str, Any]]]:
+    def tick(self, t_ns: int) -> list[Output]:
         return [self._output()]
 
-    def _output(self) -> tuple[str, dict[str, Any]]:
+    def _output(self) -> Output:
         a = self.adapter
         return keys.GAIT_PERIOD, {
             "period_s": a.period_s, "std_s": a.std_s, "prior_s": a.prior_s,

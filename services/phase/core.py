@@ -21,6 +21,7 @@ from services.phase.net import KNEE_ONLY, ModelLoadError, load_model_set
 from shared import keys
 from shared.config import Config
 from shared.messages import STATUS_FAULT_MASK, GaitPeriod, JointState, Message
+from shared.service import Output
 
 STEP_JOINT = "knee_flexion"
 
@@ -46,7 +47,7 @@ class PhaseCore:
     def _count(self, name: str) -> None:
         self.counters[name] = self.counters.get(name, 0) + 1
 
-    def handle(self, key: str, msg: Message, t_ns: int) -> list[tuple[str, dict[str, Any]]]:
+    def handle(self, key: str, msg: Message, t_ns: int) -> list[Output]:
         if isinstance(msg, GaitPeriod):
             for est in self.estimators.values():
                 est.set_period(msg.period_s)
@@ -73,7 +74,7 @@ class PhaseCore:
             "leg": msg.leg, "phase": est.phase, "uncertainty": est.uncertainty, "valid": est.valid and not late,
             "cycle": est.cycle, "last_cycle_s": est.last_cycle_s, "input_stamp_ns": msg.stamp_ns})]
 
-    def tick(self, t_ns: int) -> list[tuple[str, dict[str, Any]]]:
+    def tick(self, t_ns: int) -> list[Output]:
         out = []
         for leg, stamp in self.knee_stamp.items():
             if stamp is not None and t_ns - stamp > self.stale_ns:

@@ -43,8 +43,8 @@ from shared.artifact import ModelLoadError
 from shared.config import Config
 from shared.keys import ALL_JOINTS, JOINTS, LEGS, JointName, Leg
 from shared.messages import GaitPeriod, GaitPhase, JointState, Message, PilotProfile, WalkCommand
+from shared.service import Output
 
-Output = tuple[str, dict[str, Any]]
 PERIOD_CHANGE = 0.02  # relative period change that regenerates (the safety check depends on it)
 MAX_BLEND_DEPTH = 3
 SLOT_LOCK_GAIN = 0.2  # share of a phase sample's offset from its slot's due time the slot grid follows

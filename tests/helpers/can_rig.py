@@ -84,8 +84,8 @@ class Rig:
         if interface == "virtual":
             extra.update({"can.interface": "virtual", "can.channel": f"test-{uuid.uuid4().hex}"})
         elif interface == "udp_multicast":
-            extra.update({"can.interface": "udp_multicast", "can.channel": cfg.can.udp_channel,
-                          "can.udp_port": free_udp_port()})
+            extra.update({"can.interface": "udp_multicast", "can.channel": cfg.sim.udp_channel,
+                          "can.options.port": free_udp_port()})
         else:  # the channel comes with the overrides (tests/hil: vcan0)
             extra.update({"can.interface": "socketcan"})
         self.overrides = {**overrides, **extra}
