@@ -74,7 +74,7 @@ def reference_deg(name: str) -> float:
 
 def series_from_frames(frames: Iterable[RawCanFrame], cfg: Config) -> dict[str, Series]:
     """Every decodable state frame among `frames`, per calibration joint name (e.g. `left_knee_flexion`)."""
-    names = {cfg.limits(joint).node_id(leg): f"{leg}_{joint}" for leg, joint in ALL_JOINTS}
+    names = {cfg.node_id(leg, joint): f"{leg}_{joint}" for leg, joint in ALL_JOINTS}
     out = {name: Series() for name in CALIBRATION_JOINTS}
     for f in frames:
         found = protocol.classify(f.arbitration_id)

@@ -121,7 +121,7 @@ class BridgeCore:
         appear_by = started_ns + max(int(STARTUP_GRACE_NS - cfg.bridge.heartbeat_timeout_ms * 1e6), 0)
         for leg, joint in keys.ALL_JOINTS:
             lim = cfg.limits(joint)
-            ch = JointChannel(leg, joint, lim.node_id(leg), lim, (offsets_rad or {}).get((leg, joint), 0.0),
+            ch = JointChannel(leg, joint, cfg.node_id(leg, joint), lim, (offsets_rad or {}).get((leg, joint), 0.0),
                               last_state_ns=appear_by, last_heartbeat_ns=appear_by)
             self.channels[(leg, joint)] = ch
             self.by_node[ch.node] = ch

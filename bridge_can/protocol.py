@@ -167,7 +167,7 @@ def encode_setpoint(
     node: int, position_rad: float, velocity_rad_s: float, mode: str, counter: int, limits: JointLimits
 ) -> can.Message:
     """The setpoint frame; raises UnsafeSetpointError unless the value on the wire is inside `limits`."""
-    lo, hi, vmax = limits.position_min_rad, limits.position_max_rad, limits.velocity_max_rad_s
+    lo, hi, vmax = limits.position_min, limits.position_max, limits.velocity_max
     if not (math.isfinite(position_rad) and math.isfinite(velocity_rad_s)):
         raise UnsafeSetpointError(f"node {node}: non-finite setpoint {position_rad!r}, {velocity_rad_s!r}")
     if not (lo <= position_rad <= hi and abs(velocity_rad_s) <= vmax):

@@ -39,7 +39,7 @@ def step_bound_rad(limits: JointLimits, bridge: BridgeConfig, since_last_s: floa
     per_frame = math.radians(bridge.max_step_deg)
     if since_last_s is None:
         return per_frame
-    return max(per_frame, limits.velocity_max_rad_s * min(max(since_last_s, 0.0), STEP_WINDOW_S))
+    return max(per_frame, limits.velocity_max * min(max(since_last_s, 0.0), STEP_WINDOW_S))
 
 
 def check_setpoint(
@@ -59,19 +59,19 @@ def check_setpoint(
     if abs(now_ns - stamp_ns) > max_age_ns:
         return Verdict(False, position_rad, velocity_rad_s, [STALE])
     reasons: list[str] = []
-    position = clamp(position_rad, limits.position_min_rad, limits.position_max_rad)
-    velocity = clamp(velocity_rad_s, -limits.velocity_max_rad_s, limits.velocity_max_rad_s)
+    position = clamp(position_rad, limits.position_min, limits.position_max)
+    velocity = clamp(velocity_rad_s, -limits.velocity_max, limits.velocity_max)
     if position != position_rad or velocity != velocity_rad_s:
         reasons.append(CLAMPED)
     if last_commanded_rad is not None:
         step = step_bound_rad(limits, bridge, since_last_s)
         bounded = clamp(position, last_commanded_rad - step, last_commanded_rad + step)
         if bounded != position:
-            position = clamp(bounded, limits.position_min_rad, limits.position_max_rad)
+            position = clamp(bounded, limits.position_min, limits.position_max)
             reasons.append(STEP_LIMITED)
     return Verdict(True, position, velocity, reasons)
 
 
 def hold_position(measured_rad: float, limits: JointLimits) -> float:
     """Where to hold a joint: where it is, but never outside its limits."""
-    return clamp(measured_rad, limits.position_min_rad, limits.position_max_rad)
+    return limits.clamp(measured_rad)

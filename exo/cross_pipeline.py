@@ -63,11 +63,10 @@ def _trajectory(train: pd.DataFrame, tests: dict[str, pd.DataFrame], cfg: Config
     from services.trajectory.data import cycles
     from services.trajectory.evaluate import score_joint
     from services.trajectory.generator import TrajectoryModel
-    from services.trajectory.safety import JointLimits
     from services.trajectory.train import fit_joint
 
     jm, _, _ = fit_joint(cycles(train, JOINT), {}, seed, gain=anchor_gain)
-    model = TrajectoryModel({JOINT: jm}, {JOINT: JointLimits.from_config(cfg, JOINT)}, {})
+    model = TrajectoryModel({JOINT: jm}, {JOINT: cfg.limits(JOINT)}, {})
     out = {}
     for name, test in tests.items():
         scores = score_joint(model, JOINT, cycles(test, JOINT))

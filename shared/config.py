@@ -17,7 +17,8 @@ from typing import Annotated, Any, Literal
 
 import msgspec
 
-from shared.keys import JOINTS, JointName, Leg
+from shared.keys import ALL_JOINTS, JOINTS, JointName, Leg
+from shared.messages import Sex, WalkMode
 
 PROJECT_ROOT = Path(__file__).resolve().parent.parent
 ENV_CONFIG = "EXO_CONFIG"
@@ -41,11 +42,11 @@ class ZenohConfig(_Section):
 
 class PilotConfig(_Section):
     age_years: float
-    sex: Literal["F", "M"]
+    sex: Sex
     height_m: float
     mass_kg: float
     speed_m_s: float
-    mode: Literal["stand", "walk", "stop", "estop"] = "stand"
+    mode: WalkMode = "stand"
     state_file: str = "~/.local/state/exo-hlc/pilot.toml"
     calibration_max_deg: Annotated[float, msgspec.Meta(gt=0.0, le=45.0)] = 20.0
 
@@ -98,32 +99,32 @@ class CanConfig(_Section):
     options: dict[str, Any] = {}
 
 
-class JointLimits(_Section):
+class JointSection(_Section):
+    """`[joints.<joint>]`: a joint type's limits as people write them (both legs share them)."""
+
     position_min_deg: float
     position_max_deg: float
     velocity_max_deg_s: float
     acceleration_max_deg_s2: float
-    node_id_left: int
-    node_id_right: int
 
-    @property
-    def position_min_rad(self) -> float:
-        return math.radians(self.position_min_deg)
 
-    @property
-    def position_max_rad(self) -> float:
-        return math.radians(self.position_max_deg)
+class JointLimits(msgspec.Struct, frozen=True):
+    """A joint's limits in SI units (rad, rad/s, rad/s²): the one limits type of every part, from
+    `Config.limits`."""
 
-    @property
-    def velocity_max_rad_s(self) -> float:
-        return math.radians(self.velocity_max_deg_s)
+    position_min: float
+    position_max: float
+    velocity_max: float
+    acceleration_max: float
 
-    @property
-    def acceleration_max_rad_s2(self) -> float:
-        return math.radians(self.acceleration_max_deg_s2)
+    @classmethod
+    def from_section(cls, s: JointSection) -> JointLimits:
+        return cls(math.radians(s.position_min_deg), math.radians(s.position_max_deg),
+                   math.radians(s.velocity_max_deg_s), math.radians(s.acceleration_max_deg_s2))
 
-    def node_id(self, leg: Leg) -> int:
-        return self.node_id_left if leg == "left" else self.node_id_right
+    def clamp(self, angle: float, margin: float = 0.0) -> float:
+        """`angle`, kept `margin` inside the position limits."""
+        return min(max(angle, self.position_min + margin), self.position_max - margin)
 
 
 class ModelsConfig(_Section):
@@ -194,7 +195,8 @@ class Config(_Section):
     period: PeriodConfig
     bridge: BridgeConfig
     can: CanConfig
-    joints: dict[JointName, JointLimits]
+    joints: dict[JointName, JointSection]
+    nodes: dict[str, int]  # `<leg>_<joint>` → its PCB's CAN node id
     models: ModelsConfig
     data: DataConfig
     sim: SimConfig
@@ -206,7 +208,11 @@ class Config(_Section):
     source_files: list[str] = []
 
     def limits(self, joint: JointName) -> JointLimits:
-        return self.joints[joint]
+        return JointLimits.from_section(self.joints[joint])
+
+    def node_id(self, leg: Leg, joint: JointName) -> int:
+        """The CAN node id of the PCB of `leg`'s `joint` (`[nodes]`)."""
+        return self.nodes[f"{leg}_{joint}"]
 
     def resolve(self, path: str) -> Path:
         """A configured path: `~` expanded, relative paths against the project root."""
@@ -324,20 +330,22 @@ def _check(cfg: Config) -> None:
     missing = [j for j in JOINTS if j not in cfg.joints]
     if missing:
         raise ConfigError(f"config key 'joints' lacks {missing}")
-    node_ids: dict[int, str] = {}
     for joint, lim in cfg.joints.items():
         if not lim.position_min_deg < lim.position_max_deg:
             raise ConfigError(f"config key 'joints.{joint}': position_min_deg must be < position_max_deg")
         for field in ("velocity_max_deg_s", "acceleration_max_deg_s2"):
             if getattr(lim, field) <= 0:
                 raise ConfigError(f"config key 'joints.{joint}.{field}' must be > 0")
-        for leg in ("left", "right"):
-            nid = lim.node_id(leg)
-            if not 0 < nid < 0x20:
-                raise ConfigError(f"config key 'joints.{joint}.node_id_{leg}' must be in 1..31")
-            if nid in node_ids:
-                raise ConfigError(f"config key 'joints.{joint}.node_id_{leg}' duplicates {node_ids[nid]}")
-            node_ids[nid] = f"joints.{joint}.node_id_{leg}"
+    names = {f"{leg}_{joint}" for leg, joint in ALL_JOINTS}
+    if set(cfg.nodes) != names:
+        raise ConfigError(f"config key 'nodes' must name exactly {sorted(names)}, got {sorted(cfg.nodes)}")
+    node_ids: dict[int, str] = {}
+    for name, nid in cfg.nodes.items():
+        if not 0 < nid < 0x20:
+            raise ConfigError(f"config key 'nodes.{name}' must be in 1..31")
+        if nid in node_ids:
+            raise ConfigError(f"config key 'nodes.{name}' duplicates nodes.{node_ids[nid]}")
+        node_ids[nid] = name
     positive = {
         "rates.control_hz": cfg.rates.control_hz,
         "rates.health_hz": cfg.rates.health_hz,

@@ -104,22 +104,22 @@ def test_setpoint_checks_and_timeout_hold(make_rig):
 
     deadline = time.monotonic() + 10
     while time.monotonic() < deadline and not any(
-            s.frame.signals["position"] > lim.position_max_rad - 1e-3 for s in tracked()[-3:]):
+            s.frame.signals["position"] > lim.position_max - 1e-3 for s in tracked()[-3:]):
         rig.setpoint(leg, joint, 3.0, velocity=100.0)
         time.sleep(0.01)
     assert wait_for(lambda: rig.faults("setpoint_clamped", leg=leg) and rig.faults("setpoint_step_limited", leg=leg))
     track = tracked()
     assert len(track) >= 5
     pos = [s.frame.signals["position"] for s in track]
-    assert max(pos) == pytest.approx(lim.position_max_rad, abs=2e-4)
+    assert max(pos) == pytest.approx(lim.position_max, abs=2e-4)
     every = rig.observer.of(FrameKind.SETPOINT, {node})  # a hold (at the measured position) may come between
     # Each step within max_step_deg, or the velocity limit over the time since the previous frame
     # (at most STEP_WINDOW_S of it); 2 ms of slack for the observer's own receive stamps.
     assert all(abs(b.frame.signals["position"] - a.frame.signals["position"])
-               <= max(step, lim.velocity_max_rad_s * min(b.t - a.t + 0.002, STEP_WINDOW_S)) + 2e-4
+               <= max(step, lim.velocity_max * min(b.t - a.t + 0.002, STEP_WINDOW_S)) + 2e-4
                for a, b in itertools.pairwise(every) if modes([a, b]) == ["track", "track"])
-    assert all(abs(s.frame.signals["velocity"]) <= lim.velocity_max_rad_s for s in track)
-    assert wait_for(lambda: rig.states[(leg, joint)].position_rad > lim.position_max_rad - 0.2, 3)  # the PCB follows
+    assert all(abs(s.frame.signals["velocity"]) <= lim.velocity_max for s in track)
+    assert wait_for(lambda: rig.states[(leg, joint)].position_rad > lim.position_max - 0.2, 3)  # the PCB follows
     # Stale (older than setpoint_max_age_ms) and non-finite: nothing is sent for them.
     t_bad = time.monotonic()
     old = now_ns() - int(cfg.bridge.setpoint_max_age_ms * 3e6)
@@ -309,9 +309,9 @@ def test_check_setpoint_paths():
     stale = check_setpoint(0.1, 0.0, t - int(b.setpoint_max_age_ms * 1.1e6), t, 0.1, lim, b)
     assert not stale.send and stale.reasons == [STALE]
     assert not check_setpoint(0.1, 0.0, t + int(b.setpoint_max_age_ms * 1.1e6), t, 0.1, lim, b).send
-    high = check_setpoint(5.0, 99.0, t, t, lim.position_max_rad, lim, b)
+    high = check_setpoint(5.0, 99.0, t, t, lim.position_max, lim, b)
     assert high.send and high.reasons == [CLAMPED]
-    assert (high.position_rad, high.velocity_rad_s) == (lim.position_max_rad, lim.velocity_max_rad_s)
+    assert (high.position_rad, high.velocity_rad_s) == (lim.position_max, lim.velocity_max)
     jump = check_setpoint(1.0, 0.0, t, t, 0.0, lim, b)
     assert jump.reasons == [STEP_LIMITED] and jump.position_rad == pytest.approx(math.radians(b.max_step_deg))
     # A frame 9 ms after the previous one may move as far as the velocity limit allows (hip 400 °/s:
@@ -320,7 +320,7 @@ def test_check_setpoint_paths():
     assert late.reasons == [] and late.position_rad == pytest.approx(math.radians(3.5))
     after_pause = check_setpoint(1.0, 0.0, t, t, 0.0, lim, b, since_last_s=5.0)
     assert after_pause.reasons == [STEP_LIMITED]
-    assert after_pause.position_rad == pytest.approx(lim.velocity_max_rad_s * STEP_WINDOW_S)
+    assert after_pause.position_rad == pytest.approx(lim.velocity_max * STEP_WINDOW_S)
 
 
 def test_virtual_nan_setpoint_and_bus_failure_reconnect(router, cfg, overrides):

@@ -108,7 +108,7 @@ def test_a_setpoint_goes_out_encoder_frame_and_step_limited_from_the_last_comman
     rig.setpoint(1.5)  # far from the last commanded: limited to the velocity bound over 5 ms
     (_mode, pos), = rig.frames_to((LEG, JOINT), n + 1)
     lim = cfg.limits(JOINT)
-    assert 0.3 + offset < pos <= 0.3 + offset + math.radians(lim.velocity_max_deg_s) * 0.010 + 2e-4
+    assert 0.3 + offset < pos <= 0.3 + offset + lim.velocity_max * 0.010 + 2e-4
     assert "setpoint_step_limited" in rig.codes()
 
 

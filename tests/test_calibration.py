@@ -284,13 +284,13 @@ def test_a_calibrated_setpoint_never_leaves_the_limits_on_the_bus(calibrated_rig
     lim, node = rig.cfg.limits(joint), node_of(rig.cfg, leg, joint)
     deadline = time.monotonic() + 10
     while time.monotonic() < deadline and not any(
-            s.frame.signals["position"] > lim.position_max_rad - 1e-3 for s in rig.observer.of(FrameKind.SETPOINT,
+            s.frame.signals["position"] > lim.position_max - 1e-3 for s in rig.observer.of(FrameKind.SETPOINT,
                                                                                                 {node})[-3:]):
-        rig.setpoint(leg, joint, lim.position_max_rad, velocity=lim.velocity_max_rad_s)
+        rig.setpoint(leg, joint, lim.position_max, velocity=lim.velocity_max)
         time.sleep(0.01)
     assert wait_for(lambda: rig.faults("setpoint_clamped", leg=leg), 3)
     sent = [s.frame.signals["position"] for s in rig.observer.of(FrameKind.SETPOINT, {node})]
-    assert max(sent) == pytest.approx(lim.position_max_rad, abs=2e-4)
+    assert max(sent) == pytest.approx(lim.position_max, abs=2e-4)
     assert rig.assert_every_setpoint_frame_safe() > 10
 
 

@@ -29,9 +29,9 @@ def test_signal_ranges_cover_joint_limits_with_margin(joint):
     for kind in (FrameKind.STATE, FrameKind.SETPOINT):
         msg = protocol.database().get_message_by_name(kind.value)
         pos, vel = msg.get_signal_by_name("position"), msg.get_signal_by_name("velocity")
-        assert pos.minimum < lim.position_min_rad - math.radians(30)
-        assert pos.maximum > lim.position_max_rad + math.radians(30)
-        assert vel.maximum > 2 * lim.velocity_max_rad_s and vel.minimum < -2 * lim.velocity_max_rad_s
+        assert pos.minimum < lim.position_min - math.radians(30)
+        assert pos.maximum > lim.position_max + math.radians(30)
+        assert vel.maximum > 2 * lim.velocity_max and vel.minimum < -2 * lim.velocity_max
 
 
 def test_state_round_trip():
@@ -47,13 +47,13 @@ def test_state_round_trip():
 @pytest.mark.parametrize("mode", ["off", "hold", "track"])
 def test_setpoint_round_trip_and_limits_on_the_wire(mode):
     lim = CFG.limits("hip_flexion")
-    msg = protocol.encode_setpoint(1, lim.position_max_rad, -lim.velocity_max_rad_s, mode, 7, lim)
+    msg = protocol.encode_setpoint(1, lim.position_max, -lim.velocity_max, mode, 7, lim)
     assert msg.arbitration_id == 0x101
     frame = protocol.decode(msg)
     assert protocol.MODE_NAMES[frame.signals["mode"]] == mode and frame.signals["counter"] == 7
     # Rounding onto the signal grid goes inwards: the value on the wire never exceeds the limit.
-    assert lim.position_min_rad <= frame.signals["position"] <= lim.position_max_rad
-    assert abs(frame.signals["velocity"]) <= lim.velocity_max_rad_s
+    assert lim.position_min <= frame.signals["position"] <= lim.position_max
+    assert abs(frame.signals["velocity"]) <= lim.velocity_max
 
 
 def test_heartbeat_and_stop_round_trip():

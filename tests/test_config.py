@@ -1,3 +1,5 @@
+import math
+
 import pytest
 
 from shared.config import ConfigError, load_config
@@ -7,8 +9,8 @@ def test_embedded_defaults_load_and_are_consistent():
     cfg = load_config(environ={})
     assert cfg.zenoh.connect == ["tcp/127.0.0.1:7447"] and not cfg.zenoh.multicast_scouting
     knee = cfg.limits("knee_flexion")
-    assert knee.position_min_rad < 0 < knee.position_max_rad
-    assert {cfg.limits(j).node_id(leg) for j in cfg.joints for leg in ("left", "right")} == set(range(1, 7))
+    assert knee.position_min < 0 < knee.position_max
+    assert {cfg.node_id(leg, j) for j in cfg.joints for leg in ("left", "right")} == set(range(1, 7))
 
 
 def test_site_file_env_and_flags_override_in_order(tmp_path):
@@ -16,8 +18,8 @@ def test_site_file_env_and_flags_override_in_order(tmp_path):
     site.write_text("[rates]\ncontrol_hz = 100.0\n[joints.knee_flexion]\nposition_max_deg = 90.0\n")
     cfg = load_config(site, environ={"EXO__RATES__HEALTH_HZ": "5"})
     assert cfg.rates.control_hz == 100.0 and cfg.rates.health_hz == 5.0
-    assert cfg.limits("knee_flexion").position_max_deg == 90.0
-    assert cfg.limits("knee_flexion").position_min_deg == -5.0  # untouched keys keep their default
+    assert cfg.limits("knee_flexion").position_max == math.radians(90.0)
+    assert cfg.limits("knee_flexion").position_min == math.radians(-5.0)  # untouched keys keep their default
     cfg = load_config(site, overrides={"rates.control_hz": 50.0}, environ={"EXO__RATES__CONTROL_HZ": "70"})
     assert cfg.rates.control_hz == 50.0
 
@@ -29,7 +31,10 @@ def test_site_file_env_and_flags_override_in_order(tmp_path):
         ({"rates.control_hz": -1.0}, "rates.control_hz"),
         ({"rates.cotrol_hz": 1.0}, "rates.cotrol_hz"),
         ({"joints.knee_flexion.position_min_deg": 120.0}, "joints.knee_flexion"),
-        ({"joints.knee_flexion.node_id_left": 1}, "node_id_left"),
+        ({"joints.knee_flexion.node_id_left": 1}, "node_id_left"),  # node ids live in [nodes] now
+        ({"nodes.left_knee_flexion": 1}, "nodes.left_knee_flexion"),  # left_hip_flexion's
+        ({"nodes.right_knee_flexion": 40}, "nodes.right_knee_flexion"),
+        ({"nodes.left_elbow": 7}, "nodes.left_elbow"),
         ({"pilot.sex": "X"}, "pilot.sex"),
         ({"zenoh.connect": []}, "zenoh.connect"),
     ],

@@ -49,7 +49,7 @@ def synthetic_walk(cfg) -> list:
             vel = amp * 2 * math.pi / 1.1 * math.cos(2 * math.pi * cycle)
             out.append((t, keys.joint_state(leg, joint), JointState(stamp_ns=t, source="bridge", seq=i, leg=leg,
                                                                     joint=joint, position_rad=pos, velocity_rad_s=vel)))
-            frames.append(raw(protocol.encode_state(cfg.limits(joint).node_id(leg), pos, vel, 0, i % 16), t))
+            frames.append(raw(protocol.encode_state(cfg.node_id(leg, joint), pos, vel, 0, i % 16), t))
             out.append((t + 500_000, keys.joint_setpoint(leg, joint), JointSetpoint(
                 stamp_ns=t + 500_000, source="trajectory", seq=i, leg=leg, joint=joint, position_rad=pos,
                 velocity_rad_s=vel)))

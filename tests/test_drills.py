@@ -258,8 +258,8 @@ class Walk:
         self.finish(drill)
 
     def can_fault(self, spec: str, node: int, faults: tuple[str, ...], seconds: float = CAN_FAULT_S) -> None:
-        leg = next(leg for leg, j in keys.ALL_JOINTS if self.cfg.limits(j).node_id(leg) == node)
-        leg_nodes = frozenset(self.cfg.limits(j).node_id(leg) for j in keys.JOINTS)
+        leg = next(leg for leg, j in keys.ALL_JOINTS if self.cfg.node_id(leg, j) == node)
+        leg_nodes = frozenset(self.cfg.node_id(leg, j) for j in keys.JOINTS)
         drill = self.begin(Drill(f"CAN {spec.split(':')[0]} node {node}", f"`{spec},for={seconds:g}` (sim fault)",
                                  leg_nodes, faults, faults))
         self.sim.inject(f"{spec},for={seconds:g}")
@@ -411,7 +411,7 @@ def hold_after(frames: list[tuple[int, str, float, float]], t_ns: int) -> tuple[
 
 
 def node_name(cfg, node: int) -> str:
-    return next(f"{leg} {j}" for leg, j in keys.ALL_JOINTS if cfg.limits(j).node_id(leg) == node)
+    return next(f"{leg} {j}" for leg, j in keys.ALL_JOINTS if cfg.node_id(leg, j) == node)
 
 
 # -- the session ----------------------------------------------------------------------------------
@@ -485,20 +485,20 @@ def print_table(w: Walk) -> None:
 # -- the verdicts -------------------------------------------------------------------------------------
 def test_no_setpoint_outside_limits_reaches_the_bus(walk):
     cfg, n = walk.cfg, 0
-    limits = {cfg.limits(j).node_id(leg): cfg.limits(j) for leg, j in keys.ALL_JOINTS}
+    limits = {cfg.node_id(leg, j): cfg.limits(j) for leg, j in keys.ALL_JOINTS}
     for node, frames in walk.recorded.frames.items():
         lim = limits[node]
         for t, _mode, pos, vel in frames:
-            assert lim.position_min_rad <= pos <= lim.position_max_rad, f"node {node} at {t}: {pos} rad recorded"
-            assert abs(vel) <= lim.velocity_max_rad_s, f"node {node} at {t}: {vel} rad/s recorded"
+            assert lim.position_min <= pos <= lim.position_max, f"node {node} at {t}: {pos} rad recorded"
+            assert abs(vel) <= lim.velocity_max, f"node {node} at {t}: {vel} rad/s recorded"
             n += 1
     with walk.tap.lock:
         tapped = [m for _t, m in walk.tap.frames]
     for msg in tapped:  # the bus itself, also while the recorder or the bridge was down
         frame = protocol.decode(msg)
         lim = limits[frame.node]
-        assert lim.position_min_rad <= frame.signals["position"] <= lim.position_max_rad, frame
-        assert abs(frame.signals["velocity"]) <= lim.velocity_max_rad_s, frame
+        assert lim.position_min <= frame.signals["position"] <= lim.position_max, frame
+        assert abs(frame.signals["velocity"]) <= lim.velocity_max, frame
     assert walk.sim_counts["rx_unsafe"] == 0, "a PCB received a setpoint outside its limits"
     assert n > 10_000 and len(tapped) > 10_000
 

@@ -61,7 +61,7 @@ def setpoint_frames(recorded: dict[str, list[dict]]) -> list[tuple[int, str, str
     node_joint = {}
     cfg = load_config(environ={})
     for leg, joint in keys.ALL_JOINTS:
-        node_joint[cfg.limits(joint).node_id(leg)] = (leg, joint)
+        node_joint[cfg.node_id(leg, joint)] = (leg, joint)
     out = []
     for batch in recorded.get(keys.CAN_TX, []):
         for f in batch["frames"]:
@@ -78,7 +78,7 @@ def setpoint_frames(recorded: dict[str, list[dict]]) -> list[tuple[int, str, str
 def assert_no_setpoint_outside_limits(frames, cfg) -> None:
     for _t, _leg, joint, position, _mode in frames:
         lim = cfg.limits(joint)
-        assert lim.position_min_rad - 1e-4 <= position <= lim.position_max_rad + 1e-4, (joint, position)
+        assert lim.position_min - 1e-4 <= position <= lim.position_max + 1e-4, (joint, position)
 
 
 def circular(a: np.ndarray) -> np.ndarray:
@@ -133,7 +133,7 @@ def test_up_sim_records_the_whole_loop_walking(loop_overrides, tmp_path):
     assert_no_setpoint_outside_limits(frames, cfg)
     for msg in (m for k, v in recorded.items() if k.endswith("/setpoint") for m in v):
         lim = cfg.limits(msg["joint"])
-        assert lim.position_min_rad <= msg["position_rad"] <= lim.position_max_rad
+        assert lim.position_min <= msg["position_rad"] <= lim.position_max
 
     offline_rerun_reproduces_the_run(rec, cfg, tmp_path)
     if not SCHREIBER.exists():

@@ -454,7 +454,7 @@ def test_offline_rerun_reruns_the_bridge_on_the_recorded_frames_with_the_recorde
     encoder = 0.5
     for i in range(200):  # 1 s: state frames at 200 Hz, batched per 10 ms as the bridge records them
         t = mono0 + i * 5_000_000
-        frames = [raw(protocol.encode_state(cfg.limits(j).node_id(leg), encoder, 0.0, 0, i % 16), t)
+        frames = [raw(protocol.encode_state(cfg.node_id(leg, j), encoder, 0.0, 0, i % 16), t)
                   for leg, j in keys.ALL_JOINTS]
         batch = CanFrames(stamp_ns=t, source="bridge", seq=i, frames=frames)
         writer.write(t + 1_000_000 + offset_wall, keys.CAN_RX, encode(batch))
@@ -468,7 +468,7 @@ def test_offline_rerun_reruns_the_bridge_on_the_recorded_frames_with_the_recorde
     states = [json.loads(m.data) for m in messages if m.key == keys.joint_state(*knee)]
     assert len(states) >= 190
     assert all(abs(s["position_rad"] - (encoder - math.radians(2.0))) < 2e-4 for s in states)
-    node = cfg.limits(knee[1]).node_id(knee[0])
+    node = cfg.node_id(*knee)
     sent = [f for m in messages if m.key == keys.CAN_TX for f in json.loads(m.data)["frames"]
             if protocol.classify(f["arbitration_id"]) == (protocol.FrameKind.SETPOINT, node)]
     tracking = [protocol.decode(can.Message(arbitration_id=f["arbitration_id"], data=bytes.fromhex(f["data_hex"]),

@@ -98,7 +98,7 @@ def test_replay_frames_on_the_bus_and_ground_truth_phase(vcfg, bus_pair, router)
         time.sleep(1.0)
         sim.stop()
     states = observer.of(FrameKind.STATE)
-    nodes = {vcfg.limits(j).node_id(leg) for leg, j in keys.ALL_JOINTS}
+    nodes = {vcfg.node_id(leg, j) for leg, j in keys.ALL_JOINTS}
     assert {s.frame.node for s in states} == nodes
     per_node = len(states) / 6
     assert per_node > 200  # 500 Hz per joint configured; generous bound on a shared machine
@@ -115,7 +115,7 @@ def test_track_mode_follows_setpoints_and_stops(vcfg, bus_pair):
     sim = PcbSimulator(vcfg, sim_bus, "track").start()
     try:
         lim = vcfg.limits("knee_flexion")
-        node = lim.node_id("right")
+        node = vcfg.node_id("right", "knee_flexion")
         for i in range(40):
             obs_bus.send(protocol.encode_setpoint(node, 0.8, 0.0, "track", i, lim))
             time.sleep(0.005)
@@ -203,15 +203,15 @@ def test_drive_saturates_velocity_and_acceleration_and_reads_through_an_offset_e
     offset, resolution = math.radians(2.0), math.radians(0.022)
     drive = TrackMotion(lim, 0.03, offset, math.radians(0.02), resolution, random.Random(1))
     assert drive.position_rad == pytest.approx(offset)  # standing upright reads the zero offset
-    drive.target_rad = lim.position_max_rad + offset  # a far step: saturation, never beyond the range
+    drive.target_rad = lim.position_max + offset  # a far step: saturation, never beyond the range
     velocities = []
     for _ in range(1000):
         drive.step(0.002)
         velocities.append(drive.velocity_rad_s)
     accel = np.diff([0.0, *velocities]) / 0.002
-    assert max(velocities) == pytest.approx(lim.velocity_max_rad_s)
-    assert accel.max() <= lim.acceleration_max_rad_s2 * (1 + 1e-9)
-    assert drive.joint_rad <= lim.position_max_rad and drive.position_rad == pytest.approx(drive.target_rad, abs=1e-6)
+    assert max(velocities) == pytest.approx(lim.velocity_max)
+    assert accel.max() <= lim.acceleration_max * (1 + 1e-9)
+    assert drive.joint_rad <= lim.position_max and drive.position_rad == pytest.approx(drive.target_rad, abs=1e-6)
     readings = np.array([drive.read() for _ in range(2000)])
     assert np.allclose(readings / resolution, np.round(readings / resolution))  # quantised
     assert readings.std() == pytest.approx(math.radians(0.02), rel=0.2) and readings.mean() == pytest.approx(

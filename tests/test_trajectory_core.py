@@ -14,6 +14,7 @@ from helpers.trajectory_fixture import SHAPES, build_artifact
 
 from services.trajectory.core import TrajectoryCore
 from services.trajectory.keypoints import KeypointSpline
+from services.trajectory.safety import target
 from shared import keys
 from shared.artifact import ModelLoadError, save_artifact
 from shared.config import load_config
@@ -357,8 +358,8 @@ def test_service_process_streams_setpoints_at_control_rate_and_stops_on_estop(ro
             cfg_limits = load_config(environ={})
             for m in window:
                 lim = cfg_limits.limits(m.joint)
-                assert lim.position_min_rad <= m.position_rad <= lim.position_max_rad
-                assert abs(m.velocity_rad_s) <= lim.velocity_max_rad_s
+                assert lim.position_min <= m.position_rad <= lim.position_max
+                assert abs(m.velocity_rad_s) <= lim.velocity_max
             pubs[keys.PILOT_COMMAND].put(mode="estop", speed_m_s=0.0)
             feed_for(0.5)
             n_stop = len(got)
@@ -464,7 +465,7 @@ def test_stand_and_estop_from_walking_hold_where_the_setpoints_were(model_dir):
     held = setpoints(rig.step())
     for key, f in held.items():  # the pose commanded last, not the measured one (which lags it): no step
         assert f["mode"] == "hold"
-        assert f["position_rad"] == pytest.approx(core.limits[f["joint"]].target(last[key]["position_rad"]))
+        assert f["position_rad"] == pytest.approx(target(core.limits[f["joint"]], last[key]["position_rad"]))
     rig.send(keys.PILOT_COMMAND, WalkCommand(**header(rig.t), mode="estop"))
     assert rig.step() == []
     rig.send(keys.PILOT_COMMAND, WalkCommand(**header(rig.t), mode="stand"))
@@ -472,7 +473,7 @@ def test_stand_and_estop_from_walking_hold_where_the_setpoints_were(model_dir):
     for (leg, joint) in ALL_JOINTS:
         f = out[keys.joint_setpoint(leg, joint)]
         assert f["mode"] == "hold"
-        assert f["position_rad"] == pytest.approx(core.limits[joint].target(rig.angle(joint, rig.phase[leg])))
+        assert f["position_rad"] == pytest.approx(target(core.limits[joint], rig.angle(joint, rig.phase[leg])))
 
 
 def test_a_moving_leg_without_a_valid_estimate_holds_instead_of_guessing_its_phase(model_dir):

@@ -14,7 +14,6 @@ from services.trajectory.safety import (
     COMPRESS_MIN,
     CONTINUITY_TOL,
     MARGIN,
-    JointLimits,
     SafetyFilter,
     is_safe,
     profile,
@@ -23,8 +22,8 @@ from services.trajectory.safety import (
 from shared.config import load_config
 
 CFG = load_config(environ={})
-KNEE = JointLimits.from_config(CFG, "knee_flexion")
-HIP = JointLimits.from_config(CFG, "hip_flexion")
+KNEE = CFG.limits("knee_flexion")
+HIP = CFG.limits("hip_flexion")
 PERIOD = 1.2
 
 

@@ -12,11 +12,11 @@ from helpers.trajectory_fixture import synthetic_curve
 from services.trajectory import spline
 from services.trajectory.anchor import condition, fit_covariance
 from services.trajectory.keypoints import KeypointSpline, extract_keypoints
-from services.trajectory.safety import GRID, JointLimits, SafetyFilter, _Cycle, connect_and_compress, is_safe
+from services.trajectory.safety import GRID, SafetyFilter, _Cycle, connect_and_compress, is_safe, target
 from shared.config import load_config
 
 CFG = load_config(environ={})
-LIMITS = {j: JointLimits.from_config(CFG, j) for j in ("knee_flexion", "hip_flexion", "hip_abduction")}
+LIMITS = {j: CFG.limits(j) for j in ("knee_flexion", "hip_flexion", "hip_abduction")}
 
 
 def random_keypoints(rng: np.random.Generator, joint: str = "knee_flexion") -> np.ndarray:
@@ -79,7 +79,7 @@ def test_fallback_is_always_continuous_within_limits_and_never_holds(joint):
         anchor = (float(rng.uniform(0, 1)), angle)
         res = f.filter(joint, np.full((12, 2), np.nan), period, anchor, pop)  # the network failed
         assert res.fallback and is_safe(res.keypoints, period, lim, anchor), (i, res.reasons)
-        assert float(KeypointSpline(res.keypoints)(anchor[0])) == pytest.approx(lim.target(angle), abs=math.radians(2))
+        assert float(KeypointSpline(res.keypoints)(anchor[0])) == pytest.approx(target(lim, angle), abs=math.radians(2))
     assert f.counters["hold"] == 0 and f.counters["fallback"] == 150
 
 
@@ -92,7 +92,7 @@ def test_connect_and_compress_alone_is_exact_at_the_target():
         anchor = (float(rng.uniform(0, 1)), float(rng.choice([lim.position_min, lim.position_max])))
         out = connect_and_compress(_Cycle(kp, 0.4, lim, anchor, None))
         assert out is not None and is_safe(out, 0.4, lim, anchor)
-        assert float(KeypointSpline(out)(anchor[0])) == pytest.approx(lim.target(anchor[1]), abs=1e-9)
+        assert float(KeypointSpline(out)(anchor[0])) == pytest.approx(target(lim, anchor[1]), abs=1e-9)
 
 
 def test_periodic_spline_equals_keypoint_spline_everywhere():

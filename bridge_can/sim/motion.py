@@ -132,7 +132,7 @@ class TrackMotion:
     def __init__(self, limits: JointLimits, tau_s: float = ACTUATOR_TAU_S, zero_offset_rad: float = 0.0,
                  noise_rad: float = 0.0, resolution_rad: float = 0.0, rng: random.Random | None = None,
                  rest_rad: float = 0.0) -> None:
-        self.joint_rad = min(max(rest_rad, limits.position_min_rad), limits.position_max_rad)  # standing upright
+        self.joint_rad = min(max(rest_rad, limits.position_min), limits.position_max)  # standing upright
         self.offset_rad, self.noise_rad, self.resolution_rad = zero_offset_rad, noise_rad, resolution_rad
         self.velocity_rad_s = 0.0
         self.target_rad = self.position_rad
@@ -155,10 +155,10 @@ class TrackMotion:
         lim = self.limits
         alpha = 1.0 - math.exp(-dt_s / self.tau_s)
         wanted = (self.target_rad - self.position_rad) * alpha / dt_s
-        wanted = min(max(wanted, -lim.velocity_max_rad_s), lim.velocity_max_rad_s)
-        dv = lim.acceleration_max_rad_s2 * dt_s
+        wanted = min(max(wanted, -lim.velocity_max), lim.velocity_max)
+        dv = lim.acceleration_max * dt_s
         velocity = min(max(wanted, self.velocity_rad_s - dv), self.velocity_rad_s + dv)
-        moved = min(max(self.joint_rad + velocity * dt_s, lim.position_min_rad), lim.position_max_rad)
+        moved = min(max(self.joint_rad + velocity * dt_s, lim.position_min), lim.position_max)
         self.velocity_rad_s = (moved - self.joint_rad) / dt_s
         self.joint_rad = moved
 

@@ -83,7 +83,7 @@ class PcbSimulator:
         self.faults = FaultInjector(faults, seed=cfg.sim.seed)
         self.rng = random.Random(cfg.sim.seed)
         noise = random.Random(cfg.sim.seed + 1)  # the encoders' own: fault draws stay as they were
-        self.joints = [SimJoint(leg, joint, cfg.limits(joint).node_id(leg), cfg.limits(joint),
+        self.joints = [SimJoint(leg, joint, cfg.node_id(leg, joint), cfg.limits(joint),
                                 drive(cfg, leg, joint, noise)) for leg, joint in keys.ALL_JOINTS]
         self.by_node = {j.node: j for j in self.joints}
         self.counts: dict[str, int] = dict.fromkeys(
@@ -152,7 +152,7 @@ class PcbSimulator:
             self.counts["rx_counter_errors"] += 1
         self._rx_counters[j.node] = int(s["counter"])
         lim = j.limits
-        if not lim.position_min_rad <= s["position"] <= lim.position_max_rad:
+        if not lim.position_min <= s["position"] <= lim.position_max:
             self.counts["rx_unsafe"] += 1  # a real PCB refuses it too
             return
         mode = protocol.MODE_NAMES[int(s["mode"])]

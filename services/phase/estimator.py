@@ -105,8 +105,10 @@ class StreamingPhaseEstimator:
         self.stale_ns = int(cfg.phase.stale_after_ms * 1e6)
         self.min_motion = cfg.phase.min_motion_deg_s
         margin = cfg.phase.range_margin_deg
-        self.limits = {j: (lim.position_min_deg - margin, lim.position_max_deg + margin,
-                           VELOCITY_LIMIT_FACTOR * lim.velocity_max_deg_s) for j, lim in cfg.joints.items()}
+        # The estimator works in degrees (its features are): the limits in them, widened by the margin.
+        self.limits = {j: (math.degrees(lim.position_min) - margin, math.degrees(lim.position_max) + margin,
+                           VELOCITY_LIMIT_FACTOR * math.degrees(lim.velocity_max))
+                       for j, lim in ((j, cfg.limits(j)) for j in cfg.joints)}
         self.prior_period_s = cfg.phase.default_period_s
         self._offset: dict[tuple[tuple[str, ...], str], float] = {}  # last cycle mean - population level
         self.cycle = 0

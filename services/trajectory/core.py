@@ -36,7 +36,7 @@ import numpy as np
 
 from services.trajectory.generator import TrajectoryModel
 from services.trajectory.net import make_inputs
-from services.trajectory.safety import JointLimits
+from services.trajectory.safety import target
 from services.trajectory.spline import PeriodicSpline
 from shared import keys
 from shared.artifact import ModelLoadError
@@ -155,7 +155,7 @@ class TrajectoryCore:
         tc = cfg.trajectory
         self.deadband, self.correction_per_s = tc.phase_deadband, tc.phase_correction_per_s
         self.unlocked_max_periods = tc.unlocked_max_periods
-        self.limits = {j: JointLimits.from_config(cfg, j) for j in JOINTS}
+        self.limits = {j: cfg.limits(j) for j in JOINTS}
         p = cfg.pilot
         self.profile = (p.age_years, p.sex, p.height_m, p.mass_kg)
         self.mode = p.mode
@@ -438,18 +438,18 @@ class TrajectoryCore:
         if track.hold_rad is None:
             assert track.state is not None
             latch = track.last_rad if track.last_rad is not None else track.state.position_rad
-            track.hold_rad = self.limits[joint].target(latch)
+            track.hold_rad = target(self.limits[joint], latch)
         track.last_rad = None
         return self._fields(leg, joint, track.hold_rad, 0.0, "hold")
 
     def _fields(self, leg: Leg, joint: JointName, pos: float, vel: float, mode: str) -> dict:
         lim = self.limits[joint]
-        safe_pos = min(max(pos, lim.position_min), lim.position_max)
+        safe_pos = lim.clamp(pos)
         safe_vel = min(max(vel, -lim.velocity_max), lim.velocity_max)
         if safe_pos != pos or safe_vel != vel or not (math.isfinite(pos) and math.isfinite(vel)):
             self.counters["clamped"] += 1  # last line of defence; the safety filter should make it 0
             if not (math.isfinite(pos) and math.isfinite(vel)):
-                safe_pos, safe_vel = lim.target(self.tracks[(leg, joint)].state.position_rad), 0.0  # type: ignore[union-attr]
+                safe_pos, safe_vel = target(lim, self.tracks[(leg, joint)].state.position_rad), 0.0  # type: ignore[union-attr]
         return {"leg": leg, "joint": joint, "position_rad": safe_pos, "velocity_rad_s": safe_vel, "mode": mode}
 
     def stop(self, t_ns: int) -> list[Output]:

@@ -16,9 +16,9 @@ import numpy as np
 from services.trajectory.anchor import condition
 from services.trajectory.net import FEATURES, KeypointNet
 from services.trajectory.population import PopulationMean
-from services.trajectory.safety import FilterResult, JointLimits, SafetyFilter
+from services.trajectory.safety import FilterResult, SafetyFilter
 from shared.artifact import ModelLoadError, load_artifact, save_artifact
-from shared.config import Config
+from shared.config import Config, JointLimits
 from shared.keys import JOINTS, JointName
 
 KIND = "trajectory"
@@ -99,7 +99,7 @@ class TrajectoryModel:
                                  " — retrain with `exo train trajectory`") from exc
         if not joints:
             raise ModelLoadError(f"{path}: the trajectory model covers no joint")
-        limits = {j: JointLimits.from_config(cfg, j) for j in JOINTS}
+        limits = {j: cfg.limits(j) for j in JOINTS}
         return cls(joints, limits, header.get("meta", {}))
 
     def predict_raw(self, joint: JointName, X: np.ndarray) -> np.ndarray:

@@ -40,7 +40,7 @@ import numpy as np
 from services.trajectory.anchor import direction as anchor_direction
 from services.trajectory.keypoints import KeypointError, KeypointSpline
 from services.trajectory.spline import CurveOps
-from shared.config import Config
+from shared.config import JointLimits
 from shared.keys import JointName
 
 CONTINUITY_TOL = math.radians(2.0)  # below the bridge's 3° step limit; the service blends the rest
@@ -52,23 +52,9 @@ GRID = np.linspace(0.0, 1.0, 201)[:-1]  # 0.5 % of the cycle (the service clamps
 _STEP = GRID[1] - GRID[0]
 
 
-@dataclass(frozen=True)
-class JointLimits:
-    """A joint's limits in rad, rad/s, rad/s²."""
-
-    position_min: float
-    position_max: float
-    velocity_max: float
-    acceleration_max: float
-
-    @classmethod
-    def from_config(cls, cfg: Config, joint: JointName) -> JointLimits:
-        lim = cfg.limits(joint)
-        return cls(lim.position_min_rad, lim.position_max_rad, lim.velocity_max_rad_s, lim.acceleration_max_rad_s2)
-
-    def target(self, angle: float) -> float:
-        """The continuity target: the current angle, kept MARGIN inside the position limits."""
-        return float(np.clip(angle, self.position_min + MARGIN, self.position_max - MARGIN))
+def target(limits: JointLimits, angle: float) -> float:
+    """The continuity target: the current angle, kept MARGIN inside the position limits."""
+    return limits.clamp(float(angle), MARGIN)
 
 
 @dataclass
@@ -115,7 +101,7 @@ def violations(keypoints: np.ndarray, period_s: float, limits: JointLimits,
     found = limit_violations(profile(spline, period_s), limits)
     if anchor is not None:
         phase, angle = anchor
-        if abs(float(spline(phase)) - limits.target(angle)) > CONTINUITY_TOL:
+        if abs(float(spline(phase)) - target(limits, angle)) > CONTINUITY_TOL:
             found.append("continuity")
     return found
 
@@ -182,7 +168,7 @@ class _Cycle:
         self.ops = CurveOps(self.x, GRID)
         self.period_s, self.limits, self.cov = period_s, limits, cov
         self.phase = float(np.mod(anchor[0], 1.0)) if np.isfinite(anchor[0]) else 0.0
-        self.target = limits.target(anchor[1]) if np.isfinite(anchor[1]) else limits.target(0.0)
+        self.target = target(limits, anchor[1]) if np.isfinite(anchor[1]) else target(limits, 0.0)
         self.lo, self.hi = limits.position_min + MARGIN, limits.position_max - MARGIN
 
     def keypoints(self) -> np.ndarray:
@@ -275,10 +261,10 @@ class SafetyFilter:
             if fixed is not None:
                 return fixed
         self.counters["hold"] += 1  # only a malformed fallback (not a fitted population mean) gets here
-        fixed = np.column_stack([np.linspace(0.0, 1.0, 12), np.full(12, limits.target(anchor[1])
+        fixed = np.column_stack([np.linspace(0.0, 1.0, 12), np.full(12, target(limits, anchor[1])
                                                                      if np.isfinite(anchor[1]) else 0.0)])
         if not np.isfinite(fixed).all():
-            fixed[:, 1] = limits.target(0.0)
+            fixed[:, 1] = target(limits, 0.0)
         return fixed
 
 

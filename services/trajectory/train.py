@@ -31,8 +31,7 @@ from services.trajectory.generator import JointModel, TrajectoryModel, pack_join
 from services.trajectory.model import KeypointRegressor
 from services.trajectory.net import FEATURES, decode_outputs
 from services.trajectory.population import PopulationMean
-from services.trajectory.safety import JointLimits
-from shared.config import Config
+from shared.config import Config, JointLimits
 from shared.gaitdata import load_tables
 from shared.keys import JOINTS
 from shared.log import get_logger
@@ -149,7 +148,7 @@ def train(paths: list[Path], out_dir: Path, report_dir: Path | None, cfg: Config
     started = time.monotonic()
     df = load_tables(paths)
     df = df[~df["is_group_mean"]].reset_index(drop=True)
-    limits = {j: JointLimits.from_config(cfg, j) for j in JOINTS}
+    limits = {j: cfg.limits(j) for j in JOINTS}
     data = {j: cycles(df, j) for j in JOINTS}
     data = {j: c for j, c in data.items() if len(c) >= 2 and len(set(c.groups)) >= 2}
     for j, c in data.items():

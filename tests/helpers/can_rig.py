@@ -189,7 +189,7 @@ class Rig:
 
     def assert_every_setpoint_frame_safe(self) -> int:
         """Decode every setpoint frame seen on the bus and check it against the joint limits."""
-        by_node = {self.cfg.limits(j).node_id(leg): self.cfg.limits(j) for leg, j in keys.ALL_JOINTS}
+        by_node = {self.cfg.node_id(leg, j): self.cfg.limits(j) for leg, j in keys.ALL_JOINTS}
         with self.observer.lock:
             seen = list(self.observer.frames)
         n = 0
@@ -200,14 +200,14 @@ class Rig:
             assert s.frame is not None, f"undecodable setpoint frame on the bus: {s.msg}"
             lim = by_node[s.frame.node]
             pos, vel = s.frame.signals["position"], s.frame.signals["velocity"]
-            assert lim.position_min_rad <= pos <= lim.position_max_rad, f"unsafe position on the bus: {s.frame}"
-            assert abs(vel) <= lim.velocity_max_rad_s, f"unsafe velocity on the bus: {s.frame}"
+            assert lim.position_min <= pos <= lim.position_max, f"unsafe position on the bus: {s.frame}"
+            assert abs(vel) <= lim.velocity_max, f"unsafe velocity on the bus: {s.frame}"
             n += 1
         return n
 
 
 def node_of(cfg: Config, leg: str, joint: str) -> int:
-    return cfg.limits(joint).node_id(leg)
+    return cfg.node_id(leg, joint)
 
 
 def leg_nodes(cfg: Config, leg: str) -> set[int]:

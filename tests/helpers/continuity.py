@@ -62,7 +62,7 @@ def jumps(messages: Iterable[Any], cfg: Config) -> list[Jump]:
     """Setpoints further from the previous one than the joint's velocity limit allows (+ JITTER_S)."""
     found = []
     for (leg, joint), stream in setpoint_streams(messages).items():
-        vmax = math.radians(cfg.limits(joint).velocity_max_deg_s)
+        vmax = cfg.limits(joint).velocity_max
         for a, b in pairwise(stream):
             dt = (b["stamp_ns"] - a["stamp_ns"]) / 1e9
             step = abs(b["position_rad"] - a["position_rad"])

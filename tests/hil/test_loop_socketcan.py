@@ -98,7 +98,7 @@ def test_walks_on_vcan0_every_joint_tracked_within_limits_and_recorded(walk):
         assert recorded.get(keys.gait_phase(leg)), leg
     assert {keys.GAIT_PERIOD, keys.PILOT_PROFILE, keys.PILOT_COMMAND, keys.CAN_RX, keys.CAN_TX, keys.FAULT} <= set(
         recorded)
-    by_node = {cfg.limits(j).node_id(leg): (leg, j) for leg, j in keys.ALL_JOINTS}
+    by_node = {cfg.node_id(leg, j): (leg, j) for leg, j in keys.ALL_JOINTS}
     tracked = set()
     n = 0
     for _t, arbitration_id, data in walk["bus"]:
@@ -108,8 +108,8 @@ def test_walks_on_vcan0_every_joint_tracked_within_limits_and_recorded(walk):
         frame = decoded(arbitration_id, data)
         assert frame is not None, f"undecodable setpoint frame on vcan0: {arbitration_id:x}#{data.hex()}"
         lim = cfg.limits(by_node[frame.node][1])
-        assert lim.position_min_rad <= frame.signals["position"] <= lim.position_max_rad, frame
-        assert abs(frame.signals["velocity"]) <= lim.velocity_max_rad_s, frame
+        assert lim.position_min <= frame.signals["position"] <= lim.position_max, frame
+        assert abs(frame.signals["velocity"]) <= lim.velocity_max, frame
         if protocol.MODE_NAMES[frame.signals["mode"]] == "track":
             tracked.add(by_node[frame.node])
         n += 1
