@@ -9,7 +9,7 @@ the wire as a number.
 from __future__ import annotations
 
 import time
-from typing import Annotated, Any, Literal
+from typing import Annotated, Any, ClassVar, Literal
 
 import msgspec
 
@@ -31,15 +31,26 @@ STATUS_HOLDING = 1 << 5  # informational: the PCB holds its position
 STATUS_FAULT_MASK = STATUS_OVERCURRENT | STATUS_OVERTEMPERATURE | STATUS_ENCODER_FAULT | STATUS_DRIVER_FAULT
 
 
+# How a message type travels (`shared/node.py` maps it onto Zenoh's quality of service):
+# "stream": a newer sample supersedes an older one; under congestion drop rather than stall the
+#   publisher (a control loop must never block on the network). "control": a stream at the highest
+#   priority (the setpoints). "event": must arrive; the publisher blocks until it is sent.
+#   "urgent": an event that must not wait behind others (faults, pilot commands): highest priority,
+#   unbatched (`express`).
+Delivery = Literal["stream", "control", "event", "urgent"]
+
+
 class Message(msgspec.Struct, kw_only=True, forbid_unknown_fields=True, omit_defaults=False):
     """Fields every message carries."""
 
+    delivery: ClassVar[Delivery] = "event"
     stamp_ns: Annotated[int, msgspec.Meta(ge=0, description="sender's CLOCK_MONOTONIC, ns")]
     source: Annotated[str, msgspec.Meta(min_length=1, max_length=64)]
     seq: Annotated[int, msgspec.Meta(ge=0)]
 
 
 class JointState(Message):
+    delivery: ClassVar[Delivery] = "stream"
     leg: Leg
     joint: JointName
     position_rad: Finite
@@ -52,6 +63,7 @@ SetpointMode = Literal["track", "hold", "off"]
 
 
 class JointSetpoint(Message):
+    delivery: ClassVar[Delivery] = "control"
     leg: Leg
     joint: JointName
     position_rad: Finite
@@ -65,6 +77,7 @@ Sex = Literal["F", "M"]
 
 
 class PilotProfile(Message):
+    delivery: ClassVar[Delivery] = "event"
     age_years: Annotated[float, msgspec.Meta(ge=5.0, le=100.0)]
     sex: Sex
     height_m: Annotated[float, msgspec.Meta(ge=1.0, le=2.3)]
@@ -75,11 +88,13 @@ WalkMode = Literal["stand", "walk", "stop", "estop"]
 
 
 class WalkCommand(Message):
+    delivery: ClassVar[Delivery] = "urgent"
     mode: WalkMode
     speed_m_s: Annotated[float, msgspec.Meta(ge=0.0, le=3.0)] = 0.0
 
 
 class GaitPhase(Message):
+    delivery: ClassVar[Delivery] = "stream"
     leg: Leg
     phase: Phase
     uncertainty: NonNegative
@@ -92,6 +107,7 @@ class GaitPhase(Message):
 
 
 class GaitPeriod(Message):
+    delivery: ClassVar[Delivery] = "event"
     period_s: Annotated[float, msgspec.Meta(gt=0.0)]
     std_s: NonNegative
     prior_s: Annotated[float, msgspec.Meta(gt=0.0)]
@@ -104,6 +120,7 @@ class GaitPeriod(Message):
 class Trajectory(Message):
     """One joint's reference over one gait cycle, sampled on a uniform phase grid [0, 1]."""
 
+    delivery: ClassVar[Delivery] = "event"
     leg: Leg
     joint: JointName
     knot_phase: list[Finite]
@@ -122,6 +139,7 @@ ServiceState = Literal["starting", "ok", "degraded", "fault", "stopping"]
 
 
 class Health(Message):
+    delivery: ClassVar[Delivery] = "event"
     service: str
     state: ServiceState
     uptime_s: NonNegative
@@ -140,6 +158,7 @@ Severity = Literal["info", "warning", "hold", "stop"]
 class Fault(Message):
     """A safety-relevant event. Severity decides the reaction: log, hold the leg/joint, stop all."""
 
+    delivery: ClassVar[Delivery] = "urgent"
     service: str
     code: str
     severity: Severity
@@ -167,6 +186,7 @@ class CanFrames(Message):
     Batching keeps all frames in the recording at ~100 messages/s instead of ~4000: one message
     per frame would cost the router, the recorder and the bridge more CPU than the control loop."""
 
+    delivery: ClassVar[Delivery] = "stream"
     frames: list[RawCanFrame]
     dropped: Annotated[int, msgspec.Meta(ge=0, description="frames left out since the last batch")] = 0
 

@@ -25,15 +25,9 @@ from shared import keys, scheduling, sdnotify
 from shared.config import Config
 from shared.log import get_logger
 from shared.messages import (
-    CanFrames,
-    Fault,
-    GaitPhase,
     Health,
-    JointSetpoint,
-    JointState,
     Message,
     PayloadError,
-    WalkCommand,
     decode,
     encode,
     message_type,
@@ -61,25 +55,20 @@ class RateMeter:
         return len(self._stamps) / (self.window_ns / 1e9)
 
 
-# Streams where a newer sample supersedes an older one: under congestion drop rather than stall the
-# publisher (a control loop must never block on the network). Everything else is an event that
-# must arrive (faults, pilot commands, periods, trajectories): block the publisher until it is sent.
-_STREAM_TYPES = (JointState, JointSetpoint, GaitPhase, CanFrames)
-
-
-# Only rare events that must not wait go out `express` (unbatched). The streams are batched by Zenoh:
-# measured, the whole loop needs 13 % of a core less and its latency is as good (docs/benchmarks.md).
-_EXPRESS_TYPES = (Fault, WalkCommand)
+# Each message type declares how it travels (`Message.delivery`); here that becomes Zenoh's QoS.
+# Only "urgent" events go out `express` (unbatched). The streams are batched by Zenoh: measured, the
+# whole loop needs 13 % of a core less and its latency is as good (docs/benchmarks.md).
+_STREAMS = ("stream", "control")
 
 
 def delivery(cls: type[Message]) -> dict[str, Any]:
-    express = cls in _EXPRESS_TYPES
-    if cls in _STREAM_TYPES:
-        priority = zenoh.Priority.REAL_TIME if cls is JointSetpoint else zenoh.Priority.INTERACTIVE_HIGH
-        return {"congestion_control": zenoh.CongestionControl.DROP, "priority": priority, "express": express}
-    priority = zenoh.Priority.REAL_TIME if cls in (Fault, WalkCommand) else zenoh.Priority.DATA
+    kind = cls.delivery
+    if kind in _STREAMS:
+        priority = zenoh.Priority.REAL_TIME if kind == "control" else zenoh.Priority.INTERACTIVE_HIGH
+        return {"congestion_control": zenoh.CongestionControl.DROP, "priority": priority, "express": False}
+    priority = zenoh.Priority.REAL_TIME if kind == "urgent" else zenoh.Priority.DATA
     return {"congestion_control": zenoh.CongestionControl.BLOCK, "priority": priority,
-            "reliability": zenoh.Reliability.RELIABLE, "express": express}
+            "reliability": zenoh.Reliability.RELIABLE, "express": kind == "urgent"}
 
 
 # Cache sizing (docs/recording.md, "Nothing lost"): the streams run at up to the control rate (the
@@ -93,7 +82,8 @@ def cache_samples(key: str, cfg: Config) -> int:
     """How many recent samples the publisher of `key` keeps for recovery; 0 = a plain publisher."""
     if cfg.record.cache_s <= 0 or key not in keys.RECOVERED:
         return 0
-    if message_type(key) in _STREAM_TYPES:
+    cls = message_type(key)
+    if cls is not None and cls.delivery in _STREAMS:
         rate = max(cfg.rates.control_hz, cfg.bridge.state_publish_hz or cfg.rates.sim_joint_hz)
     else:
         rate = EVENT_HZ
