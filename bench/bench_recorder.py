@@ -192,9 +192,8 @@ def _synthetic_walk(path: Path, cfg: Any, seconds: float) -> int:
 
 def bench_offline(seconds: float = 60.0) -> dict[str, Any]:
     """Wall time of the offline re-run of a `seconds`-long recording."""
-    import importlib
-
-    from exo.offline import CORES, rerun
+    from exo import registry
+    from exo.offline import rerun
 
     cfg = load_config(environ={})
     models = cfg.resolve(cfg.models.dir)
@@ -205,10 +204,10 @@ def bench_offline(seconds: float = 60.0) -> dict[str, Any]:
                                               keys.ALL_GAIT_PHASES, keys.ALL_JOINT_STATES), cfg.rates.control_hz),
     }
     cores, kinds = [], {}
-    for module, name in CORES:
-        service = module.split(".")[1]
+    for process in registry.model_services():
+        service = process.name
         try:
-            cores.append(getattr(importlib.import_module(module), name)(cfg, models))
+            cores.append(process.core_class()(cfg, models))
             kinds[service] = "real"
         except (ImportError, RuntimeError) as exc:  # absent module or model
             cores.append(stand_ins[service])

@@ -477,3 +477,13 @@ def test_offline_rerun_reruns_the_bridge_on_the_recorded_frames_with_the_recorde
     tracking = [f.signals["position"] for f in tracking if protocol.MODE_NAMES[int(f.signals["mode"])] == "track"]
     assert len(tracking) >= 150, len(sent)
     assert all(abs(p - encoder) < 2e-4 for p in tracking), "the model angle + offset, on the bus"
+
+
+def test_the_offline_benchmark_runs_the_registrys_cores():
+    """`bench/bench_recorder.py --offline` (docs/benchmarks.md) on a short walk: it imported a table
+    that issue 21 replaced by the registry, and nothing ran it."""
+    from bench.bench_recorder import bench_offline
+
+    result = bench_offline(2.0)
+    assert result["outputs"] > 0 and result["realtime_factor"] > 0
+    assert set(result["cores"]) == {"phase", "period", "trajectory"}
