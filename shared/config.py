@@ -236,10 +236,25 @@ def default_config_text() -> str:
 OPEN_TABLES = ("joints.", "can.options.")
 
 
+# Keys that moved (issue 21): a site file or flag that still names the old place is told the new one.
+MOVED = {"can.udp_port": "can.options.port", "can.udp_channel": "sim.udp_channel"}
+
+
+def _moved(where: str) -> str | None:
+    if where in MOVED:
+        return MOVED[where]
+    parts = where.split(".")
+    if len(parts) == 3 and parts[0] == "joints" and parts[2] in ("node_id_left", "node_id_right"):
+        return f"nodes.{parts[2].removeprefix('node_id_')}_{parts[1]}"
+    return None
+
+
 def _merge(base: dict[str, Any], override: Mapping[str, Any], path: str = "") -> dict[str, Any]:
     out = dict(base)
     for key, value in override.items():
         where = f"{path}{key}"
+        if (new := _moved(where)) is not None:
+            raise ConfigError(f"config key {where!r} has moved: it is {new!r} now")
         if key not in base and not path.startswith(OPEN_TABLES):
             raise ConfigError(f"unknown config key {where!r}")
         if isinstance(value, Mapping) and isinstance(base.get(key), dict):

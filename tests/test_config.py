@@ -31,7 +31,8 @@ def test_site_file_env_and_flags_override_in_order(tmp_path):
         ({"rates.control_hz": -1.0}, "rates.control_hz"),
         ({"rates.cotrol_hz": 1.0}, "rates.cotrol_hz"),
         ({"joints.knee_flexion.position_min_deg": 120.0}, "joints.knee_flexion"),
-        ({"joints.knee_flexion.node_id_left": 1}, "node_id_left"),  # node ids live in [nodes] now
+        ({"joints.knee_flexion.node_id_left": 1}, "it is 'nodes.left_knee_flexion' now"),  # moved
+        ({"can.udp_port": 4000}, "it is 'can.options.port' now"),
         ({"nodes.left_knee_flexion": 1}, "nodes.left_knee_flexion"),  # left_hip_flexion's
         ({"nodes.right_knee_flexion": 40}, "nodes.right_knee_flexion"),
         ({"nodes.left_elbow": 7}, "nodes.left_elbow"),
