@@ -303,6 +303,22 @@ def _percentiles(v: np.ndarray) -> dict[str, float | None]:
             "max": float(v.max())}
 
 
+def service_stalls(rec: Recording) -> dict[str, dict[str, Any]]:
+    """Per service, the windows its health reported it could not run (`Health.stalls_ns`: a tick that
+    ran >= 10 ms late): how many, their total, the longest and when it began (s since the start)."""
+    out: dict[str, dict[str, Any]] = {}
+    for key, series in sorted(rec.series.items()):
+        if not keys_match(keys.ALL_HEALTH, key):
+            continue
+        windows = [(int(a), int(b)) for body in series.bodies for a, b in body.get("stalls_ns") or () if b > a]
+        if not windows:
+            continue
+        a, b = max(windows, key=lambda w: w[1] - w[0])
+        out[key.rsplit("/", 1)[-1]] = {"count": len(windows), "total_ms": sum(w1 - w0 for w0, w1 in windows) / 1e6,
+                                       "longest_ms": (b - a) / 1e6, "longest_at_s": float(rec.mono_to_s(np.int64(a)))}
+    return out
+
+
 def fault_events(rec: Recording) -> list[dict[str, Any]]:
     s = rec.get(keys.FAULT)
     if s is None:
@@ -792,6 +808,7 @@ def summarize(rec: Recording) -> dict[str, Any]:
         "malformed_seen": sum(v["malformed"] for v in per_key.values()),
         "faults": dict(fault_counts),
         "loop_latency": loop,
+        "stalls": service_stalls(rec),
         "tracking_error": tracking,
         "phase": phase,
         "profiles": profiles(rec),
@@ -905,6 +922,10 @@ def _results_html(summary: dict[str, Any]) -> list[str]:
         _table(["phase", "estimates", "valid share", "RMSE vs truth (% cycle)"],
                [[leg, v["n"], v["valid_share"], v["rmse_pct_vs_truth"]] for leg, v in summary["phase"].items()])
         if summary["phase"] else "",
+        _table(["service stalls (a tick >= 10 ms late)", "count", "total (ms)", "longest (ms)", "longest at (s)"],
+               [[k, v["count"], v["total_ms"], v["longest_ms"], v["longest_at_s"]]
+                for k, v in summary["stalls"].items()]) if summary["stalls"] else
+        "<p class='note'>no service reported a stall (a tick &ge; 10 ms late)</p>",
         "<h2>Faults</h2>",
         _table(["fault (raised)", "count"], [[k, v] for k, v in sorted(summary["faults"].items())])
         if summary["faults"] else "<p>none</p>",

@@ -50,6 +50,12 @@ def _publish_a_walk(node: Node, seconds: float, stop: threading.Event) -> None:
             pub(keys.PILOT_COMMAND).put(mode="walk", speed_m_s=0.8)
         if i == 40:
             node.fault("setpoint_stale", "no setpoint for 60 ms", severity="hold", leg="left")
+        if i == 50:  # a service that could not run for 120 ms says so in its health
+            now = time.monotonic_ns()
+            stall = (now - 150_000_000, now - 30_000_000)
+            node.health_extra.append(lambda stall=stall: {"stalls_ns": [stall]})
+            node.publish_health()
+            node.health_extra.pop()
         i += 1
         time.sleep(0.01)
 
@@ -95,6 +101,9 @@ def test_report_writes_html_with_every_plot(router, cfg, tmp_path):
     tracking = summary["tracking_error"]["left/hip_flexion"]
     assert 0.5 < tracking["rms_deg"] < 1.5 and tracking["rms_deg"] < tracking["max_abs_deg"] < 4.0
     assert [(c["mode"], c["speed_m_s"]) for c in summary["commands"]] == [("walk", 0.8)]
+    stalls = summary["stalls"]["walker"]
+    assert stalls["count"] == 1 and stalls["longest_ms"] == 120.0 and 0 < stalls["longest_at_s"] < 2.0
+    assert "service stalls" in page
     assert [p["sex"] for p in summary["profiles"]] == ["F"]
 
 
