@@ -1,5 +1,6 @@
 """`exo replay FILE.mcap --offline --models DIR --out NEW.mcap`: re-run phase, period and trajectory on
-a recording's inputs, with other models, deterministically and as fast as the CPU allows.
+a recording's inputs, with other models, deterministically and as fast as the CPU allows; and the
+bridge's core on the recorded CAN frames and setpoints (`bridge_pass`, unless `--no-bridge`).
 
 The three cores run in ONE event loop ordered by time (a priority queue): recorded inputs, each
 core's ticks at its `tick_hz`, and every core's outputs, which are fed back at once to every core
