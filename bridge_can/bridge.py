@@ -61,8 +61,7 @@ class FrameBatch:
         self._lock = threading.Lock()
 
     def add(self, msg: can.Message, name: str | None, t_ns: int) -> None:
-        frame = RawCanFrame(t_ns=t_ns, arbitration_id=msg.arbitration_id, data_hex=bytes(msg.data).hex(),
-                            dlc=msg.dlc, is_extended=msg.is_extended_id, is_error=msg.is_error_frame, name=name)
+        frame = protocol.to_raw(msg, t_ns, name)
         with self._lock:
             if len(self._frames) < self.MAX_FRAMES:
                 self._frames.append(frame)

@@ -18,7 +18,6 @@ import math
 from collections.abc import Iterable
 from dataclasses import dataclass, field
 
-import can
 import numpy as np
 
 from bridge_can import protocol
@@ -81,8 +80,7 @@ def series_from_frames(frames: Iterable[RawCanFrame], cfg: Config) -> dict[str, 
         if f.is_error or found is None or found[0] is not FrameKind.STATE or found[1] not in names:
             continue
         try:
-            frame = protocol.decode(can.Message(arbitration_id=f.arbitration_id, data=bytes.fromhex(f.data_hex),
-                                                is_extended_id=f.is_extended))
+            frame = protocol.decode(protocol.from_raw(f))
         except (FrameError, ValueError):
             continue
         out[names[frame.node]].add(f.t_ns / 1e9, frame.signals["position"], frame.signals["velocity"])

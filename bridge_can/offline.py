@@ -8,8 +8,6 @@ from __future__ import annotations
 from collections.abc import Iterable, Iterator
 from typing import Any
 
-import can
-
 from bridge_can import protocol
 from bridge_can.core import WATCHDOG_HZ, Action, BridgeCore, Publish, Report, Send
 from shared import keys
@@ -17,17 +15,6 @@ from shared.config import Config
 from shared.keys import JointName, Leg
 from shared.messages import CanFrames, JointSetpoint, Message, RawCanFrame, WalkCommand
 from shared.service import Output
-
-
-def to_can(frame: RawCanFrame) -> can.Message:
-    return can.Message(arbitration_id=frame.arbitration_id, data=bytes.fromhex(frame.data_hex), dlc=frame.dlc,
-                       is_extended_id=frame.is_extended, is_error_frame=frame.is_error, timestamp=frame.t_ns / 1e9)
-
-
-def raw(msg: can.Message, t_ns: int) -> RawCanFrame:
-    return RawCanFrame(t_ns=t_ns, arbitration_id=msg.arbitration_id, data_hex=bytes(msg.data).hex(), dlc=msg.dlc,
-                       is_extended=msg.is_extended_id, is_error=msg.is_error_frame,
-                       name=protocol.frame_name(msg.arbitration_id))
 
 
 def one_per_frame(key: str, msg: Message) -> Iterator[tuple[int, str, RawCanFrame]]:
@@ -49,9 +36,9 @@ class OfflineBridge:
 
     def handle(self, key: str, msg: Message | RawCanFrame, t_ns: int) -> list[Output]:
         if isinstance(msg, RawCanFrame):  # one frame of `exo/can/rx` (`one_per_frame`)
-            return self._outputs(self.core.on_frame(to_can(msg), t_ns)[0], t_ns)
+            return self._outputs(self.core.on_frame(protocol.from_raw(msg), t_ns)[0], t_ns)
         if isinstance(msg, CanFrames):
-            return [o for frame in msg.frames for o in self._outputs(self.core.on_frame(to_can(frame), t_ns)[0], t_ns)]
+            return [out for frame in msg.frames for out in self.handle(key, frame, t_ns)]  # a whole batch
         if isinstance(msg, JointSetpoint):
             return self._outputs(self.core.on_setpoint(msg, key, t_ns), t_ns)
         if isinstance(msg, WalkCommand):
@@ -70,7 +57,8 @@ class OfflineBridge:
         for action in actions:
             if isinstance(action, Send):
                 self.core.sent(action, t_ns)
-                self._tx.append(raw(action.frame, t_ns))
+                frame = action.frame
+                self._tx.append(protocol.to_raw(frame, t_ns, protocol.frame_name(frame.arbitration_id)))
             elif isinstance(action, Publish):  # a joint state, stamped with its frame's arrival: now
                 out.append((action.key, {k: v for k, v in action.fields.items() if k != "stamp_ns"}))
             elif isinstance(action, Report):

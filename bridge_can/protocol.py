@@ -18,6 +18,7 @@ import can
 import cantools
 
 from shared.config import JointLimits
+from shared.messages import RawCanFrame
 
 DBC_FILE = "exo_joints.dbc"
 COUNTER_MODULO = 16
@@ -214,3 +215,15 @@ def decode(msg: can.Message) -> Frame:
     if allowed is not None and signals[allowed[0]] not in allowed[1]:
         raise FrameError("value", f"{kind.value} id 0x{msg.arbitration_id:x}: {allowed[0]}={signals[allowed[0]]}")
     return Frame(kind, node, signals)
+
+
+def to_raw(msg: can.Message, t_ns: int, name: str | None) -> RawCanFrame:
+    """A frame as `exo/can/rx|tx` record it (`name`: its DBC name, None for one that did not decode)."""
+    return RawCanFrame(t_ns=t_ns, arbitration_id=msg.arbitration_id, data_hex=bytes(msg.data).hex(), dlc=msg.dlc,
+                       is_extended=msg.is_extended_id, is_error=msg.is_error_frame, name=name)
+
+
+def from_raw(frame: RawCanFrame) -> can.Message:
+    """A recorded frame back as the python-can message it was."""
+    return can.Message(arbitration_id=frame.arbitration_id, data=bytes.fromhex(frame.data_hex), dlc=frame.dlc,
+                       is_extended_id=frame.is_extended, is_error_frame=frame.is_error, timestamp=frame.t_ns / 1e9)

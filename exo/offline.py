@@ -44,7 +44,8 @@ import numpy as np
 from tqdm import tqdm
 
 from bridge_can import protocol
-from bridge_can.offline import OfflineBridge, one_per_frame, to_can
+from bridge_can.core import calibration_offsets
+from bridge_can.offline import OfflineBridge, one_per_frame
 from exo import registry
 from recorder.reader import ScanResult, SeqCheck, metadata_dict, scan, wall_minus_monotonic_ns
 from recorder.recorder import model_versions
@@ -524,10 +525,8 @@ def bridge_pass(cfg: Config, recorded: list[Recorded], meta: dict[str, dict[str,
             inputs.append((m.stamp_ns, r.key, m))
     if not any(k == keys.CAN_RX for _t, k, _m in inputs):
         return None
-
     inputs.sort(key=lambda item: item[0])
-    offsets = {lj: math.radians(float(meta.get("calibration", {}).get(f"{lj[0]}_{lj[1]}", 0.0)))
-               for lj in keys.ALL_JOINTS}
+    offsets = calibration_offsets({"zero_offset_deg": meta.get("calibration", {})})  # the recorder's record
     return OfflineBridge(cfg, spans[OfflineBridge.name][0], offsets), inputs
 
 
@@ -539,7 +538,7 @@ def _setpoint_frames(batches: list[tuple[int, Message]]) -> dict[int, list[tuple
             found = protocol.classify(f.arbitration_id)
             if found is None or found[0] is not protocol.FrameKind.SETPOINT:
                 continue
-            frame = protocol.decode(to_can(f))
+            frame = protocol.decode(protocol.from_raw(f))
             out[frame.node].append((f.t_ns, frame.signals["position"], protocol.MODE_NAMES[int(frame.signals["mode"])]))
     return out
 

@@ -9,7 +9,7 @@ import math
 import pytest
 
 from bridge_can import protocol
-from bridge_can.offline import OfflineBridge, raw
+from bridge_can.offline import OfflineBridge
 from exo import registry
 from shared import keys
 from shared.config import load_config
@@ -49,7 +49,8 @@ def synthetic_walk(cfg) -> list:
             vel = amp * 2 * math.pi / 1.1 * math.cos(2 * math.pi * cycle)
             out.append((t, keys.joint_state(leg, joint), JointState(stamp_ns=t, source="bridge", seq=i, leg=leg,
                                                                     joint=joint, position_rad=pos, velocity_rad_s=vel)))
-            frames.append(raw(protocol.encode_state(cfg.node_id(leg, joint), pos, vel, 0, i % 16), t))
+            state = protocol.encode_state(cfg.node_id(leg, joint), pos, vel, 0, i % 16)
+            frames.append(protocol.to_raw(state, t, protocol.frame_name(state.arbitration_id)))
             out.append((t + 500_000, keys.joint_setpoint(leg, joint), JointSetpoint(
                 stamp_ns=t + 500_000, source="trajectory", seq=i, leg=leg, joint=joint, position_rad=pos,
                 velocity_rad_s=vel)))

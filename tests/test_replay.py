@@ -440,7 +440,6 @@ def test_offline_rerun_reruns_the_bridge_on_the_recorded_frames_with_the_recorde
     setpoint frames (model angle + the recorded calibration's offset, on the encoders' bus) and
     publishes the states (encoder − offset), as the live bridge did."""
     from bridge_can import protocol
-    from bridge_can.offline import raw
     from exo.offline import rerun
     from recorder.writer import RecordingWriter
     from shared.messages import CanFrames, JointSetpoint, encode
@@ -454,8 +453,8 @@ def test_offline_rerun_reruns_the_bridge_on_the_recorded_frames_with_the_recorde
     encoder = 0.5
     for i in range(200):  # 1 s: state frames at 200 Hz, batched per 10 ms as the bridge records them
         t = mono0 + i * 5_000_000
-        frames = [raw(protocol.encode_state(cfg.node_id(leg, j), encoder, 0.0, 0, i % 16), t)
-                  for leg, j in keys.ALL_JOINTS]
+        states = [protocol.encode_state(cfg.node_id(leg, j), encoder, 0.0, 0, i % 16) for leg, j in keys.ALL_JOINTS]
+        frames = [protocol.to_raw(f, t, protocol.frame_name(f.arbitration_id)) for f in states]
         batch = CanFrames(stamp_ns=t, source="bridge", seq=i, frames=frames)
         writer.write(t + 1_000_000 + offset_wall, keys.CAN_RX, encode(batch))
         sp = JointSetpoint(stamp_ns=t + 2_000_000, source="trajectory", seq=i, leg=knee[0], joint=knee[1],
