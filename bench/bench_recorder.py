@@ -160,6 +160,20 @@ class _StandIn:
         return {}
 
 
+# A walk in sines (1.1 s cycles, the legs half a cycle apart, inside every joint's limits): the offline
+# benchmark's recording and the tests' synthetic walks.
+SINE_GAIT_PERIOD_S = 1.1
+SINE_GAIT = {"hip_flexion": (0.2, 0.35), "hip_abduction": (0.0, 0.05), "knee_flexion": (0.6, 0.5)}  # mean, amplitude
+
+
+def sine_gait(leg: str, joint: str, t_s: float) -> tuple[float, float]:
+    """(position rad, velocity rad/s) of `leg`'s `joint` at `t_s`."""
+    cycle = (t_s / SINE_GAIT_PERIOD_S + (0.5 if leg == "right" else 0.0)) % 1.0
+    mean, amp = SINE_GAIT[joint]
+    w = 2 * math.pi / SINE_GAIT_PERIOD_S
+    return mean + amp * math.sin(2 * math.pi * cycle), amp * w * math.cos(2 * math.pi * cycle)
+
+
 def _synthetic_walk(path: Path, cfg: Any, seconds: float) -> int:
     from recorder.writer import RecordingWriter
     from shared.messages import PilotProfile, WalkCommand
@@ -174,16 +188,13 @@ def _synthetic_walk(path: Path, cfg: Any, seconds: float) -> int:
         stamp_ns=mono0, source="cli", seq=0, age_years=30, sex="F", height_m=1.7, mass_kg=65)))
     writer.write(mono0 + offset, keys.PILOT_COMMAND, encode(WalkCommand(
         stamp_ns=mono0, source="cli", seq=0, mode="walk", speed_m_s=1.0)))
-    amplitude = {"hip_flexion": (0.2, 0.35), "hip_abduction": (0.0, 0.05), "knee_flexion": (0.6, 0.5)}
     n = 0
     for i in range(int(seconds * hz)):
         stamp = mono0 + 1_000_000 + int(i * 1e9 / hz)
         for leg, joint in keys.ALL_JOINTS:
-            cycle = (i / hz / 1.1 + (0.5 if leg == "right" else 0.0)) % 1.0
-            mean, amp = amplitude[joint]
-            state = JointState(stamp_ns=stamp, source="bridge", seq=i, leg=leg, joint=joint,
-                               position_rad=mean + amp * math.sin(2 * math.pi * cycle),
-                               velocity_rad_s=amp * 2 * math.pi / 1.1 * math.cos(2 * math.pi * cycle))
+            pos, vel = sine_gait(leg, joint, i / hz)
+            state = JointState(stamp_ns=stamp, source="bridge", seq=i, leg=leg, joint=joint, position_rad=pos,
+                               velocity_rad_s=vel)
             writer.write(stamp + 500_000 + offset, keys.joint_state(leg, joint), encode(state))
             n += 1
     writer.close()

@@ -4,10 +4,9 @@ message type accepts it, and the same inputs give the same outputs."""
 
 from __future__ import annotations
 
-import math
-
 import pytest
 
+from bench.bench_recorder import SINE_GAIT_PERIOD_S, sine_gait
 from bridge_can import protocol
 from bridge_can.offline import OfflineBridge
 from exo import registry
@@ -30,7 +29,6 @@ from shared.service import drive_offline
 
 T0 = 10_000_000_000
 SECONDS, HZ = 4.0, 200.0
-AMPLITUDE = {"hip_flexion": (0.2, 0.35), "hip_abduction": (0.0, 0.05), "knee_flexion": (0.6, 0.5)}
 
 
 def synthetic_walk(cfg) -> list:
@@ -43,10 +41,7 @@ def synthetic_walk(cfg) -> list:
         t = T0 + 1_000_000 + int(i * 1e9 / HZ)
         frames = []
         for leg, joint in keys.ALL_JOINTS:
-            cycle = (i / HZ / 1.1 + (0.5 if leg == "right" else 0.0)) % 1.0
-            mean, amp = AMPLITUDE[joint]
-            pos = mean + amp * math.sin(2 * math.pi * cycle)
-            vel = amp * 2 * math.pi / 1.1 * math.cos(2 * math.pi * cycle)
+            pos, vel = sine_gait(leg, joint, i / HZ)
             out.append((t, keys.joint_state(leg, joint), JointState(stamp_ns=t, source="bridge", seq=i, leg=leg,
                                                                     joint=joint, position_rad=pos, velocity_rad_s=vel)))
             state = protocol.encode_state(cfg.node_id(leg, joint), pos, vel, 0, i % 16)
@@ -56,7 +51,7 @@ def synthetic_walk(cfg) -> list:
                 velocity_rad_s=vel)))
         out.append((t, keys.CAN_RX, CanFrames(stamp_ns=t, source="bridge", seq=i, frames=frames)))
         for leg in keys.LEGS:  # what the phase and period services would say of it
-            cycle = (i / HZ / 1.1 + (0.5 if leg == "right" else 0.0)) % 1.0
+            cycle = (i / HZ / SINE_GAIT_PERIOD_S + (0.5 if leg == "right" else 0.0)) % 1.0
             out.append((t + 300_000, keys.gait_phase(leg), GaitPhase(
                 stamp_ns=t + 300_000, source="phase", seq=i, leg=leg, phase=cycle, uncertainty=0.01, valid=True,
                 input_stamp_ns=t)))

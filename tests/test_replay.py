@@ -18,6 +18,7 @@ import pytest
 from conftest import run_exo, set_args, wait_for
 from helpers.recording import Alive, series, start_publisher, start_recorder
 
+from bench.bench_recorder import sine_gait
 from recorder.reader import read_all, wall_minus_monotonic_ns
 from shared import keys
 
@@ -238,7 +239,6 @@ def _synthetic_recording(path, cfg, seconds=3.0, hz=100.0, recorded_shift=0.1, t
     from shared.messages import GaitPhase, Health, JointSetpoint, JointState, PilotProfile, WalkCommand, encode
 
     mono0, offset = 10_000_000_000, 1_700_000_000_000_000_000
-    amplitude = {"hip_flexion": (0.2, 0.35), "hip_abduction": (0.0, 0.05), "knee_flexion": (0.6, 0.5)}
     writer = RecordingWriter(path, cfg.record, {}, [], clock=lambda: (mono0 + offset, mono0))
     writer.open_next()
     pilot = PilotProfile(stamp_ns=mono0, source="cli", seq=0, age_years=30, sex="F", height_m=1.7, mass_kg=65)
@@ -249,11 +249,8 @@ def _synthetic_recording(path, cfg, seconds=3.0, hz=100.0, recorded_shift=0.1, t
     for i in range(n):
         stamp = mono0 + 1_000_000 + int(i * 1e9 / hz)
         for leg in keys.LEGS:
-            cycle = (i / hz / 1.1 + (0.5 if leg == "right" else 0.0)) % 1.0
             for joint in keys.JOINTS:
-                mean, amp = amplitude[joint]
-                pos = mean + amp * math.sin(2 * math.pi * cycle)
-                vel = amp * 2 * math.pi / 1.1 * math.cos(2 * math.pi * cycle)
+                pos, vel = sine_gait(leg, joint, i / hz)
                 state = JointState(stamp_ns=stamp, source="bridge", seq=i, leg=leg, joint=joint, position_rad=pos,
                                    velocity_rad_s=vel)
                 writer.write(stamp + LATENCY_NS + offset, keys.joint_state(leg, joint), encode(state))
