@@ -1,9 +1,11 @@
 """What the router remembers for processes and tools that arrive later: the newest message of each
-latched key (the pilot's command and profile) and the faults, newest per (service, code, leg, joint).
+latched key (the pilot's command and profile, the gait period) and the faults, newest per (service,
+code, leg, joint).
 
 The router runs in every deployment (`exo up` and systemd alike), so the answers are always there:
-- a query on `exo/pilot/*` (or one of its keys) gets the newest message of each latched key: a
-  service that (re)starts takes the pilot's current command and profile from it (`Node.latest`);
+- a query on `exo/pilot/*` (or one of its keys) or on `exo/gait/period` gets the newest message of
+  each latched key it names: a service that (re)starts takes the pilot's current command and
+  profile and the current period from it (`Node.latest`);
 - a query on `exo/fault` gets every remembered fault, so `exo status` can rank them by severity:
   an e-stop is never hidden behind a later warning. Bounded: the oldest cleared ones go first.
 """
@@ -32,6 +34,7 @@ class BusMemory:
         node.subscribe(keys.FAULT, self._on_fault)
         # Undeclared with the session.
         self._queryables = [node.session.declare_queryable(keys.ALL_PILOT, self._answer_latched),
+                            node.session.declare_queryable(keys.GAIT_PERIOD, self._answer_latched),
                             node.session.declare_queryable(keys.FAULT, self._answer_faults)]
 
     def _on_latched(self, sample: Any) -> None:

@@ -237,6 +237,8 @@ def run_cores(cores: Sequence[ServiceCore], inputs: list[tuple[int, str, Message
         t_ns, kind, _order, item = heapq.heappop(queue)
         if kind == _DEFERRED:
             core, key, msg = item
+            if core.name not in started:  # the live service took its latched inputs, then its queue
+                yield from start(core, t_ns)
             yield from emit(core, t_ns, core.handle(key, msg, t_ns))
         elif kind == _TICK:
             core, period_ns = item
@@ -253,11 +255,11 @@ def run_cores(cores: Sequence[ServiceCore], inputs: list[tuple[int, str, Message
             key, msg = item
             for core in consumers_of(key):
                 if live[core.name][0] <= t_ns <= live[core.name][2]:
-                    if core.name not in started:
-                        yield from start(core, t_ns)
                     if (resume := windows[core.name].end_of(t_ns)) is not None:
                         push(resume, _DEFERRED, (core, key, msg))
                         continue
+                    if core.name not in started:
+                        yield from start(core, t_ns)
                     yield from emit(core, t_ns, core.handle(key, msg, t_ns))
                 elif t_ns < live[core.name][0] and key in keys.LATCHED:
                     latched[core.name][key] = msg
@@ -380,7 +382,8 @@ def delivery_times(recorded: list[Recorded], names: set[str]) -> list[int]:
 
 
 def live_spans(recorded: list[Recorded], names: set[str]) -> dict[str, tuple[int, int, int]]:
-    """Per live service: when it started (its first recorded message: it had nothing before), its
+    """Per live service: when it started (its first recorded message, the health it publishes once
+    its inputs are subscribed: it had nothing before), its
     first tick (its first output other than health: the live tick grid, which the period's 1 Hz
     output makes visible) and when it ended (its last message). A re-run core without a live
     counterpart runs from the first input to the last."""

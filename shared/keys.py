@@ -52,10 +52,12 @@ CAN_RX = "exo/can/rx"
 CAN_TX = "exo/can/tx"
 FAULT = "exo/fault"
 
-# State, not streams: the router keeps the newest message of each (exo/commands/router.py) and answers
+# State, not streams: the router keeps the newest message of each (exo/bus_memory.py) and answers
 # Zenoh queries with it, so a process that starts or restarts later learns the pilot's current
-# command and profile (`Node.latest`); publishers announce each once.
-LATCHED = (PILOT_COMMAND, PILOT_PROFILE)
+# command and profile (`Node.latest`; publishers announce each once) and the current gait period
+# (published at 1 Hz: without it a restarted trajectory held for up to a second, and whether it had
+# heard the last one depended on the moment it subscribed, which an offline re-run cannot know).
+LATCHED = (PILOT_COMMAND, PILOT_PROFILE, GAIT_PERIOD)
 ALL_PILOT = "exo/pilot/*"
 
 # What moves the joints: never replayed into a loop whose bridge is alive (exo replay).

@@ -406,8 +406,9 @@ class Node:
         signal.signal(signal.SIGTERM, handle)
 
     def run_until_stopped(self, duration_s: float | None = None, tick: Callable[[], None] | None = None,
-                          tick_s: float = 0.5) -> None:
-        """Block the main thread until stopped (signal or `stop()`), optionally for a fixed time.
+                          tick_s: float = 0.5, ready: Callable[[], None] | None = None) -> None:
+        """Block the main thread until stopped (signal or `stop()`), optionally for a fixed time;
+        `ready()` is called once start-up is over (the collector frozen, real-time entered).
 
         Tells systemd READY=1 on entry (artifacts are loaded by then) and pings its watchdog from
         this loop while every `watchdog_checks` passes, so a hung process gets restarted.
@@ -416,6 +417,8 @@ class Node:
         self.start_health()
         freeze_startup_objects()
         self._enter_realtime()
+        if ready is not None:
+            ready()
         sdnotify.notify("READY=1")
         ping_s = sdnotify.watchdog_interval_s()
         if ping_s is not None:

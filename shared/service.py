@@ -79,32 +79,46 @@ def run_service(core: ServiceCore, cfg: Config, duration_s: float | None = None)
         latency = LatencyStats()
         reader_failed = threading.Event()
 
-        def publish(outputs: list[Output]) -> None:
+        def publish(outputs: list[Output], t_ns: int) -> None:
+            # Stamped with the time the core computed them for, as offline: an output held back
+            # between its computation and its publication (the process descheduled, a stall) arrives
+            # with its true age, and the bridge's age check refuses a setpoint made of old data.
             for key, fields in outputs:
-                node.publisher(key).put(**fields)
+                node.publisher(key).put(stamp_ns=t_ns, **fields)
 
         seen: set[str] = set()  # keys that already had a live message
 
-        def process(key: str, msg: Message, live: bool = True) -> None:
-            with lock:
-                if node.stopping or (not live and key in seen):
-                    return
-                seen.add(key)
-                outputs = core.handle(key, msg, now_ns())
-                publish(outputs)
+        def handle(key: str, msg: Message, live: bool = True) -> None:  # under the lock
+            if node.stopping or (not live and key in seen):
+                return
+            seen.add(key)
+            t_ns = now_ns()
+            outputs = core.handle(key, msg, t_ns)
+            publish(outputs, t_ns)
             if outputs:
                 latency.add((now_ns() - msg.stamp_ns) / 1e3)
 
+        def process(key: str, msg: Message) -> None:
+            with lock:
+                handle(key, msg)
+
+        stalls: list[tuple[int, int]] = []  # since the last health message (under the lock)
+        # Nothing runs the core until the service is up (its latched inputs taken, the collector
+        # frozen, real-time entered): what arrives meanwhile waits in the inboxes and is handled in
+        # order once it is, and the window is reported as a stall, which a re-run reproduces.
+        lock.acquire()
         latest_only = tuple(getattr(core, "latest_only", ()))
         readers = [threading.Thread(target=_read_inbox, name=f"{core.name}-in{i}", daemon=True,
                                     args=(node, node.inbox(pattern), pattern in latest_only, process, reader_failed))
                    for i, pattern in enumerate(core.inputs)]
+        subscribed_ns = now_ns()
         for reader in readers:
             reader.start()
             node.watchdog_checks.append(reader.is_alive)
-        _take_latched(node, core, process)
-
-        stalls: list[tuple[int, int]] = []  # since the last health message (under the lock)
+        # A first health message ("starting") as soon as the inputs are subscribed: the recording
+        # then shows from when the service heard its inputs (a re-run starts its core there).
+        node.publish_health()
+        latched = _latched(node, core)
 
         def health() -> dict[str, Any]:
             with lock:  # the core's counters change under it
@@ -114,19 +128,28 @@ def run_service(core: ServiceCore, cfg: Config, duration_s: float | None = None)
                 return out
 
         node.health_extra.append(health)
-        ticker = None
-        if core.tick_hz:
-            ticker = threading.Thread(target=_tick_loop, args=(core, node, lock, publish, stalls), daemon=True)
-            ticker.start()
-            node.watchdog_checks.append(ticker.is_alive)
+        tickers: list[threading.Thread] = []
+
+        def ready() -> None:
+            for key, msg in latched:
+                handle(key, msg, live=False)
+            stalls.append((subscribed_ns, now_ns()))
+            lock.release()
+            if core.tick_hz:
+                tickers.append(threading.Thread(target=_tick_loop, args=(core, node, lock, publish, stalls),
+                                                daemon=True))
+                tickers[0].start()
+                node.watchdog_checks.append(tickers[0].is_alive)
+
         node.install_signal_handlers()
         node.log.info("service running", inputs=",".join(core.inputs), tick_hz=core.tick_hz or 0)
-        node.run_until_stopped(duration_s)
+        node.run_until_stopped(duration_s, ready=ready)
         with lock:  # from here on no reader or tick touches the core or publishes
             node.stop()
             if hasattr(core, "stop"):
-                publish(core.stop(now_ns()))
-        if ticker is not None:
+                t_ns = now_ns()
+                publish(core.stop(t_ns), t_ns)
+        for ticker in tickers:
             ticker.join(1.0)
     return 1 if reader_failed.is_set() else 0  # the readers end with the session (InboxClosedError)
 
@@ -145,16 +168,18 @@ def run_core(core_class: Callable[[Config], ServiceCore], cfg: Config, duration_
     return run_service(core, cfg, duration_s)
 
 
-def _take_latched(node: Node, core: ServiceCore, process) -> None:
-    """A (re)started service takes the pilot's current command and profile from the router (after
-    its inboxes exist, so nothing falls between; a live message that came first wins)."""
+def _latched(node: Node, core: ServiceCore) -> list[tuple[str, Message]]:
+    """What a (re)started service takes from the router: the pilot's current command and profile
+    and the gait period, those of keys.LATCHED it consumes (asked after its inboxes exist, so
+    nothing falls between; a live message that came first wins)."""
     wanted = [k for k in keys.LATCHED if any(matches(p, k) for p in core.inputs)]
-    if not wanted:
-        return
-    for key, msg in node.latest(keys.ALL_PILOT):
-        if key in wanted:
-            process(key, msg, live=False)
-            node.log.info("latched input taken", key=key)
+    found = []
+    for pattern in dict.fromkeys(keys.ALL_PILOT if matches(keys.ALL_PILOT, k) else k for k in wanted):
+        for key, msg in node.latest(pattern):
+            if key in wanted:
+                found.append((key, msg))
+                node.log.info("latched input taken", key=key)
+    return found
 
 
 def _read_inbox(node: Node, inbox: Inbox, newest_only: bool, process, failed: threading.Event) -> None:
@@ -196,7 +221,7 @@ def _tick_loop(core: ServiceCore, node: Node, lock: threading.Lock, publish, sta
                 t_ns = now_ns()
                 if t_ns - due_ns >= STALL_NS and len(stalls) < MAX_STALLS:
                     stalls.append((due_ns, t_ns))
-                publish(core.tick(t_ns))
+                publish(core.tick(t_ns), t_ns)
         except Exception:
             node.count("errors:tick")
             node.log.error("tick failed", exc_info=True)

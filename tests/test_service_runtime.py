@@ -6,7 +6,7 @@ import sys
 import time
 from pathlib import Path
 
-from helpers.toy_service import ToyCore
+from helpers.toy_service import SLOW_S, SLOW_SPEED, ToyCore
 from test_node import wait_for
 
 from shared import keys
@@ -34,6 +34,26 @@ def test_runner_handles_inputs_ticks_and_reports_health(router, cfg):
             assert all(p.period_s == 1.5 for p in periods)
             assert wait_for(lambda: healths[-1].counters.get("ticks", 0) > 40)
             assert "input_to_output_p99" in healths[-1].latency_us
+    finally:
+        child.terminate()
+        assert child.wait(10) == 0
+
+
+def test_an_output_carries_the_time_it_was_computed_for_not_when_it_left(router, cfg):
+    """A core held up between computing an output and its publication (here 150 ms in `handle`): the
+    output arrives with its true age, so a consumer's freshness check (the bridge's setpoint age)
+    sees how old its data is, as it would offline (where outputs carry the core's time)."""
+    child = subprocess.Popen([sys.executable, str(TOY), cfg.zenoh.connect[0], "20"])
+    try:
+        with Node("tester", cfg) as node:
+            arrived, healths = [], []
+            node.subscribe(keys.GAIT_PERIOD, lambda m, k: arrived.append((time.monotonic_ns(), m)))
+            node.subscribe(keys.health("toy"), lambda m, k: healths.append(m))
+            assert wait_for(lambda: len(healths) > 0, 20)
+            node.publisher(keys.PILOT_COMMAND).put(mode="walk", speed_m_s=SLOW_SPEED)
+            assert wait_for(lambda: any(m.speed_m_s == SLOW_SPEED for _t, m in arrived))
+            t_arrival, first = next((t, m) for t, m in arrived if m.speed_m_s == SLOW_SPEED)
+            assert t_arrival - first.stamp_ns >= SLOW_S * 1e9, (t_arrival - first.stamp_ns) / 1e6
     finally:
         child.terminate()
         assert child.wait(10) == 0

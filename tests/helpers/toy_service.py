@@ -1,10 +1,15 @@
-"""A toy ServiceCore run by the real runtime: a period of 1 s per m/s commanded, republished at 50 Hz."""
+"""A toy ServiceCore run by the real runtime: a period of 1 s per m/s commanded, republished at 50 Hz.
+A command of SLOW_SPEED takes the core 150 ms to handle (a stall between computing and publishing)."""
 
 import sys
+import time
 
 from shared import keys
 from shared.config import load_config
 from shared.service import run_service
+
+SLOW_SPEED = 2.5
+SLOW_S = 0.15
 
 
 class ToyCore:
@@ -24,7 +29,10 @@ class ToyCore:
 
     def handle(self, key, msg, t_ns):
         self.speed = msg.speed_m_s
-        return self._period()
+        out = self._period()
+        if self.speed == SLOW_SPEED:
+            time.sleep(SLOW_S)
+        return out
 
     def tick(self, t_ns):
         self.ticks += 1
