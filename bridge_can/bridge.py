@@ -318,7 +318,7 @@ class Bridge:
             self.node.latency_us.update(self.core.e2e.summary("can_to_setpoint"))
         core["counters"].update({"watchdog_overruns": self._watchdog.overruns,
                                  "calibrated": int(self.calibration is not None)})
-        return core
+        return {**core, "stalls_ns": self._watchdog.take_stalls()}
 
 
 def run(cfg: Config, duration_s: float | None = None) -> int:

@@ -7,6 +7,7 @@ import time
 from collections.abc import Callable
 
 from shared.log import get_logger
+from shared.service import MAX_STALLS, STALL_NS
 
 MAX_CATCH_UP = 10  # ticks; further behind than this, the schedule restarts from now
 
@@ -14,7 +15,9 @@ MAX_CATCH_UP = 10  # ticks; further behind than this, the schedule restarts from
 class PeriodicTimer:
     """Calls `fn()` every `period_s` on its own thread. A tick that runs a little late is made up for
     at once (the rate holds on a busy machine); one more than MAX_CATCH_UP periods late restarts the
-    schedule (counted in `overruns`), so a stalled machine never gets a long burst."""
+    schedule (counted in `overruns`), so a stalled machine never gets a long burst. A tick that runs
+    `STALL_NS` late is noted as a stall, (due, ran) in CLOCK_MONOTONIC ns, as services note theirs
+    (`Health.stalls_ns`): what the process did late is then told apart from what it did wrong."""
 
     def __init__(self, period_s: float, fn: Callable[[], None], name: str) -> None:
         if period_s <= 0:
@@ -23,6 +26,8 @@ class PeriodicTimer:
         self.ticks = 0
         self.overruns = 0
         self.errors = 0
+        self._stalls: list[tuple[int, int]] = []
+        self._stalls_lock = threading.Lock()
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._run, name=name, daemon=True)
         self._log = get_logger(name)
@@ -30,6 +35,12 @@ class PeriodicTimer:
     def start(self) -> PeriodicTimer:
         self._thread.start()
         return self
+
+    def take_stalls(self) -> list[tuple[int, int]]:
+        """The stalls since the last call."""
+        with self._stalls_lock:
+            taken, self._stalls = self._stalls, []
+        return taken
 
     @property
     def alive(self) -> bool:
@@ -45,6 +56,11 @@ class PeriodicTimer:
                 deadline = time.monotonic()
             if self._stop.wait(max(0.0, delay)):
                 return
+            ran_ns, due_ns = time.monotonic_ns(), int(deadline * 1e9)
+            if ran_ns - due_ns >= STALL_NS:
+                with self._stalls_lock:
+                    if len(self._stalls) < MAX_STALLS:
+                        self._stalls.append((due_ns, ran_ns))
             try:
                 self.fn()
             except Exception:

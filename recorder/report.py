@@ -305,7 +305,8 @@ def _percentiles(v: np.ndarray) -> dict[str, float | None]:
 
 def service_stalls(rec: Recording) -> dict[str, dict[str, Any]]:
     """Per service, the windows its health reported it could not run (`Health.stalls_ns`: a tick that
-    ran >= 10 ms late): how many, their total, the longest and when it began (s since the start)."""
+    ran >= 10 ms late, the bridge's watchdog too; a service's start-up is the first): how many, their
+    total, the longest and when it began (s since the start)."""
     out: dict[str, dict[str, Any]] = {}
     for key, series in sorted(rec.series.items()):
         if not keys_match(keys.ALL_HEALTH, key):
@@ -922,7 +923,8 @@ def _results_html(summary: dict[str, Any]) -> list[str]:
         _table(["phase", "estimates", "valid share", "RMSE vs truth (% cycle)"],
                [[leg, v["n"], v["valid_share"], v["rmse_pct_vs_truth"]] for leg, v in summary["phase"].items()])
         if summary["phase"] else "",
-        _table(["service stalls (a tick >= 10 ms late)", "count", "total (ms)", "longest (ms)", "longest at (s)"],
+        _table(["stalls (a tick >= 10 ms late; a service's start-up is one)", "count", "total (ms)",
+                "longest (ms)", "longest at (s)"],
                [[k, v["count"], v["total_ms"], v["longest_ms"], v["longest_at_s"]]
                 for k, v in summary["stalls"].items()]) if summary["stalls"] else
         "<p class='note'>no service reported a stall (a tick &ge; 10 ms late)</p>",

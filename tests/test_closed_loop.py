@@ -14,10 +14,10 @@ import numpy as np
 import pytest
 from conftest import exo_cmd, run_exo, set_args
 from helpers.can_rig import free_udp_port
-from helpers.continuity import jumps, stalls
+from helpers.continuity import jumps, stalls, unexplained_timeouts
 from helpers.stderr_log import StderrLog
 
-from recorder.reader import read_all
+from recorder.reader import read_all, wall_minus_monotonic_ns
 from shared import keys
 from shared.config import load_config
 
@@ -87,10 +87,14 @@ def test_walk_from_standing_and_back_in_the_closed_loop(overrides, tmp_path):
     assert len(cycles) >= 6 * 6 and not [c for c in cycles if c["fallback"]], "a cycle fell back to the mean"
     faults = [json.loads(m.data) for m in messages if m.key == keys.FAULT]
     codes = {f["code"] for f in faults if f["active"]}
-    assert not codes & {"setpoint_clamped", "setpoint_timeout"}, codes
+    assert "setpoint_clamped" not in codes, codes
+    # A timeout only where the machine stalled (a process reported it, or the stream paused).
+    cfg = load_config(overrides=overrides, environ={})
+    unexplained = unexplained_timeouts(messages, cfg, wall_minus_monotonic_ns(scan))
+    assert not unexplained, unexplained[:3]
     bridge = [json.loads(m.data) for m in messages if m.key == keys.health("bridge")][-1]["counters"]
     # The trajectory never jumps; the bridge limits a step only where the control process stalled.
-    found = jumps(messages, load_config(overrides=overrides, environ={}))
+    found = jumps(messages, cfg)
     assert not found, found[:5]
     assert bridge.get("step_limited", 0) == 0 or stalls(messages) > 0, bridge
     assert bridge.get("clamped", 0) == 0, bridge

@@ -103,7 +103,7 @@ def test_report_writes_html_with_every_plot(router, cfg, tmp_path):
     assert [(c["mode"], c["speed_m_s"]) for c in summary["commands"]] == [("walk", 0.8)]
     stalls = summary["stalls"]["walker"]
     assert stalls["count"] == 1 and stalls["longest_ms"] == 120.0 and 0 < stalls["longest_at_s"] < 2.0
-    assert "service stalls" in page
+    assert "stalls (a tick" in page
     assert [p["sex"] for p in summary["profiles"]] == ["F"]
 
 

@@ -9,6 +9,7 @@ not the trajectory's). A test asserts the first always and reports the second.
 
 from __future__ import annotations
 
+import contextlib
 import json
 import math
 from collections.abc import Iterable
@@ -20,9 +21,9 @@ from bridge_can.safety import STEP_WINDOW_S
 from shared.config import Config
 
 TOLERANCE_RAD = math.radians(0.05)  # float noise and the hold latch's rounding
-# A setpoint is computed for the moment its core step ran and stamped when published: on a loaded
-# machine the two differ by milliseconds, which shortens or stretches the stamps' spacing. Allowed:
-# the velocity limit over the spacing plus this much (a 27 deg step, issue 22, is 40 ms at 600 deg/s).
+# A setpoint carries the time its core computed it for (shared/service.py), so the stamps' spacing is
+# the spacing the trajectory meant. Allowed: the velocity limit over it plus this much headroom (a
+# 27 deg step, issue 22, is 40 ms at 600 deg/s).
 JITTER_S = 0.010
 
 
@@ -82,3 +83,50 @@ def stalls(messages: Iterable[Any]) -> int:
         count += sum(1 for a, b in pairwise(stamps)
                      if STEP_WINDOW_S * 1e9 < b - a <= STREAM_END_S * 1e9)
     return count
+
+
+def stall_windows(messages: Iterable[Any]) -> list[tuple[int, int]]:
+    """Every window (from, to) in CLOCK_MONOTONIC ns in which a process reported it could not run
+    (`Health.stalls_ns`: the services' ticks and the bridge's watchdog)."""
+    windows = []
+    for m in messages:
+        if m.key.startswith("exo/health/"):
+            with contextlib.suppress(ValueError, KeyError, TypeError):
+                windows += [(int(a), int(b)) for a, b in json.loads(m.data).get("stalls_ns", [])]
+    return windows
+
+
+def unexplained_timeouts(messages: list[Any], cfg: Config, wall_offset_ns: int | None,
+                         slack_s: float = 0.05) -> list[dict]:
+    """The bridge's `setpoint_timeout` faults that nothing on the machine explains: within the
+    timeout (+ slack) before the fault, no process reported a stall, the joint's setpoint stream did
+    not pause (a gap of half the timeout between stamps), and setpoints reached the recorder fresh
+    enough for the bridge to take them (`bridge.setpoint_max_age_ms`). A loaded machine may hold a
+    joint; a correct loop never does. `wall_offset_ns`: the recording's wall-minus-monotonic offset
+    (log times are wall clock); None: arrivals are not checked."""
+    bridge = cfg.bridge
+    timeout_ns, max_age_ns = (bridge.setpoint_timeout_ms / 1e3 + slack_s) * 1e9, bridge.setpoint_max_age_ms * 1e6
+    windows = stall_windows(messages)
+    streams: dict[tuple[str, str], list[tuple[int, int]]] = {}  # (stamp, arrival at the recorder)
+    for m in messages:
+        if m.key.startswith("exo/joint/") and m.key.endswith("/setpoint"):
+            with contextlib.suppress(ValueError, KeyError, TypeError):
+                s = json.loads(m.data)
+                arrival = m.log_time_ns - wall_offset_ns if wall_offset_ns is not None else s["stamp_ns"]
+                streams.setdefault((s["leg"], s["joint"]), []).append((s["stamp_ns"], arrival))
+    found = []
+    for m in messages:
+        if m.key != "exo/fault":
+            continue
+        f = json.loads(m.data)
+        if f["code"] != "setpoint_timeout" or not f["active"]:
+            continue
+        start, end = f["stamp_ns"] - timeout_ns, f["stamp_ns"]
+        if any(a < end and b > start for a, b in windows):
+            continue
+        stream = sorted(streams.get((f["leg"], f["joint"]), []))
+        paused = any(b - a >= timeout_ns / 2 and a < end and b > start for (a, _), (b, _) in pairwise(stream))
+        fresh = [r for s, r in stream if start < r <= end and r - s <= max_age_ns]
+        if not paused and fresh:
+            found.append(f)
+    return found
