@@ -67,14 +67,18 @@ def test_a_stalled_service_reports_the_stall_in_its_health(router, cfg):
         with Node("tester", cfg) as node:
             healths = []
             node.subscribe(keys.health("toy"), lambda m, k: healths.append(m))
-            assert wait_for(lambda: len(healths) > 0, 20)
+            assert wait_for(lambda: any(h.state == "ok" for h in healths), 20)  # up: its start-up reported
             stopped = time.monotonic_ns()
             child.send_signal(signal.SIGSTOP)
             time.sleep(0.15)
             child.send_signal(signal.SIGCONT)
             resumed = time.monotonic_ns()
-            assert wait_for(lambda: any(h.stalls_ns for h in healths), 5)
-            windows = [w for h in healths for w in h.stalls_ns]
+
+            def since_stopped():
+                return [w for h in healths for w in h.stalls_ns if w[1] > stopped]
+
+            assert wait_for(lambda: since_stopped(), 5)
+            windows = since_stopped()
             longest = max(windows, key=lambda w: w[1] - w[0])
             assert stopped - 25_000_000 <= longest[0] and longest[1] <= resumed + 200_000_000
             assert longest[1] - longest[0] >= 100_000_000, windows
