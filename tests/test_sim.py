@@ -1,5 +1,6 @@
 """The joint-PCB simulator on a real virtual bus: replay of real cycles, tracking, stop, fault injection."""
 
+import gc
 import itertools
 import math
 import random
@@ -147,12 +148,13 @@ def test_fault_injection_api(vcfg, bus_pair):
     sim = PcbSimulator(vcfg, sim_bus, "track").start()
     try:
         time.sleep(0.1)
-        for spec in ("silence:node=1,for=0.2", "status:node=2,for=0.2", "duplicate:node=3,for=0.2",
-                     "corrupt_length:node=4,for=0.2", "corrupt_bytes:node=5,for=0.2", "drop:node=6,p=0.5,for=0.2"):
+        gc.collect()  # a full collection of this long-lived test process must not fall into the window
+        for spec in ("silence:node=1,for=0.5", "status:node=2,for=0.5", "duplicate:node=3,for=0.5",
+                     "corrupt_length:node=4,for=0.5", "corrupt_bytes:node=5,for=0.5", "drop:node=6,p=0.5,for=0.5"):
             sim.inject(spec)
         t0 = time.monotonic()
-        time.sleep(0.25)
-        window = [s for s in observer.frames if t0 + 0.02 < s.t < t0 + 0.18]
+        time.sleep(0.55)
+        window = [s for s in observer.frames if t0 + 0.03 < s.t < t0 + 0.45]
         by_id = {}
         for s in window:
             by_id.setdefault(s.msg.arbitration_id, []).append(s)
@@ -164,7 +166,7 @@ def test_fault_injection_api(vcfg, bus_pair):
         assert sum(s.frame is None for s in by_id[0x185]) > 0.9 * len(by_id[0x185])
         assert len(by_id[0x186]) < 0.8 * len(by_id[0x183]) / 2  # about half of node 3's undoubled rate
         # The faults end after their `for`: node 1 speaks again.
-        assert wait_for(lambda: any(s.t > t0 + 0.25 and s.msg.arbitration_id == 0x181 for s in observer.frames))
+        assert wait_for(lambda: any(s.t > t0 + 0.55 and s.msg.arbitration_id == 0x181 for s in observer.frames))
         assert sim.counts["injected"] > 0
     finally:
         sim.stop()
