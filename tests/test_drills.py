@@ -293,6 +293,7 @@ class Walk:
                                  "lifted after 2 s", frozenset(), ("record_write_failed",), ("record_write_failed",)))
         pid = self.pid("recorder")
         current = max(series(self.record), key=lambda p: p.stat().st_mtime)
+        drill.notes["cut_file"] = current.name
         resource.prlimit(pid, resource.RLIMIT_FSIZE, (current.stat().st_size, resource.RLIM_INFINITY))
         assert wait_for(lambda: self.fault_seen("record_write_failed", drill.t_start_ns), 20), "no write failure"
         time.sleep(2.0)
@@ -590,8 +591,11 @@ def test_recording_is_intact(walk):
     assert len(rec.files) >= 3, [p.name for p in rec.files]
     assert rec.invalid == [], rec.invalid[:5]
     assert all("malformed=true" in m for m in rec.not_json), rec.not_json[:5]
+    cut = _drills(walk, "recording disk full")[0].notes["cut_file"]
     for path, result in zip(rec.files, rec.scans, strict=True):
-        assert result.channels, f"{path.name}: nothing readable"
+        # The file the full disk cut may hold its header alone, where the limit fell before its first
+        # chunk (a recorder restarted just before): what it held back went into the next file.
+        assert result.channels or (path.name == cut and result.metadata), f"{path.name}: nothing readable"
     assert rec.scans[-1].complete, "the last file was not finished"
     # The first file still holds the start of the walk: a restarted recorder must not overwrite it.
     first_drill = walk.drills[0]
