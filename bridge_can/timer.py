@@ -7,7 +7,7 @@ import time
 from collections.abc import Callable
 
 from shared.log import get_logger
-from shared.service import MAX_STALLS, STALL_NS
+from shared.service import STALL_NS, note_stall
 
 MAX_CATCH_UP = 10  # ticks; further behind than this, the schedule restarts from now
 
@@ -57,10 +57,9 @@ class PeriodicTimer:
             if self._stop.wait(max(0.0, delay)):
                 return
             ran_ns, due_ns = time.monotonic_ns(), int(deadline * 1e9)
-            if ran_ns - due_ns >= STALL_NS:
+            if ran_ns - due_ns >= STALL_NS:  # the lock only then: this runs every tick
                 with self._stalls_lock:
-                    if len(self._stalls) < MAX_STALLS:
-                        self._stalls.append((due_ns, ran_ns))
+                    note_stall(self._stalls, due_ns, ran_ns)
             try:
                 self.fn()
             except Exception:

@@ -86,12 +86,9 @@ def run_service(core: ServiceCore, cfg: Config, duration_s: float | None = None)
             for key, fields in outputs:
                 node.publisher(key).put(stamp_ns=t_ns, **fields)
 
-        seen: set[str] = set()  # keys that already had a live message
-
-        def handle(key: str, msg: Message, live: bool = True) -> None:  # under the lock
-            if node.stopping or (not live and key in seen):
+        def handle(key: str, msg: Message) -> None:  # under the lock
+            if node.stopping:
                 return
-            seen.add(key)
             t_ns = now_ns()
             outputs = core.handle(key, msg, t_ns)
             publish(outputs, t_ns)
@@ -128,18 +125,18 @@ def run_service(core: ServiceCore, cfg: Config, duration_s: float | None = None)
                 return out
 
         node.health_extra.append(health)
-        tickers: list[threading.Thread] = []
+        ticker: threading.Thread | None = None
 
         def ready() -> None:
-            for key, msg in latched:
-                handle(key, msg, live=False)
+            nonlocal ticker
+            for key, msg in latched:  # before what waited in the inboxes: a live message wins
+                handle(key, msg)
             stalls.append((subscribed_ns, now_ns()))
             lock.release()
             if core.tick_hz:
-                tickers.append(threading.Thread(target=_tick_loop, args=(core, node, lock, publish, stalls),
-                                                daemon=True))
-                tickers[0].start()
-                node.watchdog_checks.append(tickers[0].is_alive)
+                ticker = threading.Thread(target=_tick_loop, args=(core, node, lock, publish, stalls), daemon=True)
+                ticker.start()
+                node.watchdog_checks.append(ticker.is_alive)
 
         node.install_signal_handlers()
         node.log.info("service running", inputs=",".join(core.inputs), tick_hz=core.tick_hz or 0)
@@ -149,7 +146,7 @@ def run_service(core: ServiceCore, cfg: Config, duration_s: float | None = None)
             if hasattr(core, "stop"):
                 t_ns = now_ns()
                 publish(core.stop(t_ns), t_ns)
-        for ticker in tickers:
+        if ticker is not None:
             ticker.join(1.0)
     return 1 if reader_failed.is_set() else 0  # the readers end with the session (InboxClosedError)
 
@@ -171,14 +168,12 @@ def run_core(core_class: Callable[[Config], ServiceCore], cfg: Config, duration_
 def _latched(node: Node, core: ServiceCore) -> list[tuple[str, Message]]:
     """What a (re)started service takes from the router: the pilot's current command and profile
     and the gait period, those of keys.LATCHED it consumes (asked after its inboxes exist, so
-    nothing falls between; a live message that came first wins)."""
-    wanted = [k for k in keys.LATCHED if any(matches(p, k) for p in core.inputs)]
+    nothing falls between)."""
     found = []
-    for pattern in dict.fromkeys(keys.ALL_PILOT if matches(keys.ALL_PILOT, k) else k for k in wanted):
-        for key, msg in node.latest(pattern):
-            if key in wanted:
-                found.append((key, msg))
-                node.log.info("latched input taken", key=key)
+    for key in (k for k in keys.LATCHED if any(matches(p, k) for p in core.inputs)):
+        for sample_key, msg in node.latest(key):
+            found.append((sample_key, msg))
+            node.log.info("latched input taken", key=sample_key)
     return found
 
 
@@ -200,6 +195,12 @@ def _read_inbox(node: Node, inbox: Inbox, newest_only: bool, process, failed: th
                 node.log.error("input failed", key=key, exc_info=True)
 
 
+def note_stall(stalls: list[tuple[int, int]], due_ns: int, ran_ns: int) -> None:
+    """A tick that ran `STALL_NS` after it was due is a stall, noted as (due, ran) (bounded)."""
+    if ran_ns - due_ns >= STALL_NS and len(stalls) < MAX_STALLS:
+        stalls.append((due_ns, ran_ns))
+
+
 def _tick_loop(core: ServiceCore, node: Node, lock: threading.Lock, publish, stalls: list[tuple[int, int]]) -> None:
     """Absolute deadlines: the rate does not drift with the work done per tick. A tick that runs
     `STALL_NS` late (the core could not run: no CPU, or the lock held) is noted in `stalls`."""
@@ -219,8 +220,7 @@ def _tick_loop(core: ServiceCore, node: Node, lock: threading.Lock, publish, sta
                 if node.stopping:
                     return
                 t_ns = now_ns()
-                if t_ns - due_ns >= STALL_NS and len(stalls) < MAX_STALLS:
-                    stalls.append((due_ns, t_ns))
+                note_stall(stalls, due_ns, t_ns)
                 publish(core.tick(t_ns), t_ns)
         except Exception:
             node.count("errors:tick")
