@@ -28,13 +28,15 @@ JITTER_S = 0.010
 
 
 def setpoint_streams(messages: Iterable[Any]) -> dict[tuple[str, str], list[dict]]:
-    """The trajectory service's setpoints per joint, in stamp order (others' are not its doing)."""
+    """The trajectory service's setpoints per joint, in stamp order (others' are not its doing), each
+    with its arrival at the recorder (`log_time_ns`, wall clock)."""
     streams: dict[tuple[str, str], list[dict]] = {}
     for m in messages:
         if m.key.startswith("exo/joint/") and m.key.endswith("/setpoint"):
             try:
                 s = json.loads(m.data)
                 if s["source"] == "trajectory" and isinstance(s["position_rad"], float):
+                    s["log_time_ns"] = m.log_time_ns
                     streams.setdefault((s["leg"], s["joint"]), []).append(s)
             except (ValueError, KeyError, TypeError):
                 continue  # injected garbage (drills) is not the trajectory's
@@ -107,13 +109,9 @@ def unexplained_timeouts(messages: list[Any], cfg: Config, wall_offset_ns: int |
     bridge = cfg.bridge
     timeout_ns, max_age_ns = (bridge.setpoint_timeout_ms / 1e3 + slack_s) * 1e9, bridge.setpoint_max_age_ms * 1e6
     windows = stall_windows(messages)
-    streams: dict[tuple[str, str], list[tuple[int, int]]] = {}  # (stamp, arrival at the recorder)
-    for m in messages:
-        if m.key.startswith("exo/joint/") and m.key.endswith("/setpoint"):
-            with contextlib.suppress(ValueError, KeyError, TypeError):
-                s = json.loads(m.data)
-                arrival = m.log_time_ns - wall_offset_ns if wall_offset_ns is not None else s["stamp_ns"]
-                streams.setdefault((s["leg"], s["joint"]), []).append((s["stamp_ns"], arrival))
+    # (stamp, arrival at the recorder on the monotonic clock) per joint
+    streams = {lj: [(s["stamp_ns"], s["log_time_ns"] - wall_offset_ns if wall_offset_ns is not None else s["stamp_ns"])
+                    for s in stream] for lj, stream in setpoint_streams(messages).items()}
     found = []
     for m in messages:
         if m.key != "exo/fault":
@@ -124,7 +122,7 @@ def unexplained_timeouts(messages: list[Any], cfg: Config, wall_offset_ns: int |
         start, end = f["stamp_ns"] - timeout_ns, f["stamp_ns"]
         if any(a < end and b > start for a, b in windows):
             continue
-        stream = sorted(streams.get((f["leg"], f["joint"]), []))
+        stream = streams.get((f["leg"], f["joint"]), [])
         paused = any(b - a >= timeout_ns / 2 and a < end and b > start for (a, _), (b, _) in pairwise(stream))
         fresh = [r for s, r in stream if start < r <= end and r - s <= max_age_ns]
         if not paused and fresh:
