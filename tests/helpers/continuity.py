@@ -29,14 +29,14 @@ JITTER_S = 0.010
 
 def setpoint_streams(messages: Iterable[Any]) -> dict[tuple[str, str], list[dict]]:
     """The trajectory service's setpoints per joint, in stamp order (others' are not its doing), each
-    with its arrival at the recorder (`log_time_ns`, wall clock)."""
+    with its arrival at the recorder where the message has one (`log_time_ns`, wall clock; else None)."""
     streams: dict[tuple[str, str], list[dict]] = {}
     for m in messages:
         if m.key.startswith("exo/joint/") and m.key.endswith("/setpoint"):
             try:
                 s = json.loads(m.data)
                 if s["source"] == "trajectory" and isinstance(s["position_rad"], float):
-                    s["log_time_ns"] = m.log_time_ns
+                    s["log_time_ns"] = getattr(m, "log_time_ns", None)
                     streams.setdefault((s["leg"], s["joint"]), []).append(s)
             except (ValueError, KeyError, TypeError):
                 continue  # injected garbage (drills) is not the trajectory's
@@ -105,13 +105,17 @@ def unexplained_timeouts(messages: list[Any], cfg: Config, wall_offset_ns: int |
     not pause (a gap of half the timeout between stamps), and setpoints reached the recorder fresh
     enough for the bridge to take them (`bridge.setpoint_max_age_ms`). A loaded machine may hold a
     joint; a correct loop never does. `wall_offset_ns`: the recording's wall-minus-monotonic offset
-    (log times are wall clock); None: arrivals are not checked."""
+    (log times are wall clock); None (or messages without log times): arrivals are taken as the stamps."""
     bridge = cfg.bridge
     timeout_ns, max_age_ns = (bridge.setpoint_timeout_ms / 1e3 + slack_s) * 1e9, bridge.setpoint_max_age_ms * 1e6
     windows = stall_windows(messages)
     # (stamp, arrival at the recorder on the monotonic clock) per joint
-    streams = {lj: [(s["stamp_ns"], s["log_time_ns"] - wall_offset_ns if wall_offset_ns is not None else s["stamp_ns"])
-                    for s in stream] for lj, stream in setpoint_streams(messages).items()}
+    def arrival(s: dict) -> int:
+        if wall_offset_ns is None or s["log_time_ns"] is None:
+            return s["stamp_ns"]
+        return s["log_time_ns"] - wall_offset_ns
+
+    streams = {lj: [(s["stamp_ns"], arrival(s)) for s in stream] for lj, stream in setpoint_streams(messages).items()}
     found = []
     for m in messages:
         if m.key != "exo/fault":
