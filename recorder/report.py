@@ -497,7 +497,7 @@ def plot_phase(rec: Recording, out_dir: Path) -> str | None:
     ax_e.set_title("circular error of valid estimates against the simulator's truth"
                    if any(rec.get(keys.sim_phase(leg)) for leg in keys.LEGS) else "no simulator truth recorded",
                    fontsize=9)
-    if ax_e.has_data():
+    if ax_e.get_legend_handles_labels()[0]:  # a closed-loop run has no truth to score: no error lines
         ax_e.legend(fontsize=7, loc="upper right", ncols=2)
     ax_e.set_xlabel("time (s)   (dotted green: pilot commands)")
     return _save(fig, out_dir, "phase.png")
