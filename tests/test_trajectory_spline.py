@@ -10,7 +10,7 @@ import pytest
 from helpers.trajectory_fixture import synthetic_curve
 
 from services.trajectory import spline
-from services.trajectory.anchor import condition, fit_covariance
+from services.trajectory.anchor import condition, condition_on_mean, fit_covariance
 from services.trajectory.keypoints import KeypointSpline, extract_keypoints
 from services.trajectory.safety import GRID, SafetyFilter, _Cycle, connect_and_compress, is_safe, target
 from shared.config import load_config
@@ -61,6 +61,42 @@ def test_conditioning_passes_through_the_anchor_and_without_covariance_is_a_shif
     shifted = condition(kps, phase, angle, np.ones((11, 11)), gain=0.5)
     np.testing.assert_allclose(shifted[:, :, 1] - kps[:, :, 1], np.repeat(0.5 * (angle - before)[:, None], 12, 1),
                                atol=1e-12)
+
+
+def test_mean_rows_give_the_exact_cycle_mean_batched_and_alone():
+    rng = np.random.default_rng(3)
+    kps = np.stack([random_keypoints(rng, j) for j in ("knee_flexion", "hip_flexion", "hip_abduction")
+                    for _ in range(5)])
+    fine = np.linspace(0.0, 1.0, 100_001)[:-1]
+    ref = np.array([KeypointSpline(k)(fine).mean() for k in kps])
+    rows = spline.mean_rows(kps[:, :, 0], kps[:, :, 1])
+    np.testing.assert_allclose(np.einsum("nk,nk->n", rows, kps[:, :, 1]), ref, atol=1e-9)
+    np.testing.assert_allclose(spline.mean_rows(kps[0, :, 0], kps[0, :, 1])[0], rows[0], atol=1e-12)
+
+
+def test_conditioning_on_a_cycle_mean_moves_the_mean_and_narrows_the_prior_there():
+    """Noise-free, the conditioned cycle's mean is the observed one; the posterior has (almost) no
+    variance left along the mean; a row without an observation (NaN) is unchanged, its prior too; a
+    wider offset prior takes more of a noisy observation."""
+    rng = np.random.default_rng(4)
+    kps = np.stack([random_keypoints(rng) for _ in range(6)])
+    truth = kps + np.concatenate([np.zeros((6, 12, 1)), rng.normal(0, 0.05, (6, 12, 1))], axis=2)
+    cov = fit_covariance(kps, truth)
+    observed = np.einsum("nk,nk->n", spline.mean_rows(kps[:, :, 0], kps[:, :, 1]), kps[:, :, 1]) + np.radians(8.0)
+    observed[2] = np.nan
+    out, post = condition_on_mean(kps, observed, cov, noise_var=0.0)
+    means = np.einsum("nk,nk->n", spline.mean_rows(out[:, :, 0], out[:, :, 1]), out[:, :, 1])
+    done = np.isfinite(observed)
+    np.testing.assert_allclose(means[done], observed[done], atol=np.radians(0.3))  # exact unless an extremum moved
+    np.testing.assert_array_equal(out[2], kps[2])
+    np.testing.assert_array_equal(post[2], cov)
+    m = spline.mean_rows(kps[0, :, 0], kps[0, :, 1])[0]
+    m_free = np.concatenate([[m[0] + m[-1]], m[1:-1]])
+    assert m_free @ post[0] @ m_free < 1e-6 * (m_free @ cov @ m_free)
+    noisy = np.radians(3.0) ** 2
+    narrow, _ = condition_on_mean(kps[:1], observed[:1], cov, noisy)
+    wide, _ = condition_on_mean(kps[:1], observed[:1], cov, noisy, offset_var=np.radians(5.0) ** 2)
+    assert 0 < np.mean(narrow[0, :, 1] - kps[0, :, 1]) < np.mean(wide[0, :, 1] - kps[0, :, 1]) < np.radians(8.0)
 
 
 @pytest.mark.parametrize("joint", ["knee_flexion", "hip_flexion", "hip_abduction"])

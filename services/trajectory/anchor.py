@@ -12,15 +12,30 @@ With gain 1 and noise 0 the curve passes exactly through the current position; a
 correction fades as the data say it should (a pure offset where the residuals are offsets, local where
 they are local). It is also the continuity repair the safety filter uses, so that repair smooths the
 whole cycle instead of bending two key points.
+
+One anchor cannot tell a constant offset (another joint zero, another marker model) from this cycle's
+own deviation near the current phase. The last cycle's measured mean angle can: it is a second linear
+observation of the curve, m·a_true (m = `spline.mean_rows`), noisy by how much one cycle's mean differs
+from the next (`history_noise`, a variance learnt from the training persons). `condition_on_mean`
+applies it first and returns the posterior Σ, which the anchor step then uses:
+
+    a += Σ m (mean − m·a) / (mᵀ Σ m + noise),   Σ -= Σ m mᵀ Σ / (mᵀ Σ m + noise)
+
+so the offset moves the whole curve and the anchor only bends what is left. The shrinkage
+mᵀΣm / (mᵀΣm + noise) < 1 keeps a closed loop, whose measured mean is the commanded one, from
+integrating its own output.
 """
 
 from __future__ import annotations
+
+import math
 
 import numpy as np
 
 from services.trajectory import spline
 
 RIDGE = 1e-3  # share of the mean residual variance added to Σ's diagonal (keeps every direction open)
+MEAN_STEP_MAX = math.radians(20.0)  # a measured mean further than this from the prediction counts as this far
 
 
 def fit_covariance(predicted: np.ndarray, true: np.ndarray) -> np.ndarray:
@@ -37,15 +52,56 @@ def free_row(row: np.ndarray) -> np.ndarray:
     return out
 
 
+def condition_on_mean(keypoints: np.ndarray, mean_angle: np.ndarray, cov: np.ndarray, noise_var: float,
+                      offset_var: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
+    """(n, 12, 2) key points conditioned on an expected cycle mean per row (NaN: none), and the (n, 11, 11)
+    posterior covariance per row (module docstring). `offset_var` widens the prior along a constant
+    offset (another angle convention: what the training residuals cannot know)."""
+    kp = np.array(keypoints, dtype=float, copy=True)
+    mean_angle = np.asarray(mean_angle, dtype=float)
+    if len(kp) == 1:  # the control path: one cycle, 2-D operations
+        if not (np.isfinite(mean_angle[0]) and np.isfinite(kp).all()):
+            return kp, cov[None]
+        return _condition_one_on_mean(kp, float(mean_angle[0]), cov + offset_var, noise_var)
+    post = np.broadcast_to(cov, (len(kp), *cov.shape)).copy()
+    use = np.isfinite(mean_angle) & np.isfinite(kp).all(axis=(1, 2))
+    if not use.any():
+        return kp, post
+    cov = cov + offset_var
+    post[use] = cov
+    m = free_row(spline.mean_rows(kp[use, :, 0], kp[use, :, 1]))
+    innovation = mean_angle[use] - np.einsum("nk,nk->n", m, kp[use, :-1, 1])
+    innovation = np.clip(innovation, -MEAN_STEP_MAX, MEAN_STEP_MAX)
+    sm = m @ cov
+    denom = np.einsum("nk,nk->n", sm, m) + noise_var
+    kp[use, :-1, 1] += sm * (innovation / denom)[:, None]
+    kp[use, -1, 1] = kp[use, 0, 1]
+    post[use] -= np.einsum("ni,nj->nij", sm, sm) / denom[:, None, None]
+    return kp, post
+
+
+def _condition_one_on_mean(kp: np.ndarray, mean_angle: float, cov: np.ndarray,
+                           noise_var: float) -> tuple[np.ndarray, np.ndarray]:
+    m = free_row(spline.mean_rows(kp[0, :, 0], kp[0, :, 1])[0])
+    innovation = min(max(mean_angle - float(m @ kp[0, :-1, 1]), -MEAN_STEP_MAX), MEAN_STEP_MAX)  # rad
+    sm = cov @ m
+    denom = float(m @ sm) + noise_var
+    kp[0, :-1, 1] += sm * (innovation / denom)
+    kp[0, -1, 1] = kp[0, 0, 1]
+    return kp, (cov - np.outer(sm, sm) / denom)[None]
+
+
 def condition(keypoints: np.ndarray, phase: np.ndarray, angle: np.ndarray, cov: np.ndarray,
               gain: float = 1.0, noise: float = 0.0) -> np.ndarray:
-    """(n, 12, 2) key points conditioned on the current (phase, angle) per row (module docstring)."""
+    """(n, 12, 2) key points conditioned on the current (phase, angle) per row (module docstring);
+    `cov` (11, 11), or (n, 11, 11) per row (after `condition_on_mean`)."""
     kp = np.array(keypoints, dtype=float, copy=True)
     if gain == 0 or len(kp) == 0:
         return kp
     finite = np.isfinite(kp).all(axis=(1, 2)) & np.isfinite(phase) & np.isfinite(angle)
     if not finite.all():  # left for the safety filter to replace
-        kp[finite] = condition(kp[finite], phase[finite], angle[finite], cov, gain, noise)
+        kp[finite] = condition(kp[finite], phase[finite], angle[finite], cov[finite] if cov.ndim == 3 else cov,
+                               gain, noise)
         return kp
     if len(kp) == 1:  # the control path: one cycle, cheap 2-D operations
         rows = spline.row_at(kp[0, :, 0], kp[0, :, 1], float(np.asarray(phase).reshape(-1)[0]))[None]
@@ -53,7 +109,9 @@ def condition(keypoints: np.ndarray, phase: np.ndarray, angle: np.ndarray, cov: 
         rows = spline.basis(kp[:, :, 0], kp[:, :, 1], np.asarray(phase, dtype=float)[:, None])[:, 0]
     residual = angle - np.einsum("nk,nk->n", rows, kp[:, :, 1])
     b = free_row(rows)
-    sb = b @ cov
+    if cov.ndim == 3 and len(kp) == 1:
+        cov = cov[0]
+    sb = np.einsum("nk,nkj->nj", b, cov) if cov.ndim == 3 else b @ cov
     denom = np.einsum("nk,nk->n", sb, b) * (1 + noise)
     kp[:, :-1, 1] += gain * sb * (residual / np.maximum(denom, 1e-18))[:, None]
     kp[:, -1, 1] = kp[:, 0, 1]

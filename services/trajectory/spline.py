@@ -218,6 +218,42 @@ def _grid_weights(x: np.ndarray, t: np.ndarray) -> tuple[np.ndarray, ...]:
     return weights
 
 
+def mean_rows(x: np.ndarray, y: np.ndarray) -> np.ndarray:
+    """(n, 12) rows of the cycle mean: mean over the cycle of the spline = row @ y, exactly (a cubic
+    Hermite piece of width h integrates to h (y0 + y1) / 2 + h² (m0 − m1) / 12; x spans [0, 1])."""
+    x = np.atleast_2d(np.asarray(x, dtype=float))
+    y = np.atleast_2d(np.asarray(y, dtype=float))
+    if len(x) == 1:  # the control path: one cycle, its row cached with the phase set's slope operator
+        S1, by_grid = _cached(x[0])
+        mask = _turning_one(y[0])
+        key = b"mean" + mask.tobytes()
+        row = by_grid.get(key)
+        if row is None:
+            trapezoid, slope_weights = _mean_weights(x[0])
+            row = by_grid[key] = trapezoid + np.where(mask, 0.0, slope_weights) @ S1
+            row.flags.writeable = False  # shared through the cache
+        return row[None]
+    S = np.where(turning_mask(y)[:, :, None], 0.0, slope_operator(x))  # slopes = S @ y, extrema flat
+    h = np.diff(x, axis=1)  # (n, 11)
+    rows = np.zeros(y.shape)
+    rows[:, :-1] += h / 2
+    rows[:, 1:] += h / 2
+    rows += np.einsum("ni,nij->nj", h**2 / 12, S[:, :-1] - S[:, 1:])
+    return rows
+
+
+def _mean_weights(x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(trapezoid weights of the angles, weights of the slopes) of the cycle mean for the phases x:
+    mean = trapezoid @ y + slope_weights @ m (the h² (m0 − m1) / 12 terms of `mean_rows`, by slope)."""
+    h = x[1:] - x[:-1]
+    trapezoid = np.zeros(N_KEYPOINTS)
+    trapezoid[:-1] += h / 2
+    trapezoid[1:] += h / 2
+    c = np.concatenate([h * h / 12, [0.0]])
+    slope_weights = c - np.concatenate([[0.0], c[:-1]])
+    return trapezoid, slope_weights
+
+
 def row_at(x: np.ndarray, y: np.ndarray, phase: float) -> np.ndarray:
     """(12,) basis row of one cycle at one phase (curve(phase) = row @ y)."""
     return _row(np.asarray(x, dtype=float), _slope_operator_one(np.asarray(x, dtype=float)), phase, y)
