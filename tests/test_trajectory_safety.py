@@ -96,6 +96,22 @@ def test_small_position_excess_is_clamped_locally():
     assert np.abs(res.keypoints[swing, 1] - kp[swing, 1]).max() < math.radians(3.0)
 
 
+def test_a_cycle_below_the_limit_flattens_there_and_keeps_its_swing():
+    """A knee cycle 10° below the models' convention (key points as the shipped model predicted one):
+    its heel strike lies beyond the -5° limit, and so does the current angle. Clamped, the spline still
+    overshoots between the last key points (the steep end of swing); compressing the whole curve about
+    the target near the limit cost 12° of swing. The key points move further inside instead
+    (CLAMP_STEPS): the swing stays."""
+    kp = np.array([[0.0, -5.46], [0.07, 6.21], [0.14, 11.23], [0.2, 8.99], [0.25, 4.42], [0.39, -2.45],
+                   [0.5, 4.41], [0.61, 31.05], [0.72, 53.0], [0.86, 21.73], [0.94, -4.95], [1.0, -5.46]])
+    kp[:, 1] = np.radians(kp[:, 1])
+    anchor = (0.0, math.radians(-6.0))
+    res = make_filter().filter("knee_flexion", kp, PERIOD, anchor, knee_keypoints(0.5))
+    assert res.repaired and not res.fallback and is_safe(res.keypoints, PERIOD, KNEE, anchor)
+    assert np.degrees(res.keypoints[:, 1].max()) == pytest.approx(53.0, abs=1.0)
+    assert np.degrees(KeypointSpline(res.keypoints)(np.linspace(0, 1, 401)).min()) >= -5.0
+
+
 def test_acceleration_excess_is_compressed_about_the_current_position():
     kp = knee_keypoints(1.4)
     period = 0.5

@@ -14,7 +14,8 @@ period turning phase derivatives into time derivatives:
 Repairs (`SafetyFilter.filter`), in this order, exact array operations on the key-point angles (at
 fixed phases the spline is linear in them: `spline.CurveOps`, no spline rebuild):
   clamp     key points beyond a position limit by up to CLAMP_MAX: set to MARGIN inside it (a local
-            change: the curve flattens against the limit there, elsewhere it is unchanged)
+            change: the curve flattens against the limit there, elsewhere it is unchanged); where the
+            spline still overshoots between them, a further MARGIN inside, up to CLAMP_STEPS times
   connect   continuity error up to CONNECT_MAX: a smooth offset over the whole cycle along the model's
             anchor direction (anchor.py: Σ b / bᵀΣb, the same correction the generator applies; a plain
             shift without Σ) puts the curve on the target; re-clamp; twice at most
@@ -45,8 +46,17 @@ from shared.keys import JointName
 
 CONTINUITY_TOL = math.radians(2.0)  # below the bridge's 3° step limit; the service blends the rest
 CONNECT_MAX = math.radians(20.0)  # a network output further than this from the current position is replaced
-CLAMP_MAX = math.radians(12.0)
+# Like CONNECT_MAX, this bound only chooses whether the network's curve or the population mean is
+# repaired (the fallback is repaired without bounds; every result passes the same rules): 12° sent 440
+# of 7720 knee updates to the fallback with a knee 10° below the models' convention (hyperextension
+# there reaches -26°); 20° keeps them on the network (docs/trajectory.md, "The last cycle's offset").
+CLAMP_MAX = math.radians(20.0)
 MARGIN = math.radians(1.0)
+# Where the spline still overshoots a limit between clamped key points, they move a further MARGIN
+# inside, up to this many times, before the whole curve is compressed: a knee 10° below its
+# convention, flattened against the -5° limit, kept its swing (compressed about a stance target
+# near the limit, it lost a quarter of it: docs/trajectory.md, "The last cycle's offset").
+CLAMP_STEPS = 3
 COMPRESS_MIN = 0.5  # fast walking needs up to ~2x the configured acceleration bound (docs/trajectory.md)
 GRID = np.linspace(0.0, 1.0, 201)[:-1]  # 0.5 % of the cycle (the service clamps between samples too)
 _STEP = GRID[1] - GRID[0]
@@ -169,7 +179,6 @@ class _Cycle:
         self.period_s, self.limits, self.cov = period_s, limits, cov
         self.phase = float(np.mod(anchor[0], 1.0)) if np.isfinite(anchor[0]) else 0.0
         self.target = target(limits, anchor[1]) if np.isfinite(anchor[1]) else target(limits, 0.0)
-        self.lo, self.hi = limits.position_min + MARGIN, limits.position_max - MARGIN
 
     def keypoints(self) -> np.ndarray:
         return np.column_stack([self.x, self.y])
@@ -191,8 +200,13 @@ class _Cycle:
             found.append("continuity")
         return found
 
-    def clamp(self) -> None:
-        self.y = np.clip(self.y, self.lo, self.hi)
+    def clamp(self, margin: float = MARGIN) -> None:
+        self.y = np.clip(self.y, self.limits.position_min + margin, self.limits.position_max - margin)
+
+    def position_excess(self) -> bool:
+        """The curve beyond a position limit between its (clamped) key points: the spline overshoots."""
+        pos, _ = self.ops.profile(self.y)
+        return bool(pos.min() < self.limits.position_min or pos.max() > self.limits.position_max)
 
     def connect(self) -> float:
         """Move the curve at the current phase onto the target along the anchor direction (a smooth
@@ -282,6 +296,14 @@ def _repair(cycle: _Cycle, connect_max: float, clamp_max: float, compress_min: f
         if abs(cycle.connect()) > connect_max:
             return None
         cycle.clamp()
+    for step in range(2, 2 + CLAMP_STEPS):
+        if not cycle.position_excess():
+            break
+        cycle.clamp(step * MARGIN)
+        if abs(cycle.continuity_error()) > CONTINUITY_TOL:
+            if abs(cycle.connect()) > connect_max:
+                return None
+            cycle.clamp(step * MARGIN)
     if not cycle.compress(compress_min):
         return None
     return cycle.keypoints() if not cycle.violations() else None
