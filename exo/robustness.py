@@ -4,7 +4,8 @@ What another lab or the exoskeleton's encoders change (`shared.gaitdata.shift.st
 per-joint and all-joint constant offsets (±5°, ±10°), gains 0.9 / 1.1, 1° angle noise, a period
 input 10 % off. On a small deterministic slice of the table (`sample_persons`), so that it takes
 minutes, not the hour the full tables would. Each shift reports phase RMSE per sub-model and, per
-joint, trajectory `rel_rmse_mean`, `fallbacks_share` and `unsafe`; `summary` gives the worst change
+joint, trajectory `rel_rmse_mean` (also against what the joint limits allow, and for a first cycle,
+without the last cycle's offset), `fallbacks_share` and `unsafe`; `summary` gives the worst change
 against the unshifted run over the ±10° offsets (the issue's targets: phase ≤ +0.5 pp, trajectory
 mean ≤ +1 point, fallbacks ≤ 5 %, unsafe 0) and over every shift.
 """
@@ -65,10 +66,14 @@ def summarize(by_shift: dict[str, dict[str, Any]], shifts: list[DomainShift]) ->
             rows = [(by_shift[s.name]["trajectory"][joint], s.name) for s in chosen
                     if joint in by_shift[s.name].get("trajectory", {})]
             if rows:
-                d, name = max((100 * (r["rel_rmse_mean"] - unshifted["rel_rmse_mean"]), n) for r, n in rows)
-                worst[f"trajectory_{joint}_delta_points"] = {"value": d, "shift": name}
+                for field, suffix in (("rel_rmse_mean", ""), ("rel_rmse_mean_within_limits", "_within_limits")):
+                    d, name = max((100 * (r[field] - unshifted[field]), n) for r, n in rows)
+                    worst[f"trajectory_{joint}_delta_points{suffix}"] = {"value": d, "shift": name}
+                d, name = max((100 * (r["first_cycle"]["rel_rmse_mean"] - unshifted["first_cycle"]["rel_rmse_mean"]), n)
+                              for r, n in rows)
+                worst[f"trajectory_{joint}_first_cycle_delta_points"] = {"value": d, "shift": name}
                 f, name = max((r["fallbacks_share"], n) for r, n in rows)
                 worst[f"trajectory_{joint}_fallbacks_share"] = {"value": f, "shift": name}
-                worst[f"trajectory_{joint}_unsafe"] = sum(r["unsafe"] for r, _ in rows)
+                worst[f"trajectory_{joint}_unsafe"] = sum(r["unsafe"] + r["first_cycle"]["unsafe"] for r, _ in rows)
         out[label] = worst
     return out

@@ -21,6 +21,12 @@ def _bars(ax, names: list[str], series: dict[str, list[float]], ylabel: str) -> 
     ax.grid(axis="y", alpha=0.3)
 
 
+def _get(entry: dict[str, Any], path: tuple[str, ...]) -> float:
+    for key in path:
+        entry = entry.get(key, {})
+    return float(entry) if isinstance(entry, int | float) else 0.0
+
+
 def plot_robustness(by_shift: dict[str, dict[str, Any]], out_dir: Path) -> list[Path]:
     out_dir.mkdir(parents=True, exist_ok=True)
     names = list(by_shift)
@@ -30,10 +36,11 @@ def plot_robustness(by_shift: dict[str, dict[str, Any]], out_dir: Path) -> list[
         panels.append(("phase RMSE (% of cycle)", {m: [by_shift[n]["phase"].get(m, {}).get("rmse_pct") or 0.0
                                                       for n in names] for m in phase_models}))
     joints = sorted({j for v in by_shift.values() for j in v.get("trajectory", {})})
-    for key, label, scale in (("rel_rmse_mean", "trajectory rel. RMSE mean (%)", 100.0),
-                              ("fallbacks_share", "trajectory fallbacks (% of updates)", 100.0)):
+    for path, label in ((("rel_rmse_mean",), "trajectory rel. RMSE mean (%)"),
+                        (("first_cycle", "rel_rmse_mean"), "trajectory rel. RMSE mean, first cycle (%)"),
+                        (("fallbacks_share",), "trajectory fallbacks (% of updates)")):
         if joints:
-            panels.append((label, {j: [scale * by_shift[n]["trajectory"].get(j, {}).get(key, 0.0) for n in names]
+            panels.append((label, {j: [100.0 * _get(by_shift[n]["trajectory"].get(j, {}), path) for n in names]
                                    for j in joints}))
     if not panels:
         return []

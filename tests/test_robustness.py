@@ -68,6 +68,8 @@ def test_robustness_reruns_phase_and_trajectory_under_each_shift(tmp_path: Path)
     for shift in out["shifts"].values():
         for joint in shift["trajectory"].values():
             assert joint["unsafe"] == 0 and 0 <= joint["fallbacks_share"] <= 1
+            assert joint["first_cycle"]["unsafe"] == 0 and 0 <= joint["first_cycle"]["fallbacks_share"] <= 1
+            assert np.isfinite(joint["rel_rmse_mean_within_limits"])
     worst = out["summary"]["offsets_10deg"]["phase_knee_flexion_delta_pp"]
     assert worst["shift"] == "knee+10" and worst["value"] == pytest.approx(
         knee["phase"]["knee_flexion"]["rmse_pct"] - none["phase"]["knee_flexion"]["rmse_pct"])

@@ -16,7 +16,15 @@ from sklearn.exceptions import NotFittedError
 from sklearn.model_selection import GridSearchCV, GroupKFold
 
 from services.trajectory import train as train_mod
-from services.trajectory.data import cycles, impute_anthropometrics, training_anchor_phases, with_anchors
+from services.trajectory.data import (
+    cycles,
+    history_noise,
+    history_offsets,
+    history_partners,
+    impute_anthropometrics,
+    training_anchor_phases,
+    with_anchors,
+)
 from services.trajectory.evaluate import evaluate
 from services.trajectory.generator import FORMAT_VERSION, KIND, TrajectoryModel
 from services.trajectory.keypoints import KeypointSpline
@@ -142,9 +150,20 @@ def test_training_writes_artifact_report_and_leave_subjects_out_metrics(trained)
     pngs = sorted(p.name for p in report.glob("*.png"))
     assert "loss_curves.png" in pngs and "knee_flexion_oof_cycles.png" in pngs
     assert "hip_flexion_oof_error_by_subject.png" in pngs and "hip_abduction_oof_error_vs_speed.png" in pngs
+    for joint, by_shift in summary_shifted(tmp, cfg).items():
+        assert set(by_shift) == {"none", "-10deg", "+10deg"}, joint
+        for name, r in by_shift.items():
+            assert r["unsafe"] == 0 and r["first_cycle"]["unsafe"] == 0 and r["n"] == 144, (joint, name)
+        # out of fold, a 10° offset costs a first cycle more than one conditioned on its last cycle
+        gap = by_shift["+10deg"]["first_cycle"]["rel_rmse_mean"] - by_shift["none"]["first_cycle"]["rel_rmse_mean"]
+        assert by_shift["+10deg"]["rel_rmse_mean"] - by_shift["none"]["rel_rmse_mean"] < gap, joint
     model = TrajectoryModel.load(tmp / "models" / "trajectory.pt", cfg)
     assert model.meta["leave_subjects_out"]["knee_flexion"]["n"] == 144
     assert "exo train trajectory" in model.meta["command"]
+
+
+def summary_shifted(tmp, cfg) -> dict:
+    return TrajectoryModel.load(tmp / "models" / "trajectory.pt", cfg).meta["leave_subjects_out_shifted"]
 
 
 def test_evaluate_contract_and_absent_joints(trained, tmp_path):
@@ -156,6 +175,9 @@ def test_evaluate_contract_and_absent_joints(trained, tmp_path):
         assert {"n", "rel_rmse_mean", "rel_rmse_p95", "rel_rmse_max", "unsafe", "fallbacks"} <= set(r)
         assert r["n"] == 36 * 4 and r["unsafe"] == 0
         assert "rel_rmse_mean" in r["baseline_population_mean"] and "rel_rmse_mean" in r["baseline_linear"]
+        assert r["first_cycle"]["n"] == r["n"] and r["first_cycle"]["unsafe"] == 0
+        assert np.isfinite(r["rel_rmse_mean_within_limits"])
+        assert set(r["leave_subjects_out_shifted"]) == {"none", "-10deg", "+10deg"}
     assert (tmp_path / "plots" / "knee_flexion_cycles.png").exists()
     knee_only = df.copy()
     knee_only["hip_flexion_deg"] = [np.full(101, np.nan)] * len(df)
@@ -225,3 +247,48 @@ def test_spline_of_predictions_is_periodic(knee):
     for k in kp:
         s = KeypointSpline(k)
         assert float(s(0.0)) == pytest.approx(float(s(1.0)))
+
+
+def test_history_partner_is_the_same_person_and_leg_at_the_nearest_speed_never_itself(tmp_path):
+    raw = synthetic_table(n_subjects=3, cycles_per_subject=4)  # speeds 0.4, 0.6, 0.8, 1.0 per subject
+    raw["leg"] = ["L", "R", "L", "R"] * 3
+    raw = raw[~((raw["subject_id"] == "S02") & (raw["stride_index"] > 0))]  # S02: one cycle
+    raw.to_parquet(tmp_path / "t.parquet")
+    df = load_tables([tmp_path / "t.parquet"])
+    c = cycles(df, "knee_flexion")
+    partner = history_partners(c)
+    assert partner.tolist() == [2, 3, 0, 1, 6, 7, 4, 5, -1]  # the other leg's nearer speed loses
+    pop = lambda v: np.zeros(np.shape(v))  # noqa: E731 - offsets against a zero population: the means
+    offsets = history_offsets(c, pop)
+    assert np.isnan(offsets[-1]) and np.isfinite(offsets[:-1]).all()
+    assert offsets[0] == pytest.approx(c.curves[2, :-1].mean())
+    # the synthetic persons differ by an offset, not cycle to cycle: the partner's offset is close
+    assert np.degrees(np.sqrt(history_noise(c, pop))) < 3.0
+    # each cycle 10° off its partner
+    raw["knee_flexion_deg"] = [v + 10.0 * (i // 2 % 2) for i, v in enumerate(raw["knee_flexion_deg"])]
+    raw.to_parquet(tmp_path / "jumpy.parquet")
+    jumpy = cycles(load_tables([tmp_path / "jumpy.parquet"]), "knee_flexion")
+    assert np.degrees(np.sqrt(history_noise(jumpy, pop))) > 5.0
+
+
+@pytest.mark.parametrize(("net_mean", "chosen_epochs"), [(0.0990, 0), (0.0970, 150)])
+def test_search_keeps_the_speed_prior_unless_a_network_beats_it_clearly(monkeypatch, tmp_path, net_mean, chosen_epochs):
+    """Out-of-fold gaps below PRIOR_MARGIN are noise: the cheaper prior-only model is kept, and the
+    smallest anchor gain within it (here gain 1 is 0.05 points better than 0: not enough)."""
+    means = {0: 0.1000, 20: 0.1200, 150: net_mean}
+
+    def scored(c, params, seed, limits, bar):
+        epochs = params.get("epochs", 150)
+        return {g: {"errors": np.array([means.get(epochs, 0.2) - 0.0005 * g])} for g in train_mod.ANCHOR_GAINS}
+
+    monkeypatch.setattr(train_mod, "cross_validate", scored)
+    assert 0.1000 - 0.0970 > train_mod.PRIOR_MARGIN > 0.1000 - 0.0990
+    c = cycles(load_tables([write_table(tmp_path / "t.parquet")]), "hip_flexion")
+    params, gain, _, results = train_mod.search_joint(c, 0, {}, lambda *a, **k: None, _NoBar())
+    assert params.get("epochs", 150) == chosen_epochs and gain == 0.0
+    assert len(results) == len(train_mod.SEARCH["small"]) * len(train_mod.ANCHOR_GAINS)
+
+
+class _NoBar:
+    def update(self, n: int) -> None:
+        pass

@@ -12,6 +12,7 @@ height = leg length x the median height/leg-length ratio of the table's complete
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -37,6 +38,7 @@ class Cycles:
     rows: np.ndarray  # (m,) index into the table
     counts: dict[str, int]
     subjects: np.ndarray | None = None  # (m,) subject key "dataset/id", what the data and the plots name
+    legs: np.ndarray | None = None  # (m,) "L" / "R" / "" (unknown)
 
     def __len__(self) -> int:
         return len(self.groups)
@@ -44,7 +46,8 @@ class Cycles:
     def subset(self, mask: np.ndarray) -> Cycles:
         return Cycles(self.joint, self.pilot[mask], self.curves[mask], self.keypoints[mask], self.groups[mask],
                       self.period_s[mask], self.rows[mask], self.counts,
-                      None if self.subjects is None else self.subjects[mask])
+                      None if self.subjects is None else self.subjects[mask],
+                      None if self.legs is None else self.legs[mask])
 
     @property
     def speed(self) -> np.ndarray:
@@ -91,7 +94,8 @@ def cycles(df: pd.DataFrame, joint: JointName) -> Cycles:
               "used": len(rows)}
     return Cycles(joint, pilot[rows], curves[rows], kp, person_groups(df)[rows],
                   df["stride_time_s"].to_numpy(float)[rows], rows, counts,
-                  (df["dataset"].astype(str) + "/" + df["subject_id"].astype(str)).to_numpy()[rows])
+                  (df["dataset"].astype(str) + "/" + df["subject_id"].astype(str)).to_numpy()[rows],
+                  df["leg"].fillna("").astype(str).to_numpy()[rows] if "leg" in df else None)
 
 
 def anchor_angle(curves: np.ndarray, phase: np.ndarray) -> np.ndarray:
@@ -119,6 +123,48 @@ def training_anchor_phases(m: int, k: int, rng: np.random.Generator) -> np.ndarr
     base = np.arange(k) / k
     jitter = rng.integers(0, max(1, 100 // k), size=(m, k)) / 100
     return np.clip(base + jitter, 0.0, 0.99)
+
+
+def history_partners(c: Cycles) -> np.ndarray:
+    """Per cycle, the cycle that stands in for the pilot's last one (the service measures that one
+    live): the same subject of the same table, the same leg where both are known, the nearest speed,
+    then the nearest in table order; never itself; -1 where the subject has no other cycle. The tables
+    rarely hold consecutive strides, so this partner is a harder stand-in than the stride just walked
+    (another trial, often another speed)."""
+    subjects = c.subjects if c.subjects is not None else c.groups
+    legs = c.legs if c.legs is not None else np.full(len(c), "")
+    partner = np.full(len(c), -1)
+    speed = c.speed
+    for subject in np.unique(subjects):
+        idx = np.flatnonzero(subjects == subject)
+        if len(idx) < 2:
+            continue
+        other_leg = (legs[idx, None] != legs[None, idx]) & (legs[idx, None] != "") & (legs[None, idx] != "")
+        cost = (other_leg * 1e9 + np.abs(speed[idx, None] - speed[None, idx]) * 1e6
+                + np.abs(c.rows[idx, None] - c.rows[None, idx]))
+        np.fill_diagonal(cost, np.inf)
+        partner[idx] = idx[np.argmin(cost, axis=1)]
+    return partner
+
+
+def cycle_offsets(c: Cycles, population_mean: Callable[[np.ndarray], np.ndarray]) -> np.ndarray:
+    """(m,) each cycle's mean angle against `population_mean(speed)` (`generator.history_offset`)."""
+    return c.curves[:, :-1].mean(axis=1) - population_mean(c.speed)
+
+
+def history_offsets(c: Cycles, population_mean: Callable[[np.ndarray], np.ndarray]) -> np.ndarray:
+    """(m,) the partner's offset per cycle (`history_partners`), NaN where there is none."""
+    partner = history_partners(c)
+    offsets = cycle_offsets(c, population_mean)
+    return np.where(partner >= 0, offsets[np.maximum(partner, 0)], np.nan)
+
+
+def history_noise(c: Cycles, population_mean: Callable[[np.ndarray], np.ndarray]) -> float | None:
+    """Variance (rad²) of a cycle's offset about its partner's: the noise of the last cycle's offset as
+    an observation of this one's (anchor.py); None where no subject has two cycles."""
+    diff = history_offsets(c, population_mean) - cycle_offsets(c, population_mean)
+    diff = diff[np.isfinite(diff)]
+    return float(np.mean(diff**2)) if len(diff) else None
 
 
 def eval_anchor_phases(m: int) -> np.ndarray:

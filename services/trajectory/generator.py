@@ -7,13 +7,14 @@ arrays and plain dicts, so it loads without torch and without pickled classes of
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from services.trajectory.anchor import condition
+from services.trajectory.anchor import condition, condition_on_mean
 from services.trajectory.net import FEATURES, KeypointNet
 from services.trajectory.population import PopulationMean
 from services.trajectory.safety import FilterResult, SafetyFilter
@@ -23,6 +24,9 @@ from shared.keys import JOINTS, JointName
 
 KIND = "trajectory"
 FORMAT_VERSION = 2  # 2: anchor conditioning (key-point residual covariance) replaces the plain anchor shift
+
+SPEED, ANCHOR_PHASE, ANCHOR_ANGLE = (FEATURES.index(f) for f in ("speed_m_s", "anchor_phase", "anchor_angle_rad"))
+OFFSET_MAX = math.radians(20.0)  # a measured offset beyond this counts as this (a stuck joint is not a convention)
 
 __all__ = ["FORMAT_VERSION", "KIND", "ModelLoadError", "TrajectoryModel"]
 
@@ -36,14 +40,21 @@ class JointModel:
     anchor_gain: float = 1.0  # share of the anchor error removed by conditioning (chosen out of fold)
     anchor_cov: np.ndarray | None = None  # (11, 11) key-point residual covariance (anchor.py); None: shift
     anchor_noise: float = 0.0
+    # variance (rad²) of one cycle's offset about the next one's (anchor.py); None: the last cycle's
+    # offset is not used (an artifact from before it, or a joint trained without history pairs)
+    history_noise: float | None = None
+    domain_offset_var: float = 0.0  # prior variance (rad²) of a constant offset of the angle convention
 
 
 def pack_joint(net: KeypointNet, population: PopulationMean, linear: Any, anchor_gain: float,
-               anchor_cov: np.ndarray | None = None, anchor_noise: float = 0.0) -> dict[str, Any]:
+               anchor_cov: np.ndarray | None = None, anchor_noise: float = 0.0,
+               history_noise: float | None = None, domain_offset_var: float = 0.0) -> dict[str, Any]:
     return {
         "anchor_gain": float(anchor_gain),
         "anchor_cov": None if anchor_cov is None else np.asarray(anchor_cov, dtype=float),
         "anchor_noise": float(anchor_noise),
+        "history_noise": None if history_noise is None else float(history_noise),
+        "domain_offset_var": float(domain_offset_var),
         "net": net.to_dict(),
         "population": {"speed_grid": population.speed_grid_, "curves": population.curves_,
                        "keypoints": population.keypoints_},
@@ -60,19 +71,34 @@ def _unpack_joint(d: dict[str, Any]) -> JointModel:
     return JointModel(KeypointNet(**d["net"]), pop, np.asarray(d["linear"]["coef"], dtype=float),
                       np.asarray(d["linear"]["intercept"], dtype=float), float(d["anchor_gain"]),
                       None if cov is None else np.asarray(cov, dtype=float).reshape(11, 11),
-                      float(d.get("anchor_noise", 0.0)))
+                      float(d.get("anchor_noise", 0.0)),
+                      None if d.get("history_noise") is None else float(d["history_noise"]),
+                      float(d.get("domain_offset_var", 0.0)))
 
 
 def save_model(path: Path, joints: dict[str, dict[str, Any]], meta: dict[str, Any]) -> Path:
     return save_artifact(path, KIND, FORMAT_VERSION, {"features": list(FEATURES), "joints": joints}, meta)
 
 
-def anchor_keypoints(keypoints: np.ndarray, X: np.ndarray, jm: JointModel) -> np.ndarray:
-    """Condition each predicted cycle on its anchor (anchor.py): the anchor carries the pilot's offset
-    from the population (e.g. the per-subject hip-flexion offset) that no other input has. Without a
-    covariance the correction is a plain shift by `anchor_gain` x the anchor error."""
+def history_offset(jm: JointModel, measured_mean: float, speed_m_s: float) -> float:
+    """A cycle's measured mean angle against the population's at its speed: the pilot's (and the angle
+    convention's) offset, which carries over to the next cycle even where the speed changes; bounded
+    by OFFSET_MAX."""
+    offset = float(measured_mean - jm.population.mean_angle(speed_m_s))
+    return min(max(offset, -OFFSET_MAX), OFFSET_MAX)  # plain floats: the value goes into messages
+
+
+def anchor_keypoints(keypoints: np.ndarray, X: np.ndarray, jm: JointModel,
+                     offset: np.ndarray | None = None) -> np.ndarray:
+    """Condition each predicted cycle on the offset its last cycle showed (`history_offset`, (n,) per
+    row, NaN or None: not known) and then on its anchor (anchor.py): they carry the pilot's offset from the
+    population (e.g. the per-subject hip-flexion offset, another joint zero) that no other input has.
+    Without a covariance the anchor correction is a plain shift by `anchor_gain` x the anchor error."""
     cov = jm.anchor_cov if jm.anchor_cov is not None else np.ones((11, 11))
-    phase, angle = X[:, FEATURES.index("anchor_phase")], X[:, FEATURES.index("anchor_angle_rad")]
+    if offset is not None and jm.history_noise is not None and jm.anchor_cov is not None:
+        expected = jm.population.mean_angle(X[:, SPEED]) + offset
+        keypoints, cov = condition_on_mean(keypoints, expected, cov, jm.history_noise, jm.domain_offset_var)
+    phase, angle = X[:, ANCHOR_PHASE], X[:, ANCHOR_ANGLE]
     return condition(keypoints, np.mod(phase, 1.0), angle, cov, jm.anchor_gain, jm.anchor_noise)
 
 
@@ -102,10 +128,18 @@ class TrajectoryModel:
         limits = {j: cfg.limits(j) for j in JOINTS}
         return cls(joints, limits, header.get("meta", {}))
 
-    def predict_raw(self, joint: JointName, X: np.ndarray) -> np.ndarray:
-        """Network key points (n, 12, 2), anchored (`anchor_gain`), before the safety filter."""
+    def predict_raw(self, joint: JointName, X: np.ndarray, offset: np.ndarray | None = None) -> np.ndarray:
+        """Network key points (n, 12, 2), conditioned on the last cycle's offset and the anchor, before
+        the safety filter. Where the offset is known the network sees the anchor less it: an angle in
+        its own convention (another joint zero moved its anchor input out of what it was trained on)."""
         X = np.atleast_2d(X)
-        return anchor_keypoints(self.joints[joint].net.predict(X), X, self.joints[joint])
+        jm = self.joints[joint]
+        if offset is None or jm.history_noise is None:
+            return anchor_keypoints(jm.net.predict(X), X, jm)
+        offset = np.broadcast_to(np.asarray(offset, dtype=float), len(X))
+        net_X = X.copy()
+        net_X[:, ANCHOR_ANGLE] -= np.where(np.isnan(offset), 0.0, offset)
+        return anchor_keypoints(jm.net.predict(net_X), X, jm, offset)
 
     def predict_linear(self, joint: JointName, X: np.ndarray) -> np.ndarray:
         m = self.joints[joint]
@@ -114,21 +148,27 @@ class TrajectoryModel:
     def fallback(self, joint: JointName, speed_m_s: float) -> np.ndarray:
         return self.joints[joint].population.keypoints(speed_m_s)
 
-    def fallback_anchored(self, joint: JointName, speed_m_s: float, anchor: tuple[float, float]) -> np.ndarray:
-        """The population mean for the speed, conditioned on the anchor like the network's output."""
+    def fallback_anchored(self, joint: JointName, speed_m_s: float, anchor: tuple[float, float],
+                          offset: float | None = None) -> np.ndarray:
+        """The population mean for the speed, conditioned like the network's output."""
         x = np.zeros((1, len(FEATURES)))
-        x[0, FEATURES.index("anchor_phase")], x[0, FEATURES.index("anchor_angle_rad")] = anchor
-        return anchor_keypoints(self.fallback(joint, speed_m_s)[None], x, self.joints[joint])[0]
+        x[0, SPEED], (x[0, ANCHOR_PHASE], x[0, ANCHOR_ANGLE]) = speed_m_s, anchor
+        known = None if offset is None else np.array([offset], dtype=float)
+        return anchor_keypoints(self.fallback(joint, speed_m_s)[None], x, self.joints[joint], known)[0]
 
     def make_safe(self, joint: JointName, keypoints: np.ndarray, speed_m_s: float, period_s: float,
-                  anchor: tuple[float, float]) -> FilterResult:
+                  anchor: tuple[float, float], offset: float | None = None) -> FilterResult:
         jm = self.joints[joint]
         return self.safety.filter(joint, keypoints, period_s, anchor,
-                                  lambda: self.fallback_anchored(joint, speed_m_s, anchor), cov=jm.anchor_cov)
+                                  lambda: self.fallback_anchored(joint, speed_m_s, anchor, offset),
+                                  cov=jm.anchor_cov)
 
-    def generate(self, joint: JointName, X: np.ndarray, period_s: float) -> FilterResult:
-        """A safe trajectory for one input row (`FEATURES` order; its anchor is the continuity target)."""
+    def generate(self, joint: JointName, X: np.ndarray, period_s: float,
+                 offset: float | None = None) -> FilterResult:
+        """A safe trajectory for one input row (`FEATURES` order; its anchor is the continuity target);
+        `offset`: the joint's `history_offset` over its last cycle, where known."""
         x = np.atleast_2d(X)
-        anchor = (float(x[0, FEATURES.index("anchor_phase")]), float(x[0, FEATURES.index("anchor_angle_rad")]))
-        return self.make_safe(joint, self.predict_raw(joint, x)[0], float(x[0, FEATURES.index("speed_m_s")]),
-                              period_s, anchor)
+        anchor = (float(x[0, ANCHOR_PHASE]), float(x[0, ANCHOR_ANGLE]))
+        known = None if offset is None else np.array([offset], dtype=float)
+        return self.make_safe(joint, self.predict_raw(joint, x, known)[0], float(x[0, SPEED]), period_s, anchor,
+                              offset)

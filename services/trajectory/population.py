@@ -22,6 +22,7 @@ class PopulationMean:
 
     def fit(self, speed: np.ndarray, curves: np.ndarray, keypoints: np.ndarray, joint: str) -> PopulationMean:
         """speed (n,), curves (n, 101) and their key points (n, 12, 2), angles in rad."""
+        self.__dict__.pop("_means", None)  # `mean_angle`'s, of the previous fit
         speed = np.asarray(speed, dtype=float)
         if len(speed) == 0 or not np.isfinite(speed).all():
             raise ValueError("population mean needs at least one cycle with a finite speed")
@@ -57,6 +58,15 @@ class PopulationMean:
     def curve(self, speed: float) -> np.ndarray:
         i, j, t = self._weights(speed)
         return (1 - t) * self.curves_[i] + t * self.curves_[j]
+
+    def mean_angle(self, speed: np.ndarray | float) -> np.ndarray:
+        """The mean curve's mean angle over the cycle at each speed (what a pilot's offset is measured
+        against: `generator.anchor_keypoints`)."""
+        means = self.__dict__.get("_means")
+        if means is None:  # per speed of the grid, once
+            means = self._means = self.curves_[:, :-1].mean(axis=1)
+        g = self.speed_grid_
+        return np.interp(np.asarray(speed, dtype=float), g, means) if len(g) > 1 else np.full(np.shape(speed), means[0])
 
     def keypoints(self, speed: float) -> np.ndarray:
         i, j, t = self._weights(speed)

@@ -25,7 +25,7 @@ from sklearn.model_selection import GroupKFold
 from tqdm.auto import tqdm
 
 from services.trajectory.anchor import fit_covariance
-from services.trajectory.data import Cycles, cycles, training_anchor_phases, with_anchors
+from services.trajectory.data import Cycles, cycles, history_noise, training_anchor_phases, with_anchors
 from services.trajectory.evaluate import joint_report, score_joint
 from services.trajectory.generator import JointModel, TrajectoryModel, pack_joint, save_model
 from services.trajectory.model import KeypointRegressor
@@ -33,6 +33,7 @@ from services.trajectory.net import FEATURES, decode_outputs
 from services.trajectory.population import PopulationMean
 from shared.config import Config, JointLimits
 from shared.gaitdata import load_tables
+from shared.gaitdata.shift import DomainShift
 from shared.keys import JOINTS
 from shared.log import get_logger
 
@@ -48,8 +49,22 @@ SEARCH: dict[str, list[dict[str, Any]]] = {
     "large": [{"epochs": 0}, {"epochs": 10, "weight_decay": 0.05}, {"epochs": 40, "weight_decay": 0.05}],
 }
 ANCHOR_GAINS = (0.0, 0.5, 1.0)
+# A network, or a larger anchor gain, must beat the simpler choice by this much (out-of-fold rel. RMSE
+# mean) to be chosen: smaller gaps are within what another seed or fold split moves (2026-12-18: hip
+# flexion network 7.12 vs prior 7.15 %, knee gain 1 vs 0 8.21 vs 8.27 %). The prior is cached per
+# speed on the control path and cannot learn the training persons; a smaller gain pulls a closed loop
+# less towards its joints' lag (knee gain 1: the cycle mean rose 5° over 46 cycles of `exo up --sim`).
+PRIOR_MARGIN = 0.002
 ANCHORS_PER_CYCLE_TARGET = 6000  # samples per joint: anchors per cycle = this / cycles, in [4, 40]
 N_SPLITS = 5
+# Prior sd of a constant offset of the angle convention (another lab's marker model, an exoskeleton's
+# joint zeros): what the training residuals cannot show. 5° covers ±10° at 2 sd; measured out of fold
+# against 0° and 10° (docs/trajectory.md, "The last cycle's offset").
+DOMAIN_OFFSET_SD_DEG = 5.0
+# The chosen model is also scored out of fold on its held-out persons with each joint offset by these
+# (fitted on the unshifted persons): `meta.leave_subjects_out_shifted`, the domain-shift figure that
+# `exo eval --robustness` (the shipped model, in-sample) cannot give.
+OOF_SHIFTS_DEG = (-10.0, 10.0)
 
 
 class RunLog:
@@ -84,7 +99,9 @@ def fit_joint(c: Cycles, params: dict[str, Any], seed: int, gain: float = 1.0,
     # what the anchor conditioning corrects along: the residuals of the speed prior, not the net's own
     # in-sample ones (those have lost the per-person offset the net memorised: measured worse out of fold)
     cov = fit_covariance(prior_keypoints(net, X), y)
-    jm = JointModel(net.export(), pop, linear.coef_.T, linear.intercept_, gain, cov)
+    jm = JointModel(net.export(), pop, linear.coef_.T, linear.intercept_, gain, cov,
+                    history_noise=history_noise(c, pop.mean_angle),
+                    domain_offset_var=float(np.radians(DOMAIN_OFFSET_SD_DEG) ** 2))
     return jm, net, linear
 
 
@@ -117,6 +134,32 @@ def cross_validate(c: Cycles, params: dict[str, Any], seed: int, limits: dict[st
     return {g: _concat(parts) for g, parts in by_gain.items()}
 
 
+def shifted_out_of_fold(c: Cycles, shifted: dict[str, Cycles], params: dict[str, Any], gain: float, seed: int,
+                        limits: dict[str, JointLimits], bar: tqdm) -> dict[str, dict[str, Any]]:
+    """Per shift: the folds of `cross_validate` (same seeds), each fitted on its unshifted training
+    persons and scored on its held-out persons in `shifted[name]`, with the last cycle's offset and as
+    a first cycle (without it)."""
+    n_splits = min(N_SPLITS, len(set(c.groups)))
+    parts: dict[str, dict[bool, list[dict[str, Any]]]] = {name: {True: [], False: []} for name in shifted}
+    for fold, (tr, te) in enumerate(GroupKFold(n_splits).split(c.pilot, groups=c.groups)):
+        jm, _, _ = fit_joint(c.subset(tr), params, seed + fold, gain)
+        tm = TrajectoryModel({c.joint: jm}, limits, {})
+        for name, cs in shifted.items():
+            held_out = cs.subset(np.isin(cs.groups, c.groups[te]))
+            for history in (True, False):
+                parts[name][history].append(score_joint(tm, c.joint, held_out, history=history))  # type: ignore[arg-type]
+        bar.update(1)
+    return {name: {**_shift_report(_concat(by[True])), "first_cycle": _shift_report(_concat(by[False]))}
+            for name, by in parts.items()}
+
+
+def _shift_report(scores: dict[str, Any]) -> dict[str, Any]:
+    n = max(len(scores["errors"]), 1)
+    return {"n": len(scores["errors"]), "rel_rmse_mean": _mean(scores),
+            "rel_rmse_mean_within_limits": float(np.mean(scores["within_limits_errors"])),
+            "fallbacks_share": scores["fallbacks"] / n, "unsafe": int(scores["unsafe"])}
+
+
 def _mean(scores: dict[str, Any]) -> float:
     return float(np.mean(scores["errors"]))
 
@@ -125,18 +168,20 @@ def search_joint(c: Cycles, seed: int, limits: dict[str, JointLimits], log: RunL
                  bar: tqdm) -> tuple[dict[str, Any], float, dict[str, Any], list[dict[str, Any]]]:
     grid = SEARCH["small" if len(c) < 500 else "large"]
     results = []
-    best: tuple[float, dict[str, Any], float, dict[str, Any]] | None = None
+    scored: list[tuple[float, dict[str, Any], float, dict[str, Any]]] = []
     for cand in grid:
         t0 = time.monotonic()
         by_gain = cross_validate(c, cand, seed, limits, bar)
         for g, scores in by_gain.items():
             results.append({"params": _jsonable(cand), "anchor_gain": g, "oof_rel_rmse_mean": _mean(scores)})
-            if best is None or _mean(scores) < best[0]:
-                best = (_mean(scores), cand, g, scores)
+            scored.append((_mean(scores), cand, g, scores))
         log("candidate scored", joint=c.joint, params=_jsonable(cand),
             best_gain_mean=round(min(_mean(s) for s in by_gain.values()), 5), seconds=round(time.monotonic() - t0, 1))
-    assert best is not None
-    return best[1], best[2], best[3], results
+    best = min(m for m, *_ in scored)
+    # within PRIOR_MARGIN of the best: the speed prior alone before a network, then the smallest gain
+    chosen = min((row for row in scored if row[0] < best + PRIOR_MARGIN),
+                 key=lambda row: (row[1].get("epochs") != 0, row[2], row[0]))
+    return chosen[1], chosen[2], chosen[3], results
 
 
 def _jsonable(d: dict[str, Any]) -> dict[str, Any]:
@@ -155,9 +200,9 @@ def train(paths: list[Path], out_dir: Path, report_dir: Path | None, cfg: Config
         log("data", joint=j, subjects=len(set(c.groups)), **c.counts)
     if not data:
         raise ValueError("no joint has cycles from at least two subjects: nothing to train")
-    n_steps = sum(len(SEARCH["small" if len(c) < 500 else "large"]) * min(N_SPLITS, len(set(c.groups)))
+    n_steps = sum((len(SEARCH["small" if len(c) < 500 else "large"]) + 1) * min(N_SPLITS, len(set(c.groups)))
                   for c in data.values())
-    packed, loso, chosen, searches, losses, oof_scores = {}, {}, {}, {}, {}, {}
+    packed, loso, loso_shifted, chosen, searches, losses, oof_scores = {}, {}, {}, {}, {}, {}, {}
     with tqdm(total=n_steps + len(data), desc="trajectory: search + final fit", file=sys.stderr) as bar:
         for joint, c in data.items():
             params, gain, scores, results = search_joint(c, seed, limits, log, bar)
@@ -167,10 +212,16 @@ def train(paths: list[Path], out_dir: Path, report_dir: Path | None, cfg: Config
             searches[joint] = results
             oof_scores[joint] = scores
             log("chosen", joint=joint, **chosen[joint], oof_mean=round(loso[joint]["rel_rmse_mean"], 5))
+            shifted = {"none": c, **{f"{o:+g}deg": cycles(DomainShift(f"{o:+g}", {joint: o}).apply(df), joint)
+                                     for o in OOF_SHIFTS_DEG}}
+            loso_shifted[joint] = shifted_out_of_fold(c, shifted, params, gain, seed, limits, bar)
+            log("shifted out of fold", joint=joint,
+                **{name: round(r["rel_rmse_mean"], 5) for name, r in loso_shifted[joint].items()})
             # loss curves: one held-out split of the chosen candidate (validation = unseen subjects)
             t0 = time.monotonic()
             jm, net, linear = fit_joint(c, params, seed, gain)
-            packed[joint] = pack_joint(jm.net, jm.population, linear, gain, jm.anchor_cov)
+            packed[joint] = pack_joint(jm.net, jm.population, linear, gain, jm.anchor_cov,
+                                       history_noise=jm.history_noise, domain_offset_var=jm.domain_offset_var)
             losses[joint] = {"train (final fit)": net.loss_curve_}
             log("final fit", joint=joint, seconds=round(time.monotonic() - t0, 1),
                 samples=len(c) * anchors_per_cycle(len(c)))
@@ -191,6 +242,7 @@ def train(paths: list[Path], out_dir: Path, report_dir: Path | None, cfg: Config
         "cycles": {j: c.counts for j, c in data.items()},
         "chosen": chosen,
         "leave_subjects_out": loso,
+        "leave_subjects_out_shifted": loso_shifted,
         "train_seconds": round(time.monotonic() - started, 1),
         "attribution": "Schreiber & Moissenet 2019 Sci Data 6:111; Moissenet, Leboeuf & Armand 2019 Sci Rep 9:9510",
     }

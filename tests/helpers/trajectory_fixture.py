@@ -60,5 +60,6 @@ def build_artifact(model_dir: Path, cfg: Config, epochs: int = 5) -> Path:
     packed = {}
     for joint in SHAPES:
         jm, _, linear = fit_joint(cycles(df, joint), {"epochs": epochs, "hidden": (16, 16)}, seed=0)  # type: ignore[arg-type]
-        packed[joint] = pack_joint(jm.net, jm.population, linear, 1.0)
+        packed[joint] = pack_joint(jm.net, jm.population, linear, 1.0, history_noise=jm.history_noise,
+                                   domain_offset_var=jm.domain_offset_var)
     return save_model(model_dir / cfg.models.trajectory, packed, {"leave_subjects_out": {}, "subjects": []})
