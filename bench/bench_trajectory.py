@@ -6,10 +6,12 @@
 network, anchor conditioning, safety filter, spline build) — issue 4 target <= 2 ms. Each update takes a
 new random speed (a speed change: the phase-set cache of `spline` misses for the first leg), the legs half
 a cycle apart as in walking, and each joint's current angle where a walking person's would be: the
-population mean curve at that speed and phase plus N(0, 3°) (a person's offset). `update_6_joints_cold`:
+population mean curve at that speed and phase plus N(0, 3°) (a person's offset), which the last cycle
+has measured (`offset`: the service's steady state, conditioning on it included). `update_6_joints_cold`:
 the same with the caches emptied before each leg (the worst case). `update_6_joints_fixed_angle`:
 the current angle fixed at 0.3 rad (hip abduction 0) whatever the phase, as this bench did before
-2026-12-13: far from most real cycles, so about a quarter of the joints take the slower fallback path.
+2026-12-13, no offset known: far from most real cycles, so about a quarter of the joints take the
+slower fallback path.
 `update_leg_new_cycle`: one leg's three joints at a new cycle, speed unchanged (the common case while
 walking). `tick`: one 200 Hz tick of a walking TrajectoryCore (six spline evaluations and clamps).
 Single-threaded numpy (BLAS threads pinned to 1). The machine's load average is reported with the
@@ -58,12 +60,13 @@ def bench_trajectory(model_dir: Path | None = None, repeats: int = 300) -> dict:
         for jm in core.model.joints.values():
             jm.net.clear_cache()
 
-    def walking_angle(joint: str, speed: float, phase: float) -> float:
+    def walking_angle(joint: str, speed: float, phase: float) -> tuple[float, float | None]:
         curve = core.model.joints[joint].population.curve(speed)
-        return float(np.interp(phase, np.linspace(0, 1, len(curve)), curve)) + np.radians(3.0) * rng.standard_normal()
+        offset = np.radians(3.0) * rng.standard_normal()
+        return float(np.interp(phase, np.linspace(0, 1, len(curve)), curve)) + offset, offset
 
-    def fixed_angle(joint: str, _speed: float, _phase: float) -> float:
-        return 0.3 if joint != "hip_abduction" else 0.0
+    def fixed_angle(joint: str, _speed: float, _phase: float) -> tuple[float, float | None]:
+        return (0.3 if joint != "hip_abduction" else 0.0), None
 
     def generate_leg(speed: float, phase: float, angle_of=walking_angle, cold: bool = False) -> float:
         if cold:
@@ -71,8 +74,9 @@ def bench_trajectory(model_dir: Path | None = None, repeats: int = 300) -> dict:
         angles = {joint: angle_of(joint, speed, phase) for joint in JOINTS}  # not timed: the bridge's input
         t0 = time.perf_counter()
         for joint in JOINTS:
-            x = make_inputs(30.0, "F", 1.70, 62.0, speed, phase, angles[joint])
-            Cycle(core.model.generate(joint, x, 1.2).keypoints, 1.2)
+            angle, offset = angles[joint]
+            x = make_inputs(30.0, "F", 1.70, 62.0, speed, phase, angle)
+            Cycle(core.model.generate(joint, x, 1.2, offset).keypoints, 1.2)
         return time.perf_counter() - t0
 
     samples: dict[str, list[float]] = {"update_6_joints": [], "update_6_joints_cold": [],

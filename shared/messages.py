@@ -133,6 +133,9 @@ class Trajectory(Message):
     cycle: Annotated[int, msgspec.Meta(ge=0)] = 0
     fallback: bool = False
     repaired: bool = False
+    # the offset of the joint's last cycle against the population the cycle was conditioned on (None:
+    # none known yet, e.g. the first cycles after a start): `services/trajectory/anchor.py`
+    last_cycle_offset_rad: Finite | None = None
 
 
 ServiceState = Literal["starting", "ok", "degraded", "fault", "stopping"]

@@ -19,7 +19,16 @@ from shared import keys
 from shared.artifact import ModelLoadError, save_artifact
 from shared.config import load_config
 from shared.keys import ALL_JOINTS, JOINTS, LEGS
-from shared.messages import GaitPeriod, GaitPhase, JointSetpoint, JointState, PilotProfile, Trajectory, WalkCommand
+from shared.messages import (
+    GaitPeriod,
+    GaitPhase,
+    JointSetpoint,
+    JointState,
+    PilotProfile,
+    Trajectory,
+    WalkCommand,
+    encode,
+)
 
 MS = 1_000_000
 PERIOD = 1.2
@@ -46,6 +55,7 @@ class Rig:
         self.cycle = {leg: 0 for leg in LEGS}
         self.valid = True  # what the phase messages say (False: a standing pilot, the estimator not locked)
         self.velocity = 0.0  # what the joint states say, rad/s
+        self.offset_deg: dict[str, float] = {}  # a constant offset of the encoders, per joint
         self.outputs: list[tuple[int, str, dict]] = []
 
     def send(self, key: str, msg) -> None:
@@ -54,7 +64,7 @@ class Rig:
 
     def angle(self, joint: str, phase: float) -> float:
         x, y = zip(*SHAPES[joint], strict=True)
-        return math.radians(float(np.interp(phase, x, y)))
+        return math.radians(float(np.interp(phase, x, y)) + self.offset_deg.get(joint, 0.0))
 
     def start(self, mode: str = "walk", speed: float = 0.8) -> None:
         self.send(keys.PILOT_PROFILE, PilotProfile(**header(self.t), age_years=30, sex="F", height_m=1.7, mass_kg=62))
@@ -605,3 +615,136 @@ def test_a_cycle_anchors_the_measured_angle_at_the_phase_it_was_measured_not_whe
     assert core.cfg.trajectory.stale_after_ms > 30  # still fresh: it is used
     difference = np.abs(np.array(late["position_rad"]) - np.array(on_time["position_rad"]))
     assert difference.max() < math.radians(0.3), math.degrees(difference.max())
+
+
+def _left_cycles(rig: Rig, joint: str) -> list[dict]:
+    return [f for _t, k, f in rig.outputs if k == keys.trajectory("left", joint)]
+
+
+def _walk_cycles(model_dir, offset_deg: dict[str, float], cycles: float) -> tuple[TrajectoryCore, Rig]:
+    core = TrajectoryCore(load_config(environ={}), model_dir)
+    # The synthetic persons differ by offsets alone, so their residual covariance makes one anchor
+    # shift the whole cycle already; real residuals are also local (the shipped hip abduction's). A
+    # covariance without a common offset: what the anchor alone does is local, what moves all is the
+    # offset of the last cycle.
+    core.model.joints["knee_flexion"].anchor_cov = np.eye(11) * math.radians(3.0) ** 2
+    rig = Rig(core)
+    rig.offset_deg = offset_deg
+    rig.stand_then_walk()
+    rig.valid = True  # walking: the estimator locks
+    for _ in range(int(cycles * PERIOD / 0.005)):
+        rig.step()
+    return core, rig
+
+
+def test_the_last_cycles_offset_moves_the_whole_next_cycle(model_dir):
+    """Encoders 10° off the models' convention on the knee: one anchor bends the cycle near the current
+    phase only; from the first full cycle walked on, its measured offset moves the whole next cycle
+    (the cycle's mean follows the encoders), and every cycle says which offset it was conditioned on."""
+    shift = 10.0
+    core, rig = _walk_cycles(model_dir, {"knee_flexion": shift}, 8.2)
+    _, plain = _walk_cycles(model_dir, {}, 8.2)
+    shifted, unshifted = _left_cycles(rig, "knee_flexion"), _left_cycles(plain, "knee_flexion")
+    for f in shifted:
+        encode(Trajectory(**header(0), **f))  # a valid message that goes on the bus, offset included
+    assert [f["last_cycle_offset_rad"] for f in shifted[:2]] == [None, None], "the first cycles know no offset"
+    learnt = [f for f in shifted if f["last_cycle_offset_rad"] is not None]
+    assert len(learnt) >= 2, [f["last_cycle_offset_rad"] for f in shifted]
+    gap = math.degrees(learnt[-1]["last_cycle_offset_rad"] - unshifted[-1]["last_cycle_offset_rad"])
+    assert gap > 0.8 * shift
+
+    def mean_gap(i: int) -> float:
+        return math.degrees(np.mean(shifted[i]["position_rad"]) - np.mean(unshifted[i]["position_rad"]))
+
+    assert mean_gap(1) < 0.3 * shift, "before a cycle is measured, the anchor bends the cycle only locally"
+    assert mean_gap(-1) == pytest.approx(shift, abs=0.5), "the offset moved the whole cycle onto the encoders'"
+    assert core.tracks[("left", "hip_flexion")].last_cycle_offset_rad == pytest.approx(
+        plain.core.tracks[("left", "hip_flexion")].last_cycle_offset_rad, abs=1e-3), "the other joints are unmoved"
+    assert within_limits(core, [(k, f) for _t, k, f in rig.outputs])
+
+
+def test_a_new_pilot_or_an_interrupted_cycle_gives_no_offset(model_dir):
+    """The offset belongs to a pilot: a new profile forgets it; a cycle that stopped halfway (a hold)
+    gives none."""
+    core, rig = _walk_cycles(model_dir, {"knee_flexion": 6.0}, 3.2)
+    track = core.tracks[("left", "knee_flexion")]
+    assert track.last_cycle_offset_rad is not None
+    rig.send(keys.PILOT_PROFILE, PilotProfile(**header(rig.t), age_years=60, sex="M", height_m=1.8, mass_kg=80))
+    assert all(t.last_cycle_offset_rad is None for t in core.tracks.values())
+
+    core, rig = _walk_cycles(model_dir, {"knee_flexion": 6.0}, 1.5)  # the first cycle is a start's
+    rig.send(keys.PILOT_COMMAND, WalkCommand(**header(rig.t), mode="stand", speed_m_s=0.8))
+    for _ in range(int(0.6 * PERIOD / 0.005)):
+        rig.step()
+    rig.send(keys.PILOT_COMMAND, WalkCommand(**header(rig.t), mode="walk", speed_m_s=0.8))
+    for _ in range(int(0.9 * PERIOD / 0.005)):
+        rig.step()
+    assert core.tracks[("left", "knee_flexion")].last_cycle_offset_rad is None
+
+
+class FollowingRig(Rig):
+    """A closed loop: each joint follows its setpoints through a first-order actuator lag as long as
+    the setpoints' lookahead (`trajectory.lookahead_s`), so the joint is where the reference is now."""
+
+    TAU_S = 0.01
+
+    def __init__(self, core: TrajectoryCore) -> None:
+        super().__init__(core)
+        self.position: dict[tuple[str, str], float] = {}
+
+    def angle_of(self, leg: str, joint: str) -> float:
+        return self.position.setdefault((leg, joint), self.angle(joint, self.phase[leg]))
+
+    def feed(self, states: bool = True, phases: bool = True, legs=LEGS, silent=()) -> None:
+        for leg in legs:
+            if states:
+                for joint in (j for j in JOINTS if (leg, j) not in silent):
+                    self.send(keys.joint_state(leg, joint), JointState(
+                        **header(self.t), leg=leg, joint=joint, position_rad=self.angle_of(leg, joint),
+                        velocity_rad_s=self.velocity))
+            if phases:
+                self.send(keys.gait_phase(leg), GaitPhase(**header(self.t), leg=leg, phase=self.phase[leg],
+                                                          uncertainty=0.01, valid=self.valid, cycle=self.cycle[leg]))
+
+    def step(self, dt_ms: float = 5.0, **feed) -> list[tuple[str, dict]]:
+        out = super().step(dt_ms, **feed)
+        for f in setpoints(out).values():
+            key = (f["leg"], f["joint"])
+            here = self.angle_of(*key)
+            self.position[key] = here + (f["position_rad"] - here) * (1 - math.exp(-dt_ms / 1000 / self.TAU_S))
+        return out
+
+
+def test_in_a_closed_loop_the_offset_does_not_drift(model_dir):
+    """Joints that follow their setpoints (through a lag) measure what was commanded: that is no news
+    about the pilot, and the offset must stay where its first cycle put it. Taken afresh each cycle
+    from the measured mean, it integrated the anchor's pull on the command (14° in 40 cycles of
+    `exo up --sim`)."""
+    core = TrajectoryCore(load_config(environ={}), model_dir)
+    rig = FollowingRig(core)
+    rig.stand_then_walk()
+    rig.valid = True
+    for _ in range(int(20.2 * PERIOD / 0.005)):
+        rig.step()
+    for joint in JOINTS:
+        offsets = [f["last_cycle_offset_rad"] for f in _left_cycles(rig, joint)]
+        known = np.degrees([o for o in offsets if o is not None])
+        assert len(known) >= 15, joint
+        assert np.ptp(known[2:]) < 1.0, (joint, known.round(2).tolist())
+
+
+def test_a_wild_offset_is_bounded_and_goes_into_a_message(model_dir):
+    """A joint stuck far from the gait is not a convention: its offset counts as OFFSET_MAX, and the
+    bounded value still encodes (a numpy scalar did not: the offline re-run failed on it)."""
+    from services.trajectory.generator import OFFSET_MAX, history_offset
+
+    core = TrajectoryCore(load_config(environ={}), model_dir)
+    jm = core.model.joints["knee_flexion"]
+    for far in (2.0, -2.0):
+        offset = history_offset(jm, far, 0.8)
+        assert type(offset) is float and abs(offset) == pytest.approx(OFFSET_MAX)
+    core, rig = _walk_cycles(model_dir, {"knee_flexion": 60.0}, 4.2)
+    last = _left_cycles(rig, "knee_flexion")[-1]
+    assert last["last_cycle_offset_rad"] == pytest.approx(OFFSET_MAX)
+    encode(Trajectory(**header(0), **last))
+    assert within_limits(core, [(k, f) for _t, k, f in rig.outputs])

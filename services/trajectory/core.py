@@ -11,6 +11,17 @@ Freshness: a joint whose newest state is older than `trajectory.stale_after_ms` 
 (we no longer know where it is); a leg whose phase messages are stale, or no period yet, holds. Each case
 is counted. A phase sample stale on arrival, or older than the newest, is ignored (`phase_late`).
 
+The last cycle's offset: while a leg walks on cycles anchored where its joints are, each joint's
+measured angle and its tracking setpoints are averaged over the leg's clock cycle; at the wrap, a
+cycle they covered (`MIN_CYCLE_COVERAGE`) gives the joint's first offset against the population at
+that speed (`generator.history_offset`), and later ones move it by the measured minus the commanded
+mean (`_close_cycle`: in a closed loop the joints follow the setpoints, and nothing drifts). The next
+cycles are conditioned on it before the anchor (`anchor.py`): a constant offset of the encoders or of
+the pilot then moves the whole cycle instead of bending it near the current phase. A start or a
+change of gait is not measured; a hold interrupts a cycle (none from it); a new pilot profile forgets
+the offsets. Each trajectory message carries
+the offset it was conditioned on (`last_cycle_offset_rad`, None before one is known).
+
 Phase clock: while walking, each leg's setpoints follow its own clock, which advances at 1 / period and
 starts at the walk command from the estimate where that is valid, else — only where the leg is at rest
 — at 0 (left) / 0.5 (right): a pilot standing still gives the estimator nothing (invalid), so walking
@@ -34,7 +45,7 @@ from typing import Any
 
 import numpy as np
 
-from services.trajectory.generator import TrajectoryModel
+from services.trajectory.generator import OFFSET_MAX, TrajectoryModel, history_offset
 from services.trajectory.net import make_inputs
 from services.trajectory.safety import target
 from services.trajectory.spline import PeriodicSpline
@@ -48,6 +59,8 @@ from shared.service import Output
 PERIOD_CHANGE = 0.02  # relative period change that regenerates (the safety check depends on it)
 MAX_BLEND_DEPTH = 3
 SLOT_LOCK_GAIN = 0.2  # share of a phase sample's offset from its slot's due time the slot grid follows
+MAX_STATE_GAP_S = 0.2  # joint states further apart than this do not enter a cycle's mean angle (a hole)
+MIN_CYCLE_COVERAGE = 0.8  # share of a cycle its states must cover for its mean to count
 
 
 class Flat:
@@ -107,6 +120,33 @@ class Blend:
 
 
 @dataclass
+class CycleMean:
+    """Time-weighted mean of a sampled angle over one clock cycle (trapezoid; gaps longer than
+    MAX_STATE_GAP_S left out)."""
+
+    integral: float = 0.0
+    covered_s: float = 0.0
+    last: tuple[int, float] | None = None  # the previous sample (t_ns, angle)
+
+    def add(self, t_ns: int, angle: float) -> None:
+        if self.last is not None:
+            dt = (t_ns - self.last[0]) / 1e9
+            if 0.0 < dt <= MAX_STATE_GAP_S:
+                self.integral += 0.5 * (angle + self.last[1]) * dt
+                self.covered_s += dt
+        self.last = (t_ns, angle)
+
+    def mean(self, period_s: float) -> float | None:
+        return self.integral / self.covered_s if self.covered_s >= MIN_CYCLE_COVERAGE * period_s else None
+
+    def restart(self, keep_last: bool = True) -> None:
+        """A new cycle (the sample at the wrap starts it), or with keep_last=False after a break."""
+        self.integral, self.covered_s = 0.0, 0.0
+        if not keep_last:
+            self.last = None
+
+
+@dataclass
 class JointTrack:
     reference: Any = None  # Flat | Cycle | Blend, or None: not walking
     hold_rad: float | None = None  # latched hold position
@@ -114,6 +154,14 @@ class JointTrack:
     state: JointState | None = None
     state_t_ns: int = 0
     fallback: bool = False
+    measured: CycleMean = field(default_factory=CycleMean)  # this clock cycle's joint states ...
+    commanded: CycleMean = field(default_factory=CycleMean)  # ... and tracking setpoints
+    last_cycle_offset_rad: float | None = None  # the offset the next cycles are conditioned on
+
+    def restart_cycle(self) -> None:
+        """A cycle interrupted (a hold, stale states, a start or a change of gait): none from it."""
+        self.measured.restart(keep_last=False)
+        self.commanded.restart(keep_last=False)
 
 
 @dataclass
@@ -171,6 +219,7 @@ class TrajectoryCore:
     def handle(self, key: str, msg: Message, t_ns: int) -> list[Output]:
         if isinstance(msg, JointState):
             track = self.tracks[(msg.leg, msg.joint)]
+            self._integrate(msg.leg, track, msg)
             track.state, track.state_t_ns = msg, msg.stamp_ns
             return []
         if isinstance(msg, GaitPhase):
@@ -184,6 +233,9 @@ class TrajectoryCore:
             profile = (msg.age_years, msg.sex, msg.height_m, msg.mass_kg)
             if profile != self.profile:
                 self.profile = profile
+                for track in self.tracks.values():  # another pilot: the last one's offsets are not theirs
+                    track.last_cycle_offset_rad = None
+                    track.restart_cycle()
                 self._mark_dirty(gait_anchor=True)
         elif isinstance(msg, WalkCommand) and (msg.mode != self.mode or msg.speed_m_s != self.speed):
             self.counters[f"mode:{msg.mode}"] += msg.mode != self.mode
@@ -199,6 +251,39 @@ class TrajectoryCore:
         for leg in self.legs.values():
             leg.dirty = set(JOINTS)
             leg.gait_anchor |= gait_anchor
+
+    # --- the last cycle's offset (anchor.py: what one anchor cannot tell from this cycle's shape) ---
+    def _integrate(self, leg: Leg, track: JointTrack, msg: JointState) -> None:
+        """The joint's state enters its cycle mean while its leg walks on a cycle anchored where the
+        joints are (not a start or a change of gait)."""
+        lp = self.legs[leg]
+        if lp.clock is None or lp.gait_anchor:
+            track.restart_cycle()
+        else:
+            track.measured.add(msg.stamp_ns, msg.position_rad)
+
+    def _close_cycle(self, leg: Leg) -> None:
+        """At the leg's clock wrap, per joint whose states and setpoints covered the cycle: the first
+        offset is the measured mean against the population's (`history_offset`); after it, the offset
+        moves by what the joint did beyond what was commanded (measured − commanded mean). A joint that
+        follows its setpoints (a closed loop: an actuator's lag keeps a cycle's mean) tells nothing new,
+        and the offset stays: taken afresh each cycle, it integrated the anchor's pull on the command
+        (14° of drift in 40 cycles of `exo up --sim`). A pilot or encoder the setpoints do not move
+        makes the commanded mean meet the measured one."""
+        assert self.period is not None
+        speed = float(np.clip(self.speed, *self.speed_range))
+        for joint in JOINTS:
+            track = self.tracks[(leg, joint)]
+            measured, commanded = track.measured.mean(self.period.period_s), track.commanded.mean(self.period.period_s)
+            if measured is not None and commanded is not None:
+                jm = self.model.joints[joint]
+                if track.last_cycle_offset_rad is None:
+                    track.last_cycle_offset_rad = history_offset(jm, measured, speed)
+                else:
+                    moved = track.last_cycle_offset_rad + measured - commanded
+                    track.last_cycle_offset_rad = min(max(moved, -OFFSET_MAX), OFFSET_MAX)
+            track.measured.restart()
+            track.commanded.restart()
 
     def _on_phase(self, msg: GaitPhase, t_ns: int) -> list[Output]:
         leg = self.legs[msg.leg]
@@ -294,6 +379,8 @@ class TrajectoryCore:
             advance += min(max(beyond, -bound), bound)
         ahead = lp.clock + max(advance, 0.0)  # never backwards
         if ahead >= 1.0:  # a new cycle: regenerate at the next phase sample, anchored where the joints are
+            if not lp.gait_anchor:
+                self._close_cycle(leg)
             lp.dirty, lp.gait_anchor = set(JOINTS), False
         lp.clock = ahead % 1.0
         lp.clock_ns = max(lp.clock_ns, t_ns)
@@ -309,6 +396,7 @@ class TrajectoryCore:
         lp.clock = None
         for joint in JOINTS:
             track = self.tracks[(leg, joint)]
+            track.restart_cycle()  # an interrupted cycle's mean is not a cycle's
             if track.reference is not None and track.state is not None:
                 self._hold(leg, joint, track)
 
@@ -352,13 +440,15 @@ class TrajectoryCore:
         # change, the old gait's position is not a point of the new one: forced through it, the new
         # cycle is bent until the safety filter falls back. Until the clock's next wrap those cycles
         # (and any a period change regenerates meanwhile) anchor to the population's gait at the
-        # clock's phase; the blend from what was commanded connects them. At the wrap the joints are
-        # on the new gait, and cycles anchor where the joints are again.
+        # clock's phase (moved by the joint's offset where one is known); the blend from what was
+        # commanded connects them. At the wrap the joints are on the new gait, and cycles anchor where
+        # the joints are again.
+        offset = track.last_cycle_offset_rad
         if self.legs[leg].gait_anchor:
-            x = make_inputs(*self.profile, speed, phase, self._gait_angle(joint, speed, phase))
+            x = make_inputs(*self.profile, speed, phase, self._gait_angle(joint, speed, phase) + (offset or 0.0))
         else:
             x = make_inputs(*self.profile, speed, measured_phase, current)
-        result = self.model.generate(joint, x, period)
+        result = self.model.generate(joint, x, period, offset)
         self.counters["generated"] += 1
         self.counters["repaired"] += result.repaired
         self.counters["fallbacks"] += result.fallback
@@ -368,13 +458,14 @@ class TrajectoryCore:
             old = Flat(track.hold_rad if track.hold_rad is not None else current)
         track.reference = Blend(old, cycle, t_ns, self.cfg.trajectory.blend_s)
         track.hold_rad = None
-        return [(keys.trajectory(leg, joint), self._trajectory_fields(leg, joint, cycle, result, speed))]
+        return [(keys.trajectory(leg, joint), self._trajectory_fields(leg, joint, cycle, result, speed, offset))]
 
     def _gait_angle(self, joint: JointName, speed: float, phase: float) -> float:
         curve = self.model.joints[joint].population.curve(speed)
         return float(np.interp(phase, np.linspace(0.0, 1.0, len(curve)), curve))
 
-    def _trajectory_fields(self, leg: Leg, joint: JointName, cycle: Cycle, result: Any, speed: float) -> dict:
+    def _trajectory_fields(self, leg: Leg, joint: JointName, cycle: Cycle, result: Any, speed: float,
+                           offset: float | None) -> dict:
         grid = np.linspace(0.0, 1.0, self.cfg.trajectory.samples)
         lp = self.legs[leg].msg
         return {
@@ -383,7 +474,7 @@ class TrajectoryCore:
             "phase": grid.tolist(), "position_rad": cycle.spline(grid).tolist(),
             "velocity_rad_s": (cycle.spline.derivative(grid) / cycle.period_s).tolist(),
             "period_s": cycle.period_s, "speed_m_s": speed, "cycle": lp.cycle if lp else 0,
-            "fallback": bool(result.fallback), "repaired": bool(result.repaired),
+            "fallback": bool(result.fallback), "repaired": bool(result.repaired), "last_cycle_offset_rad": offset,
         }
 
     # --- 200 Hz stream --------------------------------------------------------------------------
@@ -416,6 +507,7 @@ class TrajectoryCore:
         if track.state is None or t_ns - track.state_t_ns > self.stale_ns:
             self.counters["stale_state"] += 1
             track.reference, track.hold_rad, track.last_rad = None, None, None  # where it is now is unknown
+            track.restart_cycle()
             return None
         phase = self._phase_now(leg, t_ns) if self.mode == "walk" else None
         if self.mode == "walk" and phase is None:
@@ -428,6 +520,8 @@ class TrajectoryCore:
         track.reference = track.reference.settled(t_ns)
         fields = self._fields(leg, joint, pos, vel, "track")
         track.last_rad = fields["position_rad"]
+        if not self.legs[leg].gait_anchor:
+            track.commanded.add(t_ns, fields["position_rad"])
         fields["input_stamp_ns"] = self.legs[leg].msg.input_stamp_ns  # type: ignore[union-attr]
         return fields
 
