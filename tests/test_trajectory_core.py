@@ -748,3 +748,47 @@ def test_a_wild_offset_is_bounded_and_goes_into_a_message(model_dir):
     assert last["last_cycle_offset_rad"] == pytest.approx(OFFSET_MAX)
     encode(Trajectory(**header(0), **last))
     assert within_limits(core, [(k, f) for _t, k, f in rig.outputs])
+
+
+def test_a_walk_begun_mid_cycle_gives_no_offset_until_a_whole_cycle(model_dir):
+    """A pilot already walking (a valid estimate at the walk command, phase 0.1): the cycle it began in
+    is a part of one, and its mean would carry the shape of the phases it missed."""
+    core, rig, _ = walking(model_dir)
+    track = core.tracks[("left", "knee_flexion")]
+    wraps = []
+    for _ in range(int(2.5 * PERIOD / 0.005)):
+        before = core.legs["left"].clock
+        rig.step()
+        if before is not None and core.legs["left"].clock is not None and core.legs["left"].clock < before:
+            wraps.append(track.last_cycle_offset_rad)
+    assert len(wraps) == 2 and wraps[0] is None and wraps[1] is not None
+
+
+def test_the_offset_refines_by_a_bounded_step_and_an_estop_forgets_it(model_dir):
+    """Encoders 15° below the knee's convention: in stance the pilot is beyond the -5° limit the
+    setpoints are held at, so measured minus commanded cannot meet there, and the rest of the cycle
+    is pushed down to make up for it (unbounded: 4.1° past the first offset at the next cycle). The
+    refinement stops REFINE_MAX from the first offset. An e-stop forgets what was learnt."""
+    from services.trajectory.core import REFINE_MAX
+
+    core, rig = _walk_cycles(model_dir, {"knee_flexion": -15.0}, 8.2)
+    track = core.tracks[("left", "knee_flexion")]
+    learnt = [f["last_cycle_offset_rad"] for f in _left_cycles(rig, "knee_flexion") if f["last_cycle_offset_rad"]]
+    assert len(learnt) >= 4 and track.first_offset_rad == learnt[0]
+    assert math.isclose(REFINE_MAX, math.radians(3.0))
+    assert all(abs(o - track.first_offset_rad) <= math.radians(3.0) + 1e-12 for o in learnt)
+    assert within_limits(core, [(k, f) for _t, k, f in rig.outputs])
+    rig.send(keys.PILOT_COMMAND, WalkCommand(**header(rig.t), mode="estop", speed_m_s=0.0))
+    assert all(t.last_cycle_offset_rad is None and t.first_offset_rad is None for t in core.tracks.values())
+
+
+def test_a_non_finite_sample_voids_the_cycle():
+    from services.trajectory.core import CycleTally
+
+    tally = CycleTally()
+    tally.next_cycle()
+    for i in range(300):
+        tally.add(i * 5 * MS, 0.3, 0.3)
+    assert tally.means(1.2) == pytest.approx((0.3, 0.3))
+    tally.add(301 * 5 * MS, float("nan"), 0.3)
+    assert tally.means(1.2) is None

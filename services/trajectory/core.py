@@ -12,15 +12,17 @@ Freshness: a joint whose newest state is older than `trajectory.stale_after_ms` 
 is counted. A phase sample stale on arrival, or older than the newest, is ignored (`phase_late`).
 
 The last cycle's offset: while a leg walks on cycles anchored where its joints are, each joint's
-measured angle and its tracking setpoints are averaged over the leg's clock cycle; at the wrap, a
-cycle they covered (`MIN_CYCLE_COVERAGE`) gives the joint's first offset against the population at
-that speed (`generator.history_offset`), and later ones move it by the measured minus the commanded
-mean (`_close_cycle`: in a closed loop the joints follow the setpoints, and nothing drifts). The next
+measured angle and its tracking setpoint are averaged over the leg's clock cycle, sampled together
+with each setpoint (`CycleTally`); at the wrap, a whole cycle they covered (`MIN_CYCLE_COVERAGE`) gives
+the joint's first offset against the population at that speed (`generator.history_offset`), and later
+ones move it by the measured minus the commanded mean, at most `REFINE_MAX` from the first
+(`_close_cycle`: in a closed loop the joints follow the setpoints, and nothing drifts). The next
 cycles are conditioned on it before the anchor (`anchor.py`): a constant offset of the encoders or of
 the pilot then moves the whole cycle instead of bending it near the current phase. A start or a
-change of gait is not measured; a hold interrupts a cycle (none from it); a new pilot profile forgets
-the offsets. Each trajectory message carries
-the offset it was conditioned on (`last_cycle_offset_rad`, None before one is known).
+change of gait is not measured, nor a cycle a walk began in; a hold, stale states or a non-finite
+sample interrupt a cycle (none from it); a new pilot profile or an e-stop forgets the offsets. Each
+trajectory message carries the offset it was conditioned on (`last_cycle_offset_rad`, None before one
+is known).
 
 Phase clock: while walking, each leg's setpoints follow its own clock, which advances at 1 / period and
 starts at the walk command from the estimate where that is valid, else — only where the leg is at rest
@@ -59,8 +61,11 @@ from shared.service import Output
 PERIOD_CHANGE = 0.02  # relative period change that regenerates (the safety check depends on it)
 MAX_BLEND_DEPTH = 3
 SLOT_LOCK_GAIN = 0.2  # share of a phase sample's offset from its slot's due time the slot grid follows
-MAX_STATE_GAP_S = 0.2  # joint states further apart than this do not enter a cycle's mean angle (a hole)
-MIN_CYCLE_COVERAGE = 0.8  # share of a cycle its states must cover for its mean to count
+MAX_SAMPLE_GAP_S = 0.2  # setpoints further apart than this do not enter a cycle's means (a hole)
+MIN_CYCLE_COVERAGE = 0.8  # share of a cycle its samples must cover for its means to count
+# Later cycles refine the first offset by at most this: a pilot (or encoder) beyond a joint limit the
+# setpoints are held at would otherwise wind the offset up, cycle after cycle, to OFFSET_MAX.
+REFINE_MAX = math.radians(3.0)
 
 
 class Flat:
@@ -120,30 +125,42 @@ class Blend:
 
 
 @dataclass
-class CycleMean:
-    """Time-weighted mean of a sampled angle over one clock cycle (trapezoid; gaps longer than
-    MAX_STATE_GAP_S left out)."""
+class CycleTally:
+    """One joint's measured angle and tracking setpoint averaged over its leg's clock cycle, both
+    sampled when a setpoint goes out (one window for both; trapezoid, gaps longer than
+    MAX_SAMPLE_GAP_S left out). `whole`: the cycle began at a clock wrap, not at a start or a break."""
 
-    integral: float = 0.0
+    measured: float = 0.0  # time integrals
+    commanded: float = 0.0
     covered_s: float = 0.0
-    last: tuple[int, float] | None = None  # the previous sample (t_ns, angle)
+    last: tuple[int, float, float] | None = None  # the previous sample (t_ns, measured, commanded)
+    whole: bool = False
 
-    def add(self, t_ns: int, angle: float) -> None:
+    def add(self, t_ns: int, measured: float, commanded: float) -> None:
+        if not (math.isfinite(measured) and math.isfinite(commanded)):
+            self.reset()  # a cycle with a bad sample gives no offset
+            return
         if self.last is not None:
             dt = (t_ns - self.last[0]) / 1e9
-            if 0.0 < dt <= MAX_STATE_GAP_S:
-                self.integral += 0.5 * (angle + self.last[1]) * dt
+            if 0.0 < dt <= MAX_SAMPLE_GAP_S:
+                self.measured += 0.5 * (measured + self.last[1]) * dt
+                self.commanded += 0.5 * (commanded + self.last[2]) * dt
                 self.covered_s += dt
-        self.last = (t_ns, angle)
+        self.last = (t_ns, measured, commanded)
 
-    def mean(self, period_s: float) -> float | None:
-        return self.integral / self.covered_s if self.covered_s >= MIN_CYCLE_COVERAGE * period_s else None
+    def means(self, period_s: float) -> tuple[float, float] | None:
+        """(measured, commanded) mean of a whole cycle its samples covered, else None."""
+        if not self.whole or self.covered_s < MIN_CYCLE_COVERAGE * period_s:
+            return None
+        return self.measured / self.covered_s, self.commanded / self.covered_s
 
-    def restart(self, keep_last: bool = True) -> None:
-        """A new cycle (the sample at the wrap starts it), or with keep_last=False after a break."""
-        self.integral, self.covered_s = 0.0, 0.0
-        if not keep_last:
-            self.last = None
+    def next_cycle(self) -> None:
+        """At the clock's wrap: the sample there starts the next cycle."""
+        self.measured, self.commanded, self.covered_s, self.whole = 0.0, 0.0, 0.0, True
+
+    def reset(self) -> None:
+        """A break (a hold, stale states, a start or a change of gait): nothing from this cycle."""
+        self.measured, self.commanded, self.covered_s, self.last, self.whole = 0.0, 0.0, 0.0, None, False
 
 
 @dataclass
@@ -154,14 +171,13 @@ class JointTrack:
     state: JointState | None = None
     state_t_ns: int = 0
     fallback: bool = False
-    measured: CycleMean = field(default_factory=CycleMean)  # this clock cycle's joint states ...
-    commanded: CycleMean = field(default_factory=CycleMean)  # ... and tracking setpoints
-    last_cycle_offset_rad: float | None = None  # the offset the next cycles are conditioned on
+    tally: CycleTally = field(default_factory=CycleTally)  # this clock cycle's measured and commanded angle
+    first_offset_rad: float | None = None  # the pilot's first measured offset ...
+    last_cycle_offset_rad: float | None = None  # ... and the one the next cycles are conditioned on
 
-    def restart_cycle(self) -> None:
-        """A cycle interrupted (a hold, stale states, a start or a change of gait): none from it."""
-        self.measured.restart(keep_last=False)
-        self.commanded.restart(keep_last=False)
+    def forget_offset(self) -> None:
+        self.first_offset_rad, self.last_cycle_offset_rad = None, None
+        self.tally.reset()
 
 
 @dataclass
@@ -219,7 +235,6 @@ class TrajectoryCore:
     def handle(self, key: str, msg: Message, t_ns: int) -> list[Output]:
         if isinstance(msg, JointState):
             track = self.tracks[(msg.leg, msg.joint)]
-            self._integrate(msg.leg, track, msg)
             track.state, track.state_t_ns = msg, msg.stamp_ns
             return []
         if isinstance(msg, GaitPhase):
@@ -234,14 +249,16 @@ class TrajectoryCore:
             if profile != self.profile:
                 self.profile = profile
                 for track in self.tracks.values():  # another pilot: the last one's offsets are not theirs
-                    track.last_cycle_offset_rad = None
-                    track.restart_cycle()
+                    track.forget_offset()
                 self._mark_dirty(gait_anchor=True)
         elif isinstance(msg, WalkCommand) and (msg.mode != self.mode or msg.speed_m_s != self.speed):
             self.counters[f"mode:{msg.mode}"] += msg.mode != self.mode
             if msg.mode != self.mode:
                 for leg in self.legs.values():  # a new walk starts new clocks (and lifts an unlocked hold)
                     leg.clock, leg.valid_ns, leg.unlocked = None, None, False
+                if msg.mode == "estop":  # something went wrong: what was learnt of the joints is not trusted
+                    for track in self.tracks.values():
+                        track.forget_offset()
             speed_change = msg.mode == self.mode
             self.mode, self.speed = msg.mode, msg.speed_m_s
             self._mark_dirty(gait_anchor=speed_change)
@@ -253,37 +270,29 @@ class TrajectoryCore:
             leg.gait_anchor |= gait_anchor
 
     # --- the last cycle's offset (anchor.py: what one anchor cannot tell from this cycle's shape) ---
-    def _integrate(self, leg: Leg, track: JointTrack, msg: JointState) -> None:
-        """The joint's state enters its cycle mean while its leg walks on a cycle anchored where the
-        joints are (not a start or a change of gait)."""
-        lp = self.legs[leg]
-        if lp.clock is None or lp.gait_anchor:
-            track.restart_cycle()
-        else:
-            track.measured.add(msg.stamp_ns, msg.position_rad)
-
     def _close_cycle(self, leg: Leg) -> None:
-        """At the leg's clock wrap, per joint whose states and setpoints covered the cycle: the first
-        offset is the measured mean against the population's (`history_offset`); after it, the offset
-        moves by what the joint did beyond what was commanded (measured − commanded mean). A joint that
-        follows its setpoints (a closed loop: an actuator's lag keeps a cycle's mean) tells nothing new,
-        and the offset stays: taken afresh each cycle, it integrated the anchor's pull on the command
-        (14° of drift in 40 cycles of `exo up --sim`). A pilot or encoder the setpoints do not move
-        makes the commanded mean meet the measured one."""
+        """At the leg's clock wrap, per joint whose whole cycle was sampled: the first offset is the
+        measured mean against the population's (`history_offset`); after it, the offset moves by what
+        the joint did beyond what was commanded (measured − commanded mean), at most REFINE_MAX from
+        the first. A joint that follows its setpoints (a closed loop: an actuator's lag keeps a cycle's
+        mean) tells nothing new, and the offset stays: taken afresh each cycle, it integrated the
+        anchor's pull on the command (14° of drift in 40 cycles of `exo up --sim`). A pilot or encoder
+        the setpoints do not move makes the commanded mean meet the measured one."""
         assert self.period is not None
         speed = float(np.clip(self.speed, *self.speed_range))
         for joint in JOINTS:
             track = self.tracks[(leg, joint)]
-            measured, commanded = track.measured.mean(self.period.period_s), track.commanded.mean(self.period.period_s)
-            if measured is not None and commanded is not None:
-                jm = self.model.joints[joint]
-                if track.last_cycle_offset_rad is None:
-                    track.last_cycle_offset_rad = history_offset(jm, measured, speed)
+            means = track.tally.means(self.period.period_s)
+            if means is not None:
+                measured, commanded = means
+                if track.first_offset_rad is None or track.last_cycle_offset_rad is None:
+                    first = history_offset(self.model.joints[joint], measured, speed)
+                    track.first_offset_rad = track.last_cycle_offset_rad = first
                 else:
                     moved = track.last_cycle_offset_rad + measured - commanded
-                    track.last_cycle_offset_rad = min(max(moved, -OFFSET_MAX), OFFSET_MAX)
-            track.measured.restart()
-            track.commanded.restart()
+                    low, high = track.first_offset_rad - REFINE_MAX, track.first_offset_rad + REFINE_MAX
+                    track.last_cycle_offset_rad = max(-OFFSET_MAX, low, min(OFFSET_MAX, high, moved))
+            track.tally.next_cycle()
 
     def _on_phase(self, msg: GaitPhase, t_ns: int) -> list[Output]:
         leg = self.legs[msg.leg]
@@ -379,8 +388,7 @@ class TrajectoryCore:
             advance += min(max(beyond, -bound), bound)
         ahead = lp.clock + max(advance, 0.0)  # never backwards
         if ahead >= 1.0:  # a new cycle: regenerate at the next phase sample, anchored where the joints are
-            if not lp.gait_anchor:
-                self._close_cycle(leg)
+            self._close_cycle(leg)  # (a start's or a change of gait's cycle is not whole: no offset from it)
             lp.dirty, lp.gait_anchor = set(JOINTS), False
         lp.clock = ahead % 1.0
         lp.clock_ns = max(lp.clock_ns, t_ns)
@@ -396,7 +404,7 @@ class TrajectoryCore:
         lp.clock = None
         for joint in JOINTS:
             track = self.tracks[(leg, joint)]
-            track.restart_cycle()  # an interrupted cycle's mean is not a cycle's
+            track.tally.reset()  # an interrupted cycle's mean is not a cycle's
             if track.reference is not None and track.state is not None:
                 self._hold(leg, joint, track)
 
@@ -445,7 +453,8 @@ class TrajectoryCore:
         # the joints are again.
         offset = track.last_cycle_offset_rad
         if self.legs[leg].gait_anchor:
-            x = make_inputs(*self.profile, speed, phase, self._gait_angle(joint, speed, phase) + (offset or 0.0))
+            gait = self._gait_angle(joint, speed, phase) + (offset if offset is not None else 0.0)
+            x = make_inputs(*self.profile, speed, phase, gait)
         else:
             x = make_inputs(*self.profile, speed, measured_phase, current)
         result = self.model.generate(joint, x, period, offset)
@@ -507,7 +516,7 @@ class TrajectoryCore:
         if track.state is None or t_ns - track.state_t_ns > self.stale_ns:
             self.counters["stale_state"] += 1
             track.reference, track.hold_rad, track.last_rad = None, None, None  # where it is now is unknown
-            track.restart_cycle()
+            track.tally.reset()
             return None
         phase = self._phase_now(leg, t_ns) if self.mode == "walk" else None
         if self.mode == "walk" and phase is None:
@@ -520,12 +529,15 @@ class TrajectoryCore:
         track.reference = track.reference.settled(t_ns)
         fields = self._fields(leg, joint, pos, vel, "track")
         track.last_rad = fields["position_rad"]
-        if not self.legs[leg].gait_anchor:
-            track.commanded.add(t_ns, fields["position_rad"])
+        if self.legs[leg].gait_anchor:
+            track.tally.reset()  # a start or a change of gait: the joints are between two gaits
+        else:
+            track.tally.add(t_ns, track.state.position_rad, fields["position_rad"])
         fields["input_stamp_ns"] = self.legs[leg].msg.input_stamp_ns  # type: ignore[union-attr]
         return fields
 
     def _hold(self, leg: Leg, joint: JointName, track: JointTrack) -> dict:
+        track.tally.reset()  # a hold interrupts the cycle: no offset from it
         if track.reference is not None:
             track.reference = None
             self.legs[leg].dirty.add(joint)  # walking resumes with a fresh, blended cycle
