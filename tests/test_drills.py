@@ -591,11 +591,16 @@ def test_recording_is_intact(walk):
     assert len(rec.files) >= 3, [p.name for p in rec.files]
     assert rec.invalid == [], rec.invalid[:5]
     assert all("malformed=true" in m for m in rec.not_json), rec.not_json[:5]
-    cut = _drills(walk, "recording disk full")[0].notes["cut_file"]
+    full = _drills(walk, "recording disk full")[0]
+    wall = time.time_ns() - time.monotonic_ns()  # the drills' times are monotonic, file times wall-clock
     for path, result in zip(rec.files, rec.scans, strict=True):
         # The file the full disk cut may hold its header alone, where the limit fell before its first
-        # chunk (a recorder restarted just before): what it held back went into the next file.
-        assert result.channels or (path.name == cut and result.metadata), f"{path.name}: nothing readable"
+        # chunk (a recorder restarted just before), and so may a file the recorder opened while the
+        # limit still held (its header fit, its first chunk did not): what they held back went into
+        # the next file, which the loss checks cover.
+        during = full.t_start_ns + wall <= path.stat().st_mtime_ns <= full.t_clear_ns + wall + 500_000_000
+        header_only = bool(result.metadata) and (path.name == full.notes["cut_file"] or during)
+        assert result.channels or header_only, f"{path.name}: nothing readable"
     assert rec.scans[-1].complete, "the last file was not finished"
     # The first file still holds the start of the walk: a restarted recorder must not overwrite it.
     first_drill = walk.drills[0]

@@ -229,7 +229,8 @@ def test_installed_units_run_under_systemd():
             # only: the services' stop jobs, propagated by PartOf=, end after it, the router last).
             proc = sd.systemctl("stop", "exo.target")
             assert proc.returncode == 0, proc.stderr
-            assert wait_for(lambda: all(sd.show(u, "ActiveState")["ActiveState"] == "inactive" for u in units), 30)
+            assert wait_for(lambda: all(sd.show(u, "ActiveState")["ActiveState"] == "inactive" for u in units), 30), {
+                u: (sd.show(u, "ActiveState", "Result"), sd.log(u)[-1500:]) for u in units}
             for u in units:
                 state = sd.show(u, "ActiveState", "Result", "MainPID")
                 assert state == {"ActiveState": "inactive", "Result": "success", "MainPID": "0"}, (u, state,

@@ -3,6 +3,9 @@
 from __future__ import annotations
 
 import argparse
+import logging
+import os
+import sys
 
 from exo import registry
 
@@ -22,4 +25,12 @@ def run(args: argparse.Namespace) -> int:
 
     cfg = config_from_args(args)
     input_dir(cfg.resolve(cfg.models.dir), "models.dir")  # each service names its own model file's faults
-    return run_core(registry.entry(args.name).core_class(), cfg, duration_s=args.duration)
+    code = run_core(registry.entry(args.name).core_class(), cfg, duration_s=args.duration)
+    # Its session closed and its last outputs sent, the process leaves without the interpreter's
+    # teardown: there, a native (Zenoh) thread still calling into Python was ended mid-call and the
+    # process aborted ("FATAL: exception not rethrown", SIGABRT) after a clean stop, which systemd and
+    # the supervisor took for a crash (seen twice in full test runs, under load).
+    logging.shutdown()
+    sys.stdout.flush()
+    sys.stderr.flush()
+    os._exit(code)
