@@ -66,6 +66,10 @@ class Rig:
         x, y = zip(*SHAPES[joint], strict=True)
         return math.radians(float(np.interp(phase, x, y)) + self.offset_deg.get(joint, 0.0))
 
+    def measured(self, leg: str, joint: str) -> float:
+        """What the joint's state says: the shape at the leg's phase."""
+        return self.angle(joint, self.phase[leg])
+
     def start(self, mode: str = "walk", speed: float = 0.8) -> None:
         self.send(keys.PILOT_PROFILE, PilotProfile(**header(self.t), age_years=30, sex="F", height_m=1.7, mass_kg=62))
         self.send(keys.GAIT_PERIOD, GaitPeriod(**header(self.t), period_s=PERIOD, std_s=0.05, prior_s=PERIOD,
@@ -86,7 +90,7 @@ class Rig:
             if states:
                 for joint in (j for j in JOINTS if (leg, j) not in silent):
                     self.send(keys.joint_state(leg, joint), JointState(
-                        **header(self.t), leg=leg, joint=joint, position_rad=self.angle(joint, self.phase[leg]),
+                        **header(self.t), leg=leg, joint=joint, position_rad=self.measured(leg, joint),
                         velocity_rad_s=self.velocity))
             if phases:
                 self.send(keys.gait_phase(leg), GaitPhase(**header(self.t), leg=leg, phase=self.phase[leg],
@@ -692,25 +696,14 @@ class FollowingRig(Rig):
         super().__init__(core)
         self.position: dict[tuple[str, str], float] = {}
 
-    def angle_of(self, leg: str, joint: str) -> float:
+    def measured(self, leg: str, joint: str) -> float:
         return self.position.setdefault((leg, joint), self.angle(joint, self.phase[leg]))
-
-    def feed(self, states: bool = True, phases: bool = True, legs=LEGS, silent=()) -> None:
-        for leg in legs:
-            if states:
-                for joint in (j for j in JOINTS if (leg, j) not in silent):
-                    self.send(keys.joint_state(leg, joint), JointState(
-                        **header(self.t), leg=leg, joint=joint, position_rad=self.angle_of(leg, joint),
-                        velocity_rad_s=self.velocity))
-            if phases:
-                self.send(keys.gait_phase(leg), GaitPhase(**header(self.t), leg=leg, phase=self.phase[leg],
-                                                          uncertainty=0.01, valid=self.valid, cycle=self.cycle[leg]))
 
     def step(self, dt_ms: float = 5.0, **feed) -> list[tuple[str, dict]]:
         out = super().step(dt_ms, **feed)
         for f in setpoints(out).values():
             key = (f["leg"], f["joint"])
-            here = self.angle_of(*key)
+            here = self.measured(*key)
             self.position[key] = here + (f["position_rad"] - here) * (1 - math.exp(-dt_ms / 1000 / self.TAU_S))
         return out
 

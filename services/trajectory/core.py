@@ -404,8 +404,7 @@ class TrajectoryCore:
         lp.clock = None
         for joint in JOINTS:
             track = self.tracks[(leg, joint)]
-            track.tally.reset()  # an interrupted cycle's mean is not a cycle's
-            if track.reference is not None and track.state is not None:
+            if track.reference is not None and track.state is not None:  # (the hold voids the cycle's tally)
                 self._hold(leg, joint, track)
 
     def _at_rest(self, leg: Leg, t_ns: int) -> bool:

@@ -233,24 +233,22 @@ def mean_rows(x: np.ndarray, y: np.ndarray) -> np.ndarray:
             row = by_grid[key] = trapezoid + np.where(mask, 0.0, slope_weights) @ S1
             row.flags.writeable = False  # shared through the cache
         return row[None]
-    S = np.where(turning_mask(y)[:, :, None], 0.0, slope_operator(x))  # slopes = S @ y, extrema flat
-    h = np.diff(x, axis=1)  # (n, 11)
-    rows = np.zeros(y.shape)
-    rows[:, :-1] += h / 2
-    rows[:, 1:] += h / 2
-    rows += np.einsum("ni,nij->nj", h**2 / 12, S[:, :-1] - S[:, 1:])
-    return rows
+    trapezoid, slope_weights = _mean_weights(x)
+    slope_weights = np.where(turning_mask(y), 0.0, slope_weights)  # slopes = S @ y, extrema flat
+    return trapezoid + np.einsum("nk,nkj->nj", slope_weights, slope_operator(x))
 
 
 def _mean_weights(x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """(trapezoid weights of the angles, weights of the slopes) of the cycle mean for the phases x:
-    mean = trapezoid @ y + slope_weights @ m (the h² (m0 − m1) / 12 terms of `mean_rows`, by slope)."""
-    h = x[1:] - x[:-1]
-    trapezoid = np.zeros(N_KEYPOINTS)
-    trapezoid[:-1] += h / 2
-    trapezoid[1:] += h / 2
-    c = np.concatenate([h * h / 12, [0.0]])
-    slope_weights = c - np.concatenate([[0.0], c[:-1]])
+    """(trapezoid weights of the angles, weights of the slopes) of the cycle mean for the phases x
+    (..., 12): mean = trapezoid @ y + slope_weights @ m (the h² (m0 − m1) / 12 terms, by slope)."""
+    h = x[..., 1:] - x[..., :-1]
+    trapezoid = np.zeros(x.shape)
+    trapezoid[..., :-1] += h / 2
+    trapezoid[..., 1:] += h / 2
+    c = np.zeros(x.shape)
+    c[..., :-1] = h * h / 12
+    slope_weights = c.copy()
+    slope_weights[..., 1:] -= c[..., :-1]
     return trapezoid, slope_weights
 
 
