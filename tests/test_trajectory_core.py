@@ -309,6 +309,50 @@ def test_stale_inputs_never_drive_the_joints(model_dir):
     assert len(out) == 6 and all(f["mode"] == "track" for f in out.values())
 
 
+class HeldJointRig(Rig):
+    """One joint held 20° away from where it is commanded (a bridge fault, a blocked actuator)."""
+
+    held: tuple[str, str] | None = None
+    held_rad = 0.0
+
+    def measured(self, leg: str, joint: str) -> float:
+        return self.held_rad if (leg, joint) == self.held else super().measured(leg, joint)
+
+
+@pytest.mark.parametrize(("silent_ms", "resumes_from"), [(90, "last setpoint"), (150, "the joint")])
+def test_a_stream_paused_on_stale_states_resumes_from_what_the_joint_is_commanded(model_dir, silent_ms,
+                                                                                 resumes_from):
+    """Within the bridge's setpoint timeout of the last setpoint the bridge still holds the joint to
+    it: the stream resumes there (CI once saw a 21° step to where a held joint was). After that the
+    bridge holds the joint where it is, and so does the stream."""
+    core = TrajectoryCore(load_config(environ={}), model_dir)
+    rig = HeldJointRig(core)
+    rig.start()
+    rig.feed()
+    joint = ("right", "hip_flexion")
+    key = keys.joint_setpoint(*joint)
+    for _ in range(120):
+        last = setpoints(rig.step())[key]
+    rig.held, rig.held_rad = joint, last["position_rad"] + math.radians(20.0)
+    rig.step()  # one state of the held joint, then it goes silent
+    for _ in range(silent_ms // 5):
+        rig.step(silent=(joint,))
+    assert core.counters["stale_state"] > 0
+    t_last, last = [(t, f) for t, k, f in rig.outputs if k == key][-1]
+    assert rig.t - t_last >= 10 * MS  # nothing went out once its state was stale
+    out = setpoints(rig.step())[key]
+    gap_ms = (rig.t - t_last) / MS
+    if resumes_from == "last setpoint":
+        assert gap_ms <= core.cfg.bridge.setpoint_timeout_ms
+        assert abs(out["position_rad"] - last["position_rad"]) < math.radians(1.0), (out, last)
+    else:
+        assert gap_ms > core.cfg.bridge.setpoint_timeout_ms
+        assert abs(out["position_rad"] - rig.held_rad) < math.radians(1.0), (out, rig.held_rad)
+    for _ in range(200):  # then walking goes on, blended onto a cycle anchored where the joint is
+        out = setpoints(rig.step())[key]
+        assert out["mode"] == "track" and within_limits(core, [(key, out)])
+
+
 def test_no_period_means_hold(model_dir):
     core = TrajectoryCore(load_config(environ={}), model_dir)
     rig = Rig(core)

@@ -5,11 +5,14 @@ new cycle, the speed / profile / period changes, walking resumes), inside `handl
 only evaluates splines. Every change cross-fades from what was being commanded to the new curve over
 `trajectory.blend_s` (smoothstep weight, its derivative enters the velocity), so nothing jumps.
 
-Modes: `walk` tracks; `stand` / `stop` hold the pose latched when the hold began (the last tracked
-setpoint, else where the joint is; mode "hold", velocity 0); `estop` streams nothing (the bridge holds).
+Modes: `walk` tracks; `stand` / `stop` hold the pose latched when the hold began (what the joint was
+commanded then, no step; see Freshness; mode "hold", velocity 0); `estop` streams nothing (the bridge holds).
 Freshness: a joint whose newest state is older than `trajectory.stale_after_ms` gets no setpoint at all
 (we no longer know where it is); a leg whose phase messages are stale, or no period yet, holds. Each case
-is counted. A phase sample stale on arrival, or older than the newest, is ignored (`phase_late`).
+is counted. A stream that paused on stale states resumes from its last setpoint while the bridge still
+holds the joint to it (`bridge.setpoint_timeout_ms`), else from where the joint is (the bridge held it
+there): either way what the joint is commanded does not step. A phase sample stale on arrival, or older
+than the newest, is ignored (`phase_late`).
 
 The last cycle's offset: while a leg walks on cycles anchored where its joints are, each joint's
 measured angle and its tracking setpoint are averaged over the leg's clock cycle, sampled together
@@ -167,7 +170,8 @@ class CycleTally:
 class JointTrack:
     reference: Any = None  # Flat | Cycle | Blend, or None: not walking
     hold_rad: float | None = None  # latched hold position
-    last_rad: float | None = None  # the last tracked setpoint: a hold from walking latches it (no step)
+    last_rad: float | None = None  # the last setpoint sent (track or hold) and when: a hold, or a stream that
+    last_ns: int = 0  # paused on stale states, continues from it while the bridge holds the joint to it
     state: JointState | None = None
     state_t_ns: int = 0
     fallback: bool = False
@@ -216,6 +220,7 @@ class TrajectoryCore:
         self.control_ns = int(1e9 / cfg.rates.control_hz)
         self.tick_hz = 2 * cfg.rates.control_hz
         self.stale_ns = int(cfg.trajectory.stale_after_ms * 1e6)
+        self.bridge_timeout_ns = int(cfg.bridge.setpoint_timeout_ms * 1e6)
         tc = cfg.trajectory
         self.deadband, self.correction_per_s = tc.phase_deadband, tc.phase_correction_per_s
         self.unlocked_max_periods = tc.unlocked_max_periods
@@ -358,7 +363,7 @@ class TrajectoryCore:
         period, phase messages stale (the phase service is gone), or no valid estimate for too long."""
         lp = self.legs[leg]
         if self.mode != "walk" or lp.msg is None or self.period is None or t_ns - lp.t_ns > self.stale_ns:
-            self._stop_clock(leg)
+            self._stop_clock(leg, t_ns)
             return None
         estimate = self._estimate_now(leg, t_ns)
         if estimate is not None:
@@ -376,7 +381,7 @@ class TrajectoryCore:
         period = self.period.period_s
         if lp.valid_ns is not None and t_ns - lp.valid_ns > self.unlocked_max_periods * period * 1e9:
             self.counters["hold:unlocked"] += 1
-            self._stop_clock(leg)
+            self._stop_clock(leg, t_ns)
             lp.unlocked = True
             return None
         dt = max(t_ns - lp.clock_ns, 0) / 1e9
@@ -394,7 +399,7 @@ class TrajectoryCore:
         lp.clock_ns = max(lp.clock_ns, t_ns)
         return lp.clock
 
-    def _stop_clock(self, leg: Leg) -> None:
+    def _stop_clock(self, leg: Leg, t_ns: int) -> None:
         """The leg's clock stops: its joints hold where they were commanded, now. A clock restarts at
         the estimate, which a closed loop's lag puts behind it; a cycle kept across the restart would
         jump back by the difference. Walking resumes with fresh cycles, blended from the holds."""
@@ -405,7 +410,7 @@ class TrajectoryCore:
         for joint in JOINTS:
             track = self.tracks[(leg, joint)]
             if track.reference is not None and track.state is not None:  # (the hold voids the cycle's tally)
-                self._hold(leg, joint, track)
+                self._hold(leg, joint, track, t_ns)
 
     def _at_rest(self, leg: Leg, t_ns: int) -> bool:
         """Every joint of the leg measured fresh and slower than the phase service's standing threshold."""
@@ -463,7 +468,7 @@ class TrajectoryCore:
         track.fallback = result.fallback
         cycle = Cycle(result.keypoints, period)
         if old is None:
-            old = Flat(track.hold_rad if track.hold_rad is not None else current)
+            old = Flat(track.hold_rad if track.hold_rad is not None else self._commanded(track, t_ns))
         track.reference = Blend(old, cycle, t_ns, self.cfg.trajectory.blend_s)
         track.hold_rad = None
         return [(keys.trajectory(leg, joint), self._trajectory_fields(leg, joint, cycle, result, speed, offset))]
@@ -514,20 +519,21 @@ class TrajectoryCore:
     def _setpoint(self, leg: Leg, joint: JointName, track: JointTrack, t_ns: int) -> dict | None:
         if track.state is None or t_ns - track.state_t_ns > self.stale_ns:
             self.counters["stale_state"] += 1
-            track.reference, track.hold_rad, track.last_rad = None, None, None  # where it is now is unknown
+            # Where it is now is unknown: no setpoint, and the walk's reference goes (`last_rad` stays:
+            # the bridge holds the joint to it until its setpoint timeout, see `_commanded`).
+            track.reference, track.hold_rad = None, None
             track.tally.reset()
             return None
         phase = self._phase_now(leg, t_ns) if self.mode == "walk" else None
         if self.mode == "walk" and phase is None:
             self.counters["hold:no_period" if self.period is None else "hold:stale_phase"] += 1
         if phase is None or track.reference is None:
-            return self._hold(leg, joint, track)
+            return self._sent(track, t_ns, self._hold(leg, joint, track, t_ns))
         assert self.period is not None
         ahead = (phase + self.cfg.trajectory.lookahead_s / self.period.period_s) % 1.0
         pos, vel = track.reference.at(ahead, t_ns)
         track.reference = track.reference.settled(t_ns)
-        fields = self._fields(leg, joint, pos, vel, "track")
-        track.last_rad = fields["position_rad"]
+        fields = self._sent(track, t_ns, self._fields(leg, joint, pos, vel, "track"))
         if self.legs[leg].gait_anchor:
             track.tally.reset()  # a start or a change of gait: the joints are between two gaits
         else:
@@ -535,16 +541,27 @@ class TrajectoryCore:
         fields["input_stamp_ns"] = self.legs[leg].msg.input_stamp_ns  # type: ignore[union-attr]
         return fields
 
-    def _hold(self, leg: Leg, joint: JointName, track: JointTrack) -> dict:
+    @staticmethod
+    def _sent(track: JointTrack, t_ns: int, fields: dict) -> dict:
+        track.last_rad, track.last_ns = fields["position_rad"], t_ns
+        return fields
+
+    def _commanded(self, track: JointTrack, t_ns: int) -> float:
+        """What the joint is commanded now: the last setpoint sent, until the bridge's setpoint timeout
+        has run out since; after that the bridge holds the joint where it is."""
+        if track.last_rad is not None and t_ns - track.last_ns <= self.bridge_timeout_ns:
+            return track.last_rad
+        assert track.state is not None
+        return track.state.position_rad
+
+    def _hold(self, leg: Leg, joint: JointName, track: JointTrack, t_ns: int) -> dict:
+        """Hold where the joint is commanded (no step), latched until walking resumes."""
         track.tally.reset()  # a hold interrupts the cycle: no offset from it
         if track.reference is not None:
             track.reference = None
             self.legs[leg].dirty.add(joint)  # walking resumes with a fresh, blended cycle
         if track.hold_rad is None:
-            assert track.state is not None
-            latch = track.last_rad if track.last_rad is not None else track.state.position_rad
-            track.hold_rad = target(self.limits[joint], latch)
-        track.last_rad = None
+            track.hold_rad = target(self.limits[joint], self._commanded(track, t_ns))
         return self._fields(leg, joint, track.hold_rad, 0.0, "hold")
 
     def _fields(self, leg: Leg, joint: JointName, pos: float, vel: float, mode: str) -> dict:
@@ -566,7 +583,7 @@ class TrajectoryCore:
         for (leg, joint), track in self.tracks.items():
             if track.state is None or t_ns - track.state_t_ns > self.stale_ns:
                 continue
-            out.append((keys.joint_setpoint(leg, joint), self._hold(leg, joint, track)))
+            out.append((keys.joint_setpoint(leg, joint), self._sent(track, t_ns, self._hold(leg, joint, track, t_ns))))
         return out
 
     def health(self) -> dict[str, Any]:
