@@ -63,6 +63,28 @@ def test_conditioning_passes_through_the_anchor_and_without_covariance_is_a_shif
                                atol=1e-12)
 
 
+def test_one_cycle_conditioning_is_the_batched_one():
+    """The control path's one-row operations (anchor._condition_one, _condition_one_on_mean) give what
+    the batched ones give each row, with a shared and a per-row covariance."""
+    rng = np.random.default_rng(5)
+    kps = np.stack([random_keypoints(rng, j) for j in ("knee_flexion", "hip_flexion", "hip_abduction")
+                    for _ in range(4)])
+    truth = kps + np.concatenate([np.zeros((12, 12, 1)), rng.normal(0, 0.05, (12, 12, 1))], axis=2)
+    cov = fit_covariance(kps, truth)
+    phase, angle = rng.uniform(0, 1, 12), kps[:, 0, 1] + rng.normal(0, 0.1, 12)
+    observed = np.einsum("nk,nk->n", spline.mean_rows(kps[:, :, 0], kps[:, :, 1]), kps[:, :, 1]) + 0.05
+    on_mean, post = condition_on_mean(kps, observed, cov, 1e-4, 1e-3)
+    batched = condition(on_mean, phase, angle, post, gain=0.7, noise=0.1)
+    for i in range(len(kps)):
+        one, one_post = condition_on_mean(kps[i:i + 1], observed[i:i + 1], cov, 1e-4, 1e-3)
+        np.testing.assert_allclose(one, on_mean[i:i + 1], atol=1e-12)
+        np.testing.assert_allclose(one_post, post[i:i + 1], atol=1e-15)
+        np.testing.assert_allclose(condition(one, phase[i:i + 1], angle[i:i + 1], one_post, gain=0.7, noise=0.1),
+                                   batched[i:i + 1], atol=1e-12)
+        np.testing.assert_allclose(condition(kps[i:i + 1], phase[i:i + 1], angle[i:i + 1], cov),
+                                   condition(kps, phase, angle, cov)[i:i + 1], atol=1e-12)
+
+
 def test_mean_rows_give_the_exact_cycle_mean_batched_and_alone():
     rng = np.random.default_rng(3)
     kps = np.stack([random_keypoints(rng, j) for j in ("knee_flexion", "hip_flexion", "hip_abduction")

@@ -98,23 +98,35 @@ def condition(keypoints: np.ndarray, phase: np.ndarray, angle: np.ndarray, cov: 
     kp = np.array(keypoints, dtype=float, copy=True)
     if gain == 0 or len(kp) == 0:
         return kp
+    if len(kp) == 1:  # the control path: one cycle, plain floats and 1-D operations
+        p, a = float(np.asarray(phase).reshape(-1)[0]), float(np.asarray(angle).reshape(-1)[0])
+        if math.isfinite(p) and math.isfinite(a) and np.isfinite(kp).all():
+            return _condition_one(kp, p, a, cov[0] if cov.ndim == 3 else cov, gain, noise)
     finite = np.isfinite(kp).all(axis=(1, 2)) & np.isfinite(phase) & np.isfinite(angle)
     if not finite.all():  # left for the safety filter to replace
         kp[finite] = condition(kp[finite], phase[finite], angle[finite], cov[finite] if cov.ndim == 3 else cov,
                                gain, noise)
         return kp
-    if len(kp) == 1:  # the control path: one cycle, cheap 2-D operations
-        rows = spline.row_at(kp[0, :, 0], kp[0, :, 1], float(np.asarray(phase).reshape(-1)[0]))[None]
-    else:
-        rows = spline.basis(kp[:, :, 0], kp[:, :, 1], np.asarray(phase, dtype=float)[:, None])[:, 0]
+    rows = spline.basis(kp[:, :, 0], kp[:, :, 1], np.asarray(phase, dtype=float)[:, None])[:, 0]
     residual = angle - np.einsum("nk,nk->n", rows, kp[:, :, 1])
     b = free_row(rows)
-    if cov.ndim == 3 and len(kp) == 1:
-        cov = cov[0]
     sb = np.einsum("nk,nkj->nj", b, cov) if cov.ndim == 3 else b @ cov
     denom = np.einsum("nk,nk->n", sb, b) * (1 + noise)
     kp[:, :-1, 1] += gain * sb * (residual / np.maximum(denom, 1e-18))[:, None]
     kp[:, -1, 1] = kp[:, 0, 1]
+    return kp
+
+
+def _condition_one(kp: np.ndarray, phase: float, angle: float, cov: np.ndarray, gain: float,
+                   noise: float) -> np.ndarray:
+    """`condition` of one finite cycle (1, 12, 2), in place."""
+    x, y = kp[0, :, 0], kp[0, :, 1]
+    row = spline.row_at(x, y, phase)
+    b = free_row(row)
+    sb = b @ cov
+    denom = max(float(sb @ b) * (1 + noise), 1e-18)
+    y[:-1] += sb * (gain * (angle - float(row @ y)) / denom)
+    y[-1] = y[0]
     return kp
 
 

@@ -136,7 +136,9 @@ class TrajectoryModel:
         jm = self.joints[joint]
         if offset is None or jm.history_noise is None:
             return anchor_keypoints(jm.net.predict(X), X, jm)
-        offset = np.broadcast_to(np.asarray(offset, dtype=float), len(X))
+        offset = np.asarray(offset, dtype=float).reshape(-1)
+        if len(offset) != len(X):
+            offset = np.broadcast_to(offset, len(X))
         net_X = X.copy()
         net_X[:, ANCHOR_ANGLE] -= np.where(np.isnan(offset), 0.0, offset)
         return anchor_keypoints(jm.net.predict(net_X), X, jm, offset)

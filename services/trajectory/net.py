@@ -9,6 +9,7 @@ valid by construction (see `model.py`).
 
 from __future__ import annotations
 
+import math
 from typing import Any
 
 import numpy as np
@@ -41,11 +42,14 @@ def phase_logits(phases: np.ndarray) -> np.ndarray:
 
 def speed_prior(grid: np.ndarray, logits: np.ndarray, angles: np.ndarray, speed: np.ndarray) -> np.ndarray:
     """Prior outputs (n, 22) at `speed`, linear on the grid, clamped outside it."""
-    table = np.hstack([logits, angles])
+    return _interpolate(grid, np.hstack([logits, angles]), speed)
+
+
+def _interpolate(grid: np.ndarray, table: np.ndarray, speed: np.ndarray) -> np.ndarray:
     if len(grid) == 1:
         return np.repeat(table, len(speed), axis=0)
-    v = np.clip(speed, grid[0], grid[-1])
-    i = np.clip(np.searchsorted(grid, v) - 1, 0, len(grid) - 2)
+    v = np.minimum(np.maximum(speed, grid[0]), grid[-1])
+    i = np.minimum(np.maximum(grid.searchsorted(v) - 1, 0), len(grid) - 2)
     t = ((v - grid[i]) / (grid[i + 1] - grid[i]))[:, None]
     return (1 - t) * table[i] + t * table[i + 1]
 
@@ -65,11 +69,24 @@ def decode_outputs(out: np.ndarray, prior: np.ndarray, angle_scale: np.ndarray) 
     return np.stack([phase, angle], axis=2)
 
 
+def _decode_one(out: np.ndarray, prior: np.ndarray, angle_scale: np.ndarray) -> np.ndarray:
+    """`decode_outputs` of one row (1-D arrays: the control path), (1, 12, 2)."""
+    logits = out[: N_KEYPOINTS - 1] + prior[: N_KEYPOINTS - 1]
+    e = np.exp(logits - logits.max())
+    inc = (1 - (N_KEYPOINTS - 1) * MIN_GAP) / e.sum() * e + MIN_GAP
+    kp = np.empty((1, N_KEYPOINTS, 2))
+    kp[0, 0, 0], kp[0, -1, 0] = 0.0, 1.0
+    np.cumsum(inc[:-1], out=kp[0, 1:-1, 0])
+    kp[0, :-1, 1] = out[N_KEYPOINTS - 1:] * angle_scale + prior[N_KEYPOINTS - 1:]
+    kp[0, -1, 1] = kp[0, 0, 1]
+    return kp
+
+
 def forward_numpy(weights: list[tuple[np.ndarray, np.ndarray]], h: np.ndarray) -> np.ndarray:
     for i, (W, b) in enumerate(weights):
         h = h @ W + b
         if i < len(weights) - 1:
-            h = np.where(h > 0, h, NEGATIVE_SLOPE * h)
+            h = np.maximum(h, NEGATIVE_SLOPE * h)  # LeakyReLU (slope < 1)
     return h
 
 
@@ -93,6 +110,13 @@ class KeypointNet:
         # The control path regenerates one row at a time, at every new cycle, mostly at an unchanged
         # speed: the speed prior (and, prior-only, the whole key-point set) is kept per speed.
         self._by_speed: dict[float, tuple[np.ndarray, np.ndarray | None]] = {}
+        self._prior_table = np.hstack([self.prior_logits, self.prior_angles])
+        # For one row, the input scaler folded into the first layer: the raw inputs (phase as sin/cos)
+        # enter it directly (the same affine map, fewer operations).
+        (W, b), scale = self.weights[0], self.x_scale[_NON_PHASE]
+        folded = W.copy()
+        folded[:-2] /= scale[:, None]
+        self._one_row_layers = [(folded, b - (self.x_mean[_NON_PHASE] / scale) @ W[:-2]), *self.weights[1:]]
 
     def predict(self, X: np.ndarray) -> np.ndarray:
         X = np.atleast_2d(np.asarray(X, dtype=float))
@@ -100,10 +124,13 @@ class KeypointNet:
             prior, prior_keypoints = self._kept(X)
             if prior_keypoints is not None:
                 return prior_keypoints.copy()
-        else:
-            prior = self._prior(X)
+            row = X[0].tolist()
+            angle = 2 * math.pi * row[ANCHOR_PHASE]
+            del row[ANCHOR_PHASE]
+            out = forward_numpy(self._one_row_layers, np.array([*row, math.sin(angle), math.cos(angle)]))
+            return _decode_one(out, prior[0], self.angle_scale)
         out = forward_numpy(self.weights, encode_inputs(X, self.x_mean, self.x_scale))
-        return decode_outputs(out, prior, self.angle_scale)
+        return decode_outputs(out, self._prior(X), self.angle_scale)
 
     def _kept(self, X: np.ndarray) -> tuple[np.ndarray, np.ndarray | None]:
         """(speed prior, prior-only key points or None) of a one-row input, kept per speed."""
@@ -113,8 +140,8 @@ class KeypointNet:
             if len(self._by_speed) >= SPEED_CACHE_SIZE:
                 self._by_speed.clear()
             prior = self._prior(X)
-            zero = np.zeros((1, 2 * (N_KEYPOINTS - 1)))
-            hit = self._by_speed[speed] = (prior, decode_outputs(zero, prior, self.angle_scale)
+            zero = np.zeros(2 * (N_KEYPOINTS - 1))
+            hit = self._by_speed[speed] = (prior, _decode_one(zero, prior[0], self.angle_scale)
                                            if self.prior_only else None)
         return hit
 
@@ -122,7 +149,7 @@ class KeypointNet:
         self._by_speed.clear()
 
     def _prior(self, X: np.ndarray) -> np.ndarray:
-        return speed_prior(self.prior_speed, self.prior_logits, self.prior_angles, X[:, SPEED])
+        return _interpolate(self.prior_speed, self._prior_table, X[:, SPEED])
 
     def to_dict(self) -> dict[str, Any]:
         """Plain arrays (the artifact payload); `KeypointNet(**d)` rebuilds it."""

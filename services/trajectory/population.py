@@ -49,11 +49,11 @@ class PopulationMean:
 
     def _weights(self, speed: float) -> tuple[int, int, float]:
         g = self.speed_grid_
-        v = float(np.clip(speed, g[0], g[-1]))
+        v = min(max(float(speed), float(g[0])), float(g[-1]))  # plain floats: the control path
         if len(g) == 1:
             return 0, 0, 0.0
-        i = int(np.clip(np.searchsorted(g, v) - 1, 0, len(g) - 2))
-        return i, i + 1, (v - g[i]) / (g[i + 1] - g[i])
+        i = min(max(int(g.searchsorted(v)) - 1, 0), len(g) - 2)
+        return i, i + 1, float((v - g[i]) / (g[i + 1] - g[i]))
 
     def curve(self, speed: float) -> np.ndarray:
         i, j, t = self._weights(speed)

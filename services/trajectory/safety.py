@@ -35,6 +35,7 @@ import math
 from collections import Counter
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from itertools import pairwise
 
 import numpy as np
 
@@ -153,15 +154,18 @@ class FilterResult:
 
 
 def _well_formed(kp: np.ndarray, period_s: float) -> list[str]:
-    """The rules checked before any spline exists (same as `violations`)."""
-    if kp.shape != (12, 2) or not np.isfinite(kp).all():
+    """The rules checked before any spline exists (same as `violations`); on plain floats (24 numbers:
+    cheaper than numpy's per-call overhead on the control path)."""
+    if kp.shape != (12, 2):
+        return ["finite"]
+    phase, angle = kp[:, 0].tolist(), kp[:, 1].tolist()
+    if not all(map(math.isfinite, phase + angle)):
         return ["finite"]
     if not (period_s > 0 and math.isfinite(period_s)):
         return ["period"]
-    phase = kp[:, 0]
-    span = max(float(np.ptp(kp[:, 1])), 1e-12)
-    if (abs(phase[0]) > 1e-9 or abs(phase[-1] - 1.0) > 1e-9 or np.any(np.diff(phase) <= 0)
-            or abs(kp[0, 1] - kp[-1, 1]) > 1e-6 * span):
+    span = max(max(angle) - min(angle), 1e-12)
+    if (abs(phase[0]) > 1e-9 or abs(phase[-1] - 1.0) > 1e-9 or any(b <= a for a, b in pairwise(phase))
+            or abs(angle[0] - angle[-1]) > 1e-6 * span):
         return ["structure"]
     return []
 
@@ -173,18 +177,34 @@ class _Cycle:
     def __init__(self, kp: np.ndarray, period_s: float, limits: JointLimits, anchor: tuple[float, float],
                  cov: np.ndarray | None) -> None:
         self.x = kp[:, 0].copy()
-        self.y = kp[:, 1].copy()
-        self.y[-1] = self.y[0]
+        y = kp[:, 1].copy()
+        y[-1] = y[0]
+        self.y = y
         self.ops = CurveOps(self.x, GRID)
         self.period_s, self.limits, self.cov = period_s, limits, cov
-        self.phase = float(np.mod(anchor[0], 1.0)) if np.isfinite(anchor[0]) else 0.0
-        self.target = target(limits, anchor[1]) if np.isfinite(anchor[1]) else target(limits, 0.0)
+        phase, angle = float(anchor[0]), float(anchor[1])
+        self.phase = phase % 1.0 if math.isfinite(phase) else 0.0
+        self.target = target(limits, angle if math.isfinite(angle) else 0.0)
+        self._at_phase = self.ops.point(self.phase)
+
+    @property
+    def y(self) -> np.ndarray:
+        return self._y
+
+    @y.setter
+    def y(self, value: np.ndarray) -> None:
+        self._y, self._m = value, None  # every repair assigns a new array: the slopes follow
+
+    def _slopes(self) -> np.ndarray:
+        if self._m is None:
+            self._m = self.ops.slopes(self._y)
+        return self._m
 
     def keypoints(self) -> np.ndarray:
         return np.column_stack([self.x, self.y])
 
     def profile(self) -> Profile:
-        pos, dpos = self.ops.profile(self.y)
+        pos, dpos = self.ops.profile(self.y, self._slopes())
         ddpos = np.empty_like(dpos)  # periodic central difference, as `profile`
         ddpos[1:-1] = dpos[2:] - dpos[:-2]
         ddpos[0], ddpos[-1] = dpos[1] - dpos[-1], dpos[0] - dpos[-2]
@@ -192,7 +212,9 @@ class _Cycle:
         return Profile(pos, dpos / self.period_s, ddpos / self.period_s**2)
 
     def continuity_error(self) -> float:
-        return self.target - float(self.ops.row(self.phase, self.y) @ self.y)
+        i, a0, a1, b0, b1 = self._at_phase
+        y, m = self._y, self._slopes()
+        return self.target - float(a0 * y[i] + a1 * y[i + 1] + b0 * m[i] + b1 * m[i + 1])
 
     def violations(self) -> list[str]:
         found = limit_violations(self.profile(), self.limits)
@@ -205,15 +227,16 @@ class _Cycle:
 
     def position_excess(self) -> bool:
         """The curve beyond a position limit between its (clamped) key points: the spline overshoots."""
-        pos, _ = self.ops.profile(self.y)
+        pos, _ = self.ops.profile(self.y, self._slopes())
         return bool(pos.min() < self.limits.position_min or pos.max() > self.limits.position_max)
 
     def connect(self) -> float:
         """Move the curve at the current phase onto the target along the anchor direction (a smooth
         offset over the whole cycle: Σ-weighted, or a plain shift); returns the error it removed."""
         delta = self.continuity_error()
-        self.y += delta * anchor_direction(self.ops.row(self.phase, self.y), self.cov)
-        self.y[-1] = self.y[0]
+        y = self.y + delta * anchor_direction(self.ops.row(self.phase, self.y), self.cov)
+        y[-1] = y[0]
+        self.y = y
         return delta
 
     def compress(self, compress_min: float) -> bool:

@@ -14,15 +14,23 @@ this module with it to round-off.
 from __future__ import annotations
 
 import bisect
+import math
 import threading
 from collections import OrderedDict
+from itertools import pairwise
 
 import numpy as np
+from scipy.linalg.lapack import dgesv
 
 N_KEYPOINTS = 12
 _K = N_KEYPOINTS - 1  # free slopes / free angles (the last key point is the first one)
 _ROWS = np.arange(_K)
 _PREV, _NEXT = (_ROWS - 1) % _K, (_ROWS + 1) % _K
+# Flat indices of the one-cycle slope system (_K x _K, cyclic tridiagonal) and its right-hand side
+# (_K x 12): fewer, larger numpy operations on the control path.
+_SYS_DIAG, _SYS_PREV, _SYS_NEXT = _ROWS * _K + _ROWS, _ROWS * _K + _PREV, _ROWS * _K + _NEXT
+_RHS_PREV, _RHS_PREV1 = _ROWS * N_KEYPOINTS + _PREV, _ROWS * N_KEYPOINTS + _PREV + 1
+_RHS_DIAG, _RHS_NEXT = _ROWS * N_KEYPOINTS + _ROWS, _ROWS * N_KEYPOINTS + _ROWS + 1
 
 
 def slope_operator(x: np.ndarray) -> np.ndarray:
@@ -86,29 +94,37 @@ def _slope_operator_one(x: np.ndarray) -> np.ndarray:
 
 
 def _slope_operator_uncached(x: np.ndarray) -> np.ndarray:
+    """`slope_operator` of one cycle, the same system (the batched version is the reference)."""
     inv_next = 1.0 / (x[1:] - x[:-1])
     inv_prev = inv_next[_PREV]
-    system = np.zeros((_K, _K))
-    system[_ROWS, _ROWS] = 2.0 * (inv_prev + inv_next)
-    system[_ROWS, _PREV] += inv_prev
-    system[_ROWS, _NEXT] += inv_next
-    rhs = np.zeros((_K, N_KEYPOINTS))
-    w_prev, w_next = 3.0 * inv_prev**2, 3.0 * inv_next**2
-    rhs[_ROWS, _PREV] -= w_prev
-    rhs[_ROWS, _PREV + 1] += w_prev
-    rhs[_ROWS, _ROWS] -= w_next
-    rhs[_ROWS, _ROWS + 1] += w_next
-    slopes = np.linalg.solve(system, rhs)
-    out = np.vstack([slopes, slopes[:1]])
+    system = np.zeros(_K * _K)
+    system[_SYS_DIAG] = 2.0 * (inv_prev + inv_next)
+    system[_SYS_PREV] = inv_prev  # (k, k-1) and (k, k+1) never coincide with the diagonal: _K > 2
+    system[_SYS_NEXT] = inv_next
+    rhs = np.zeros(_K * N_KEYPOINTS)
+    w_prev, w_next = 3.0 * inv_prev * inv_prev, 3.0 * inv_next * inv_next
+    rhs[_RHS_PREV] = -w_prev
+    rhs[_RHS_DIAG] = -w_next
+    rhs[_RHS_PREV1] += w_prev  # (k, k) for k > 0, (0, 11) for k = 0
+    rhs[_RHS_NEXT] += w_next
+    _lu, _piv, slopes, info = dgesv(system.reshape(_K, _K), rhs.reshape(_K, N_KEYPOINTS))
+    if info != 0:  # rising phases make the system diagonally dominant: not reachable from valid key points
+        raise np.linalg.LinAlgError(f"singular spline slope system (info {info})")
+    out = np.empty((N_KEYPOINTS, N_KEYPOINTS))
+    out[:_K], out[_K] = slopes, slopes[0]
     out.flags.writeable = False  # shared through the cache
     return out
 
 
+_STEP_BEFORE = _PREV  # the step into key point k (k = 0: the wrap, step 10)
+
+
 def _turning_one(y: np.ndarray) -> np.ndarray:
+    """`turning_mask` of one cycle."""
     step = y[1:] - y[:-1]
-    mask = np.empty(len(y), dtype=bool)
-    mask[1:-1] = step[:-1] * step[1:] < 0
-    mask[0] = mask[-1] = step[-1] * step[0] < 0
+    mask = np.empty(N_KEYPOINTS, dtype=bool)
+    np.less(step * step[_STEP_BEFORE], 0.0, out=mask[:_K])
+    mask[_K] = mask[0]
     return mask
 
 
@@ -191,10 +207,11 @@ class CurveOps:
         m[_turning_one(y)] = 0.0
         return m
 
-    def profile(self, y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """(value, d/dphase) on the grid."""
+    def profile(self, y: np.ndarray, m: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """(value, d/dphase) on the grid; `m`: `slopes(y)`, where the caller has them."""
         i, a0, a1, b0, b1, c0, c1, d0, d1 = self._w
-        m = self.slopes(y)
+        if m is None:
+            m = self.slopes(y)
         y0, y1, m0, m1 = y[i], y[i + 1], m[i], m[i + 1]
         return a0 * y0 + a1 * y1 + b0 * m0 + b1 * m1, c0 * y0 + c1 * y1 + d0 * m0 + d1 * m1
 
@@ -202,16 +219,24 @@ class CurveOps:
         """(12,) basis row at `phase` for the extremum mask of `y`."""
         return _row(self.x, self.S, phase, y)
 
+    def point(self, phase: float) -> tuple[int, float, float, float, float]:
+        """Hermite weights of one phase: curve(phase) = a0 y[i] + a1 y[i+1] + b0 m[i] + b1 m[i+1]
+        (m = `slopes(y)`): a point that many candidate angles are checked at."""
+        return _point_weights(self.x, phase)
+
 
 def _grid_weights(x: np.ndarray, t: np.ndarray) -> tuple[np.ndarray, ...]:
     """Hermite weights of the phases `t` on the intervals of `x` (what `CurveOps.profile` combines)."""
-    i = np.clip(np.searchsorted(x, t, side="right") - 1, 0, _K - 1)
-    h = x[i + 1] - x[i]
-    u = (t - x[i]) / h
+    i = x.searchsorted(t, side="right") - 1
+    np.minimum(np.maximum(i, 0, out=i), _K - 1, out=i)
+    x0 = x[i]
+    h = x[i + 1] - x0
+    u = (t - x0) / h
+    v = 1 - u
     uu = u * u
     a1 = uu * (3 - 2 * u)
-    da1 = 6 * u * (1 - u) / h
-    weights = (i, 1 - a1, a1, h * u * (1 - u) ** 2, h * uu * (u - 1), -da1, da1, 1 - u * (4 - 3 * u),
+    da1 = 6 * u * v / h
+    weights = (i, 1 - a1, a1, h * u * v * v, h * uu * (u - 1), -da1, da1, 1 - u * (4 - 3 * u),
                u * (3 * u - 2))
     for w in weights:
         w.flags.writeable = False  # shared through the cache
@@ -257,12 +282,16 @@ def row_at(x: np.ndarray, y: np.ndarray, phase: float) -> np.ndarray:
     return _row(np.asarray(x, dtype=float), _slope_operator_one(np.asarray(x, dtype=float)), phase, y)
 
 
-def _row(x: np.ndarray, slopes: np.ndarray, phase: float, y: np.ndarray) -> np.ndarray:
-    i = min(max(int(np.searchsorted(x, phase, side="right")) - 1, 0), _K - 1)
+def _point_weights(x: np.ndarray, phase: float) -> tuple[int, float, float, float, float]:
+    i = min(max(int(x.searchsorted(phase, side="right")) - 1, 0), _K - 1)
     h = float(x[i + 1] - x[i])
     u = (phase - float(x[i])) / h
     a1 = u * u * (3 - 2 * u)
-    a0, b0, b1 = 1 - a1, h * u * (1 - u) ** 2, h * u * u * (u - 1)
+    return i, 1 - a1, a1, h * u * (1 - u) ** 2, h * u * u * (u - 1)
+
+
+def _row(x: np.ndarray, slopes: np.ndarray, phase: float, y: np.ndarray) -> np.ndarray:
+    i, a0, a1, b0, b1 = _point_weights(x, phase)
     mask = _turning_one(y)
     r = (0.0 if mask[i] else b0) * slopes[i] + (0.0 if mask[i + 1] else b1) * slopes[i + 1]
     r[i] += a0
@@ -276,19 +305,24 @@ class PeriodicSpline:
 
     def __init__(self, keypoints: np.ndarray) -> None:
         kp = np.asarray(keypoints, dtype=float)
-        if kp.shape != (N_KEYPOINTS, 2) or not np.isfinite(kp).all() or np.any(np.diff(kp[:, 0]) <= 0):
+        x_list: list[float] = kp[:, 0].tolist() if kp.shape == (N_KEYPOINTS, 2) else []
+        if (not x_list or not all(map(math.isfinite, x_list + kp[:, 1].tolist()))
+                or any(b <= a for a, b in pairwise(x_list))):
             raise ValueError(f"expected finite (12, 2) key points with rising phases, got {kp.shape}")
         x, y = kp[:, 0].copy(), kp[:, 1].copy()
         y[-1] = y[0]
         m = _slope_operator_one(x) @ y
         m[_turning_one(y)] = 0.0
-        h = np.diff(x)
-        delta = np.diff(y) / h
+        h = x[1:] - x[:-1]
+        delta = (y[1:] - y[:-1]) / h
         m0, m1 = m[:-1], m[1:]
         self.keypoints = kp
         self.x = x
-        self.coef = np.stack([(m0 + m1 - 2 * delta) / h**2, (3 * delta - 2 * m0 - m1) / h, m0, y[:-1]])
-        self._x_list: list[float] = x.tolist()  # plain floats for `at`
+        self.coef = np.empty((4, _K))
+        self.coef[0] = (m0 + m1 - 2 * delta) / (h * h)
+        self.coef[1] = (3 * delta - 2 * m0 - m1) / h
+        self.coef[2], self.coef[3] = m0, y[:-1]
+        self._x_list = x_list  # plain floats for `at`
         self._rows: list[tuple[float, float, float, float]] = [tuple(r) for r in self.coef.T.tolist()]
 
     def at(self, phase: float) -> tuple[float, float]:
