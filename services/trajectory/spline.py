@@ -20,7 +20,6 @@ from collections import OrderedDict
 from itertools import pairwise
 
 import numpy as np
-from scipy.linalg.lapack import dgesv
 
 N_KEYPOINTS = 12
 _K = N_KEYPOINTS - 1  # free slopes / free angles (the last key point is the first one)
@@ -107,9 +106,7 @@ def _slope_operator_uncached(x: np.ndarray) -> np.ndarray:
     rhs[_RHS_DIAG] = -w_next
     rhs[_RHS_PREV1] += w_prev  # (k, k) for k > 0, (0, 11) for k = 0
     rhs[_RHS_NEXT] += w_next
-    _lu, _piv, slopes, info = dgesv(system.reshape(_K, _K), rhs.reshape(_K, N_KEYPOINTS))
-    if info != 0:  # rising phases make the system diagonally dominant: not reachable from valid key points
-        raise np.linalg.LinAlgError(f"singular spline slope system (info {info})")
+    slopes = np.linalg.solve(system.reshape(_K, _K), rhs.reshape(_K, N_KEYPOINTS))
     out = np.empty((N_KEYPOINTS, N_KEYPOINTS))
     out[:_K], out[_K] = slopes, slopes[0]
     out.flags.writeable = False  # shared through the cache
