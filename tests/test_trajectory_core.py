@@ -353,6 +353,61 @@ def test_a_stream_paused_on_stale_states_resumes_from_what_the_joint_is_commande
         assert out["mode"] == "track" and within_limits(core, [(key, out)])
 
 
+def last_sent(rig: Rig, key: str) -> dict:
+    return next(f for _t, k, f in reversed(rig.outputs) if k == key)
+
+
+@pytest.mark.parametrize("mode", ["stand", "walk"])
+def test_after_a_stall_past_the_bridge_timeout_the_stream_resumes_where_the_joint_was_held(model_dir, mode):
+    """This process stalled (no tick, no input handled) for longer than the bridge's setpoint timeout:
+    the bridge has held the joint where it was, so the stream resumes there (a hold re-latched, or a
+    cycle restarted from it), not at the old latch or mid-cycle; a shorter stall keeps the latch."""
+    core = TrajectoryCore(load_config(environ={}), model_dir)
+    rig = HeldJointRig(core)
+    rig.start(mode=mode)
+    rig.feed()
+    joint = ("left", "knee_flexion")
+    key = keys.joint_setpoint(*joint)
+    for _ in range(120):
+        rig.step()
+    last = last_sent(rig, key)
+    rig.held, rig.held_rad = joint, last["position_rad"] + math.radians(20.0)
+    if mode == "stand":
+        rig.step(dt_ms=20.0)  # within the timeout: the bridge holds the latch
+        assert last_sent(rig, key)["position_rad"] == last["position_rad"]
+    out = setpoints(rig.step(dt_ms=150.0))[key]
+    assert abs(out["position_rad"] - rig.held_rad) < math.radians(0.5), (out, rig.held_rad)
+    vmax = core.limits["knee_flexion"].velocity_max
+    for _ in range(200):  # and goes on from there without a step
+        nxt = setpoints(rig.step()).get(key)
+        if nxt is not None:
+            assert abs(nxt["position_rad"] - out["position_rad"]) <= vmax * 0.010 + 1e-9
+            assert nxt["mode"] == ("hold" if mode == "stand" else "track")
+            out = nxt
+    assert core.counters["resumed_after_timeout"] == len(ALL_JOINTS)
+
+
+def test_stand_right_after_an_estop_holds_where_the_joint_is(model_dir):
+    """An e-stop drops what the joints were commanded at once, not at the next tick: a stand that
+    follows within one tick holds where each joint is measured (the bridge held them there)."""
+    core = TrajectoryCore(load_config(environ={}), model_dir)
+    rig = HeldJointRig(core)
+    rig.start()
+    rig.feed()
+    joint = ("right", "knee_flexion")
+    key = keys.joint_setpoint(*joint)
+    for _ in range(120):
+        rig.step()
+    rig.held, rig.held_rad = joint, last_sent(rig, key)["position_rad"] + math.radians(10.0)
+    rig.feed()
+    rig.send(keys.PILOT_COMMAND, WalkCommand(**header(rig.t), mode="estop", speed_m_s=0.8))
+    rig.send(keys.PILOT_COMMAND, WalkCommand(**header(rig.t), mode="stand", speed_m_s=0.8))
+    for _ in range(3):
+        rig.step()
+    out = last_sent(rig, key)
+    assert out["mode"] == "hold" and out["position_rad"] == pytest.approx(rig.held_rad, abs=1e-9)
+
+
 def test_no_period_means_hold(model_dir):
     core = TrajectoryCore(load_config(environ={}), model_dir)
     rig = Rig(core)

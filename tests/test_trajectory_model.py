@@ -29,6 +29,7 @@ from services.trajectory.evaluate import evaluate
 from services.trajectory.generator import FORMAT_VERSION, KIND, TrajectoryModel
 from services.trajectory.keypoints import KeypointSpline
 from services.trajectory.model import FEATURES, KeypointRegressor
+from services.trajectory.net import ANCHOR_PHASE
 from shared.artifact import ModelLoadError, save_artifact
 from shared.gaitdata import load_tables
 
@@ -87,6 +88,10 @@ def test_fit_learns_and_numpy_export_matches(knee):
     assert not net.prior_only
     for i in (0, 1, 0):  # one row at a time (the control path, speed prior kept per speed) = batched
         np.testing.assert_allclose(net.predict(X[i:i + 1]), pred[i:i + 1])
+    bad = np.repeat(X[:1], 3, axis=0)
+    bad[:, ANCHOR_PHASE] = (np.inf, -np.inf, np.nan)  # non-finite: NaN key points (the safety filter's), no error
+    for i in range(3):
+        np.testing.assert_array_equal(net.predict(bad[i:i + 1]), net.predict(bad)[i:i + 1])
     # same seed, same result
     again = KeypointRegressor(hidden=(32, 32), epochs=40, lr=3e-3, seed=0).fit(X, y)
     np.testing.assert_allclose(again.predict(X), pred)

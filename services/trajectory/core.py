@@ -9,9 +9,10 @@ Modes: `walk` tracks; `stand` / `stop` hold the pose latched when the hold began
 commanded then, no step; see Freshness; mode "hold", velocity 0); `estop` streams nothing (the bridge holds).
 Freshness: a joint whose newest state is older than `trajectory.stale_after_ms` gets no setpoint at all
 (we no longer know where it is); a leg whose phase messages are stale, or no period yet, holds. Each case
-is counted. A stream that paused on stale states resumes from its last setpoint while the bridge still
-holds the joint to it (`bridge.setpoint_timeout_ms`), else from where the joint is (the bridge held it
-there): either way what the joint is commanded does not step. A phase sample stale on arrival, or older
+is counted. A stream that paused (stale states, or this process stalled) resumes from its last setpoint
+while the bridge still holds the joint to it (`bridge.setpoint_timeout_ms`), else from where the joint
+is (the bridge held it there; a walk restarts from that pose with a blended cycle): either way what
+the joint is commanded does not step. A phase sample stale on arrival, or older
 than the newest, is ignored (`phase_late`).
 
 The last cycle's offset: while a leg walks on cycles anchored where its joints are, each joint's
@@ -262,8 +263,9 @@ class TrajectoryCore:
                 for leg in self.legs.values():  # a new walk starts new clocks (and lifts an unlocked hold)
                     leg.clock, leg.valid_ns, leg.unlocked = None, None, False
                 if msg.mode == "estop":  # something went wrong: what was learnt of the joints is not trusted
-                    for track in self.tracks.values():
+                    for track in self.tracks.values():  # (and what they were commanded: the bridge holds)
                         track.forget_offset()
+                        track.reference, track.hold_rad, track.last_rad = None, None, None
             speed_change = msg.mode == self.mode
             self.mode, self.speed = msg.mode, msg.speed_m_s
             self._mark_dirty(gait_anchor=speed_change)
@@ -433,6 +435,7 @@ class TrajectoryCore:
         phase = self._phase_now(leg, t_ns)
         if phase is None or track.state is None or t_ns - track.state_t_ns > self.stale_ns:
             return []
+        self._expire_command(leg, joint, track, t_ns)
         old = track.reference.settled(t_ns) if track.reference is not None else None
         if isinstance(old, Blend) and old.depth() >= MAX_BLEND_DEPTH:
             # Changes faster than blends settle: cutting the chain would jump by the unfinished
@@ -524,6 +527,7 @@ class TrajectoryCore:
             track.reference, track.hold_rad = None, None
             track.tally.reset()
             return None
+        self._expire_command(leg, joint, track, t_ns)
         phase = self._phase_now(leg, t_ns) if self.mode == "walk" else None
         if self.mode == "walk" and phase is None:
             self.counters["hold:no_period" if self.period is None else "hold:stale_phase"] += 1
@@ -548,11 +552,26 @@ class TrajectoryCore:
 
     def _commanded(self, track: JointTrack, t_ns: int) -> float:
         """What the joint is commanded now: the last setpoint sent, until the bridge's setpoint timeout
-        has run out since; after that the bridge holds the joint where it is."""
+        has run out since; after that the bridge holds the joint where it is. (The bridge notices the
+        timeout at its next watchdog tick, up to 10 ms later: a stream resuming inside that window
+        steps by what the joint lags its last setpoint, which the bridge's step bound limits.)"""
         if track.last_rad is not None and t_ns - track.last_ns <= self.bridge_timeout_ns:
             return track.last_rad
         assert track.state is not None
         return track.state.position_rad
+
+    def _expire_command(self, leg: Leg, joint: JointName, track: JointTrack, t_ns: int) -> None:
+        """Nothing went out for longer than the bridge's setpoint timeout (this process stalled, or the
+        joint's states were stale): the bridge has held the joint where it was, and what was commanded
+        before is gone. Continue from there: a hold re-latches where the joint is, a walk restarts from
+        that pose with a fresh, blended cycle (not mid-cycle, a step away from it)."""
+        if track.last_rad is None or t_ns - track.last_ns <= self.bridge_timeout_ns:
+            return
+        self.counters["resumed_after_timeout"] += 1
+        track.last_rad, track.hold_rad = None, None
+        if track.reference is not None:
+            track.reference = None
+            self.legs[leg].dirty.add(joint)
 
     def _hold(self, leg: Leg, joint: JointName, track: JointTrack, t_ns: int) -> dict:
         """Hold where the joint is commanded (no step), latched until walking resumes."""

@@ -127,7 +127,8 @@ class KeypointNet:
             row = X[0].tolist()
             angle = 2 * math.pi * row[ANCHOR_PHASE]
             del row[ANCHOR_PHASE]
-            out = forward_numpy(self._one_row_layers, np.array([*row, math.sin(angle), math.cos(angle)]))
+            sin, cos = (math.sin(angle), math.cos(angle)) if math.isfinite(angle) else (math.nan, math.nan)
+            out = forward_numpy(self._one_row_layers, np.array([*row, sin, cos]))  # (NaN as np.sin gives)
             return _decode_one(out, prior[0], self.angle_scale)
         out = forward_numpy(self.weights, encode_inputs(X, self.x_mean, self.x_scale))
         return decode_outputs(out, self._prior(X), self.angle_scale)

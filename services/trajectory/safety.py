@@ -193,7 +193,8 @@ class _Cycle:
 
     @y.setter
     def y(self, value: np.ndarray) -> None:
-        self._y, self._m = value, None  # every repair assigns a new array: the slopes follow
+        value.flags.writeable = False  # every repair assigns a new array, so the kept slopes follow it
+        self._y, self._m = value, None
 
     def _slopes(self) -> np.ndarray:
         if self._m is None:
