@@ -310,7 +310,7 @@ def test_stale_inputs_never_drive_the_joints(model_dir):
 
 
 class HeldJointRig(Rig):
-    """One joint held 20° away from where it is commanded (a bridge fault, a blocked actuator)."""
+    """One joint held away from where it is commanded (a bridge fault, a blocked actuator)."""
 
     held: tuple[str, str] | None = None
     held_rad = 0.0
@@ -319,21 +319,34 @@ class HeldJointRig(Rig):
         return self.held_rad if (leg, joint) == self.held else super().measured(leg, joint)
 
 
+def last_sent(rig: Rig, key: str) -> dict:
+    return next(f for _t, k, f in reversed(rig.outputs) if k == key)
+
+
+def held_away(model_dir, joint: tuple[str, str], degrees: float,
+              mode: str = "walk") -> tuple[TrajectoryCore, HeldJointRig, str, dict]:
+    """A core that walked (or stood) 120 control steps, then `joint` held `degrees` away from its last
+    setpoint: (core, rig, the joint's setpoint key, that setpoint)."""
+    core = TrajectoryCore(load_config(environ={}), model_dir)
+    rig = HeldJointRig(core)
+    rig.start(mode=mode)
+    rig.feed()
+    key = keys.joint_setpoint(*joint)
+    for _ in range(120):
+        rig.step()
+    last = last_sent(rig, key)
+    rig.held, rig.held_rad = joint, last["position_rad"] + math.radians(degrees)
+    return core, rig, key, last
+
+
 @pytest.mark.parametrize(("silent_ms", "resumes_from"), [(90, "last setpoint"), (150, "the joint")])
 def test_a_stream_paused_on_stale_states_resumes_from_what_the_joint_is_commanded(model_dir, silent_ms,
                                                                                  resumes_from):
     """Within the bridge's setpoint timeout of the last setpoint the bridge still holds the joint to
     it: the stream resumes there (CI once saw a 21° step to where a held joint was). After that the
     bridge holds the joint where it is, and so does the stream."""
-    core = TrajectoryCore(load_config(environ={}), model_dir)
-    rig = HeldJointRig(core)
-    rig.start()
-    rig.feed()
     joint = ("right", "hip_flexion")
-    key = keys.joint_setpoint(*joint)
-    for _ in range(120):
-        last = setpoints(rig.step())[key]
-    rig.held, rig.held_rad = joint, last["position_rad"] + math.radians(20.0)
+    core, rig, key, _ = held_away(model_dir, joint, 20.0)
     rig.step()  # one state of the held joint, then it goes silent
     for _ in range(silent_ms // 5):
         rig.step(silent=(joint,))
@@ -353,25 +366,12 @@ def test_a_stream_paused_on_stale_states_resumes_from_what_the_joint_is_commande
         assert out["mode"] == "track" and within_limits(core, [(key, out)])
 
 
-def last_sent(rig: Rig, key: str) -> dict:
-    return next(f for _t, k, f in reversed(rig.outputs) if k == key)
-
-
 @pytest.mark.parametrize("mode", ["stand", "walk"])
 def test_after_a_stall_past_the_bridge_timeout_the_stream_resumes_where_the_joint_was_held(model_dir, mode):
     """This process stalled (no tick, no input handled) for longer than the bridge's setpoint timeout:
     the bridge has held the joint where it was, so the stream resumes there (a hold re-latched, or a
     cycle restarted from it), not at the old latch or mid-cycle; a shorter stall keeps the latch."""
-    core = TrajectoryCore(load_config(environ={}), model_dir)
-    rig = HeldJointRig(core)
-    rig.start(mode=mode)
-    rig.feed()
-    joint = ("left", "knee_flexion")
-    key = keys.joint_setpoint(*joint)
-    for _ in range(120):
-        rig.step()
-    last = last_sent(rig, key)
-    rig.held, rig.held_rad = joint, last["position_rad"] + math.radians(20.0)
+    core, rig, key, last = held_away(model_dir, ("left", "knee_flexion"), 20.0, mode)
     if mode == "stand":
         rig.step(dt_ms=20.0)  # within the timeout: the bridge holds the latch
         assert last_sent(rig, key)["position_rad"] == last["position_rad"]
@@ -390,15 +390,7 @@ def test_after_a_stall_past_the_bridge_timeout_the_stream_resumes_where_the_join
 def test_stand_right_after_an_estop_holds_where_the_joint_is(model_dir):
     """An e-stop drops what the joints were commanded at once, not at the next tick: a stand that
     follows within one tick holds where each joint is measured (the bridge held them there)."""
-    core = TrajectoryCore(load_config(environ={}), model_dir)
-    rig = HeldJointRig(core)
-    rig.start()
-    rig.feed()
-    joint = ("right", "knee_flexion")
-    key = keys.joint_setpoint(*joint)
-    for _ in range(120):
-        rig.step()
-    rig.held, rig.held_rad = joint, last_sent(rig, key)["position_rad"] + math.radians(10.0)
+    _, rig, key, _ = held_away(model_dir, ("right", "knee_flexion"), 10.0)
     rig.feed()
     rig.send(keys.PILOT_COMMAND, WalkCommand(**header(rig.t), mode="estop", speed_m_s=0.8))
     rig.send(keys.PILOT_COMMAND, WalkCommand(**header(rig.t), mode="stand", speed_m_s=0.8))

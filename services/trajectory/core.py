@@ -286,7 +286,7 @@ class TrajectoryCore:
         anchor's pull on the command (14° of drift in 40 cycles of `exo up --sim`). A pilot or encoder
         the setpoints do not move makes the commanded mean meet the measured one."""
         assert self.period is not None
-        speed = float(np.clip(self.speed, *self.speed_range))
+        speed = self._model_speed()
         for joint in JOINTS:
             track = self.tracks[(leg, joint)]
             means = track.tally.means(self.period.period_s)
@@ -444,7 +444,7 @@ class TrajectoryCore:
             return []
         assert self.period is not None
         period = self.period.period_s
-        speed = float(np.clip(self.speed, *self.speed_range))
+        speed = self._model_speed()
         current = track.state.position_rad
         # The measured angle pairs with the clock at its sample's time, not now: a sample that reached
         # this process late (a loaded machine) would otherwise bend the cycle through the angle the
@@ -475,6 +475,10 @@ class TrajectoryCore:
         track.reference = Blend(old, cycle, t_ns, self.cfg.trajectory.blend_s)
         track.hold_rad = None
         return [(keys.trajectory(leg, joint), self._trajectory_fields(leg, joint, cycle, result, speed, offset))]
+
+    def _model_speed(self) -> float:
+        """The commanded speed within the models' speed range."""
+        return min(max(float(self.speed), self.speed_range[0]), self.speed_range[1])
 
     def _gait_angle(self, joint: JointName, speed: float, phase: float) -> float:
         curve = self.model.joints[joint].population.curve(speed)
@@ -555,20 +559,28 @@ class TrajectoryCore:
         has run out since; after that the bridge holds the joint where it is. (The bridge notices the
         timeout at its next watchdog tick, up to 10 ms later: a stream resuming inside that window
         steps by what the joint lags its last setpoint, which the bridge's step bound limits.)"""
-        if track.last_rad is not None and t_ns - track.last_ns <= self.bridge_timeout_ns:
-            return track.last_rad
+        if self._bridge_holds_last(track, t_ns):
+            return track.last_rad  # type: ignore[return-value]
         assert track.state is not None
         return track.state.position_rad
+
+    def _bridge_holds_last(self, track: JointTrack, t_ns: int) -> bool:
+        """A setpoint went out within the bridge's setpoint timeout: the bridge holds the joint to it."""
+        return track.last_rad is not None and t_ns - track.last_ns <= self.bridge_timeout_ns
 
     def _expire_command(self, leg: Leg, joint: JointName, track: JointTrack, t_ns: int) -> None:
         """Nothing went out for longer than the bridge's setpoint timeout (this process stalled, or the
         joint's states were stale): the bridge has held the joint where it was, and what was commanded
         before is gone. Continue from there: a hold re-latches where the joint is, a walk restarts from
         that pose with a fresh, blended cycle (not mid-cycle, a step away from it)."""
-        if track.last_rad is None or t_ns - track.last_ns <= self.bridge_timeout_ns:
+        if track.last_rad is None or self._bridge_holds_last(track, t_ns):
             return
         self.counters["resumed_after_timeout"] += 1
         track.last_rad, track.hold_rad = None, None
+        self._drop_reference(leg, joint, track)
+
+    def _drop_reference(self, leg: Leg, joint: JointName, track: JointTrack) -> None:
+        """The joint stops tracking its cycle; walking resumes with a fresh, blended one."""
         if track.reference is not None:
             track.reference = None
             self.legs[leg].dirty.add(joint)
@@ -576,9 +588,7 @@ class TrajectoryCore:
     def _hold(self, leg: Leg, joint: JointName, track: JointTrack, t_ns: int) -> dict:
         """Hold where the joint is commanded (no step), latched until walking resumes."""
         track.tally.reset()  # a hold interrupts the cycle: no offset from it
-        if track.reference is not None:
-            track.reference = None
-            self.legs[leg].dirty.add(joint)  # walking resumes with a fresh, blended cycle
+        self._drop_reference(leg, joint, track)
         if track.hold_rad is None:
             track.hold_rad = target(self.limits[joint], self._commanded(track, t_ns))
         return self._fields(leg, joint, track.hold_rad, 0.0, "hold")

@@ -89,7 +89,7 @@ def history_offset(jm: JointModel, measured_mean: float, speed_m_s: float) -> fl
 
 
 def anchor_keypoints(keypoints: np.ndarray, X: np.ndarray, jm: JointModel,
-                     offset: np.ndarray | None = None) -> np.ndarray:
+                     offset: np.ndarray | float | None = None) -> np.ndarray:
     """Condition each predicted cycle on the offset its last cycle showed (`history_offset`, (n,) per
     row, NaN or None: not known) and then on its anchor (anchor.py): they carry the pilot's offset from the
     population (e.g. the per-subject hip-flexion offset, another joint zero) that no other input has.
@@ -128,7 +128,7 @@ class TrajectoryModel:
         limits = {j: cfg.limits(j) for j in JOINTS}
         return cls(joints, limits, header.get("meta", {}))
 
-    def predict_raw(self, joint: JointName, X: np.ndarray, offset: np.ndarray | None = None) -> np.ndarray:
+    def predict_raw(self, joint: JointName, X: np.ndarray, offset: np.ndarray | float | None = None) -> np.ndarray:
         """Network key points (n, 12, 2), conditioned on the last cycle's offset and the anchor, before
         the safety filter. Where the offset is known the network sees the anchor less it: an angle in
         its own convention (another joint zero moved its anchor input out of what it was trained on)."""
@@ -155,8 +155,7 @@ class TrajectoryModel:
         """The population mean for the speed, conditioned like the network's output."""
         x = np.zeros((1, len(FEATURES)))
         x[0, SPEED], (x[0, ANCHOR_PHASE], x[0, ANCHOR_ANGLE]) = speed_m_s, anchor
-        known = None if offset is None else np.array([offset], dtype=float)
-        return anchor_keypoints(self.fallback(joint, speed_m_s)[None], x, self.joints[joint], known)[0]
+        return anchor_keypoints(self.fallback(joint, speed_m_s)[None], x, self.joints[joint], offset)[0]
 
     def make_safe(self, joint: JointName, keypoints: np.ndarray, speed_m_s: float, period_s: float,
                   anchor: tuple[float, float], offset: float | None = None) -> FilterResult:
@@ -171,6 +170,5 @@ class TrajectoryModel:
         `offset`: the joint's `history_offset` over its last cycle, where known."""
         x = np.atleast_2d(X)
         anchor = (float(x[0, ANCHOR_PHASE]), float(x[0, ANCHOR_ANGLE]))
-        known = None if offset is None else np.array([offset], dtype=float)
-        return self.make_safe(joint, self.predict_raw(joint, x, known)[0], float(x[0, SPEED]), period_s, anchor,
+        return self.make_safe(joint, self.predict_raw(joint, x, offset)[0], float(x[0, SPEED]), period_s, anchor,
                               offset)
