@@ -366,25 +366,39 @@ def test_a_stream_paused_on_stale_states_resumes_from_what_the_joint_is_commande
         assert out["mode"] == "track" and within_limits(core, [(key, out)])
 
 
-@pytest.mark.parametrize("mode", ["stand", "walk"])
-def test_after_a_stall_past_the_bridge_timeout_the_stream_resumes_where_the_joint_was_held(model_dir, mode):
+def test_after_a_stall_past_the_bridge_timeout_a_hold_re_latches_where_the_joint_was_held(model_dir):
     """This process stalled (no tick, no input handled) for longer than the bridge's setpoint timeout:
-    the bridge has held the joint where it was, so the stream resumes there (a hold re-latched, or a
-    cycle restarted from it), not at the old latch or mid-cycle; a shorter stall keeps the latch."""
-    core, rig, key, last = held_away(model_dir, ("left", "knee_flexion"), 20.0, mode)
-    if mode == "stand":
-        rig.step(dt_ms=20.0)  # within the timeout: the bridge holds the latch
-        assert last_sent(rig, key)["position_rad"] == last["position_rad"]
+    the bridge has held the joint where it was, so the hold re-latches there, not at its old latch; a
+    shorter stall keeps the latch."""
+    core, rig, key, last = held_away(model_dir, ("left", "knee_flexion"), 20.0, "stand")
+    rig.step(dt_ms=20.0)  # within the timeout: the bridge holds the latch
+    assert last_sent(rig, key)["position_rad"] == last["position_rad"]
     out = setpoints(rig.step(dt_ms=150.0))[key]
-    assert abs(out["position_rad"] - rig.held_rad) < math.radians(0.5), (out, rig.held_rad)
-    vmax = core.limits["knee_flexion"].velocity_max
-    for _ in range(200):  # and goes on from there without a step
-        nxt = setpoints(rig.step()).get(key)
-        if nxt is not None:
-            assert abs(nxt["position_rad"] - out["position_rad"]) <= vmax * 0.010 + 1e-9
-            assert nxt["mode"] == ("hold" if mode == "stand" else "track")
-            out = nxt
+    assert out["mode"] == "hold" and out["position_rad"] == pytest.approx(rig.held_rad, abs=1e-9)
+    for _ in range(50):
+        rig.step()
+    assert last_sent(rig, key)["position_rad"] == out["position_rad"]
     assert core.counters["resumed_after_timeout"] == len(ALL_JOINTS)
+
+
+def test_a_walk_goes_on_along_its_cycle_through_stalls_of_the_process():
+    """Stalls past the bridge's timeout while walking (the shipped model, joints that follow their
+    setpoints): the stream goes on along its cycle, and no cycle falls back. Restarted from where the
+    bridge held each joint, the blend dragged a swing towards that pose and the next cycle, anchored
+    off the gait, fell back (a live run's knee; 12 of 30 such stalls)."""
+    core = TrajectoryCore(load_config(environ={}), None)
+    rig = FollowingRig(core)
+    rig.start(speed=1.2)
+    rig.feed()
+    for _ in range(200):
+        rig.step()
+    for _ in range(30):  # a stall every 0.32 s: eight cycles, stalls at every part of them
+        out = setpoints(rig.step(dt_ms=80.0))
+        assert len(out) == 6 and all(f["mode"] == "track" for f in out.values())
+        for _ in range(48):
+            rig.step()
+    assert core.counters["resumed_after_timeout"] >= 30
+    assert core.counters["fallbacks"] == 0, dict(core.model.safety.counters)
 
 
 def test_stand_right_after_an_estop_holds_where_the_joint_is(model_dir):

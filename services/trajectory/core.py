@@ -9,10 +9,10 @@ Modes: `walk` tracks; `stand` / `stop` hold the pose latched when the hold began
 commanded then, no step; see Freshness; mode "hold", velocity 0); `estop` streams nothing (the bridge holds).
 Freshness: a joint whose newest state is older than `trajectory.stale_after_ms` gets no setpoint at all
 (we no longer know where it is); a leg whose phase messages are stale, or no period yet, holds. Each case
-is counted. A stream that paused (stale states, or this process stalled) resumes from its last setpoint
-while the bridge still holds the joint to it (`bridge.setpoint_timeout_ms`), else from where the joint
-is (the bridge held it there; a walk restarts from that pose with a blended cycle): either way what
-the joint is commanded does not step. A phase sample stale on arrival, or older
+is counted. A stream that paused on stale states resumes from its last setpoint while the bridge
+still holds the joint to it (`bridge.setpoint_timeout_ms`), else from where the joint is (the bridge
+held it there); a hold that outlived the timeout (this process stalled) re-latches where the joint is
+(`_expire_command`). A phase sample stale on arrival, or older
 than the newest, is ignored (`phase_late`).
 
 The last cycle's offset: while a leg walks on cycles anchored where its joints are, each joint's
@@ -435,7 +435,7 @@ class TrajectoryCore:
         phase = self._phase_now(leg, t_ns)
         if phase is None or track.state is None or t_ns - track.state_t_ns > self.stale_ns:
             return []
-        self._expire_command(leg, joint, track, t_ns)
+        self._expire_command(track, t_ns)
         old = track.reference.settled(t_ns) if track.reference is not None else None
         if isinstance(old, Blend) and old.depth() >= MAX_BLEND_DEPTH:
             # Changes faster than blends settle: cutting the chain would jump by the unfinished
@@ -531,7 +531,7 @@ class TrajectoryCore:
             track.reference, track.hold_rad = None, None
             track.tally.reset()
             return None
-        self._expire_command(leg, joint, track, t_ns)
+        self._expire_command(track, t_ns)
         phase = self._phase_now(leg, t_ns) if self.mode == "walk" else None
         if self.mode == "walk" and phase is None:
             self.counters["hold:no_period" if self.period is None else "hold:stale_phase"] += 1
@@ -568,27 +568,24 @@ class TrajectoryCore:
         """A setpoint went out within the bridge's setpoint timeout: the bridge holds the joint to it."""
         return track.last_rad is not None and t_ns - track.last_ns <= self.bridge_timeout_ns
 
-    def _expire_command(self, leg: Leg, joint: JointName, track: JointTrack, t_ns: int) -> None:
+    def _expire_command(self, track: JointTrack, t_ns: int) -> None:
         """Nothing went out for longer than the bridge's setpoint timeout (this process stalled, or the
-        joint's states were stale): the bridge has held the joint where it was, and what was commanded
-        before is gone. Continue from there: a hold re-latches where the joint is, a walk restarts from
-        that pose with a fresh, blended cycle (not mid-cycle, a step away from it)."""
+        joint's states were stale): the bridge has held the joint where it was, and a hold re-latches
+        there (not at its old latch, a step away). A walk goes on along its cycle, the bridge's step
+        bound limiting the catch-up: restarted from the held pose instead, the blend dragged a swing
+        towards that pose for half a second, and the next cycle, anchored off the gait, fell back (12 of
+        30 stalls of 80 ms at 1.2 m/s, the shipped model in a closed loop; none along the cycle)."""
         if track.last_rad is None or self._bridge_holds_last(track, t_ns):
             return
         self.counters["resumed_after_timeout"] += 1
         track.last_rad, track.hold_rad = None, None
-        self._drop_reference(leg, joint, track)
-
-    def _drop_reference(self, leg: Leg, joint: JointName, track: JointTrack) -> None:
-        """The joint stops tracking its cycle; walking resumes with a fresh, blended one."""
-        if track.reference is not None:
-            track.reference = None
-            self.legs[leg].dirty.add(joint)
 
     def _hold(self, leg: Leg, joint: JointName, track: JointTrack, t_ns: int) -> dict:
         """Hold where the joint is commanded (no step), latched until walking resumes."""
         track.tally.reset()  # a hold interrupts the cycle: no offset from it
-        self._drop_reference(leg, joint, track)
+        if track.reference is not None:
+            track.reference = None
+            self.legs[leg].dirty.add(joint)  # walking resumes with a fresh, blended cycle
         if track.hold_rad is None:
             track.hold_rad = target(self.limits[joint], self._commanded(track, t_ns))
         return self._fields(leg, joint, track.hold_rad, 0.0, "hold")
