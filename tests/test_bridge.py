@@ -103,8 +103,10 @@ def test_setpoint_checks_and_timeout_hold(make_rig):
         return [s for s in rig.observer.of(FrameKind.SETPOINT, {node}) if modes([s]) == ["track"]]
 
     deadline = time.monotonic() + 10
+    # Until a frame sits at the limit (within what is asserted below): a bounded step can also land
+    # within 1e-3 of it on the way (a full run once stopped there, at 1.919 of 1.9199 rad).
     while time.monotonic() < deadline and not any(
-            s.frame.signals["position"] > lim.position_max - 1e-3 for s in tracked()[-3:]):
+            s.frame.signals["position"] > lim.position_max - 2e-4 for s in tracked()[-3:]):
         rig.setpoint(leg, joint, 3.0, velocity=100.0)
         time.sleep(0.01)
     assert wait_for(lambda: rig.faults("setpoint_clamped", leg=leg) and rig.faults("setpoint_step_limited", leg=leg))
