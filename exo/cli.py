@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import contextlib
 import importlib
 import pkgutil
 import sys
@@ -13,6 +14,7 @@ import exo.registry
 from exo.boundary import UserError
 from shared.config import Config, ConfigError, load_config
 from shared.log import configure
+from shared.loop_lock import LoopBusyError
 
 
 def parse_set(items: list[str]) -> dict[str, Any]:
@@ -73,6 +75,19 @@ def _name_commands(parser: argparse.ArgumentParser) -> None:
                 _name_commands(child)
 
 
+def _loop_lock(args: argparse.Namespace) -> contextlib.AbstractContextManager[object]:
+    """The lock of a loop's process (`loop_process`: its name, or a function of the arguments that
+    gives it or None), taken before the process starts anything (shared/loop_lock.py)."""
+    process = getattr(args, "loop_process", None)
+    if callable(process):
+        process = process(args)
+    if not process:
+        return contextlib.nullcontext()
+    from shared.loop_lock import LoopLock
+
+    return LoopLock(load_config(args.config, parse_set(args.set or [])).zenoh, process)
+
+
 def main(argv: list[str] | None = None) -> int:
     from exo.supervised import supervised_child_setup
 
@@ -83,8 +98,9 @@ def main(argv: list[str] | None = None) -> int:
         parser.print_help()
         return 2
     try:
-        return int(args.func(args) or 0)
-    except (UserError, ConfigError) as exc:  # the user's input: one line, exit 2 (README, Commands)
+        with _loop_lock(args):
+            return int(args.func(args) or 0)
+    except (UserError, ConfigError, LoopBusyError) as exc:  # the user's input: one line, exit 2 (README, Commands)
         print(f"{args.command_prog}: {' '.join(str(exc).split())}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:

@@ -256,6 +256,8 @@ estop_socket = {v(str(layout.state / "estop.sock"))}
 # Loopback only unless another host must reach the bus.
 router_listen = {v(cfg.zenoh.router_listen)}
 connect = {v(cfg.zenoh.connect)}
+# One loop per machine: the locks in the state directory, which the units and the operators share.
+lock_dir = {v(str(layout.state / "locks"))}
 
 [live]
 # The Foxglove live server (docs/live.md). Loopback only unless an operator's laptop must reach it:

@@ -38,6 +38,9 @@ class ZenohConfig(_Section):
     connect: list[str]
     multicast_scouting: bool = False
     embedded_router: bool = True
+    # Where the one-loop-per-machine locks live (shared/loop_lock.py); empty: /run/exo-hlc, else the
+    # temporary folder.
+    lock_dir: str = ""
 
 
 class PilotConfig(_Section):

@@ -9,33 +9,39 @@ the stop frame at once; the Zenoh command follows (the services and the recordin
 Only a stop is accepted here, never a release or any other command: stopping is the safe direction,
 so the socket needs no authentication beyond its file mode (owner and group), and a stray datagram
 can do no more than an operator pressing e-stop. Its path is `bridge.estop_socket`, or, left empty,
-one derived from the Zenoh endpoints in the temporary folder (a private test loop has its own).
+an abstract socket named after the loop (shared/loop_lock.py `loop_tag`): abstract names belong to
+their network namespace, so two loops on the same endpoints in two namespaces each have their own
+line (a file in /tmp, as before issue 33, was shared by both), and a private test loop has its own.
 """
 
 from __future__ import annotations
 
 import contextlib
-import hashlib
 import os
 import socket
-import tempfile
 import threading
 from collections.abc import Callable
 from pathlib import Path
+
+from shared.loop_lock import loop_tag
 
 WORD = b"estop"
 CLOSE_POLL_S = 0.2  # how soon close() is noticed; a datagram wakes the thread at once
 SOCKET_MODE = 0o660  # the bridge's user and its group (the operators' group under systemd)
 
 
-def socket_path(estop_socket: str, connect: list[str]) -> Path:
+def socket_path(estop_socket: str, connect: list[str]) -> Path | str:
+    """The configured socket file, else the loop's abstract name (a str beginning with NUL)."""
     if estop_socket:
         return Path(estop_socket)
-    tag = hashlib.sha1(",".join(connect).encode()).hexdigest()[:10]
-    return Path(tempfile.gettempdir()) / f"exo-hlc-estop-{tag}.sock"
+    return f"\0exo-hlc-estop-{loop_tag(connect)}"
 
 
-def send_estop(path: Path) -> bool:
+def _is_abstract(address: Path | str) -> bool:
+    return isinstance(address, str) and address.startswith("\0")
+
+
+def send_estop(path: Path | str) -> bool:
     """One datagram to the bridge; False where no bridge listens (no socket, or nobody bound to it)."""
     with socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM) as s:
         try:
@@ -48,15 +54,20 @@ def send_estop(path: Path) -> bool:
 class EstopLine:
     """The bridge's end: a thread that calls `on_estop` for every `estop` datagram."""
 
-    def __init__(self, path: Path, on_estop: Callable[[], None], on_other: Callable[[bytes], None]) -> None:
+    def __init__(self, path: Path | str, on_estop: Callable[[], None], on_other: Callable[[bytes], None]) -> None:
         self.path, self.on_estop, self.on_other = path, on_estop, on_other
         self._sock = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
-        with contextlib.suppress(FileNotFoundError):
-            path.unlink()  # a socket left by a killed bridge
-        path.parent.mkdir(parents=True, exist_ok=True)
-        self._sock.bind(str(path))
-        os.chmod(path, SOCKET_MODE)
-        self._inode = path.stat().st_ino  # close() removes only its own socket file, not a successor's
+        self._inode: int | None = None
+        if _is_abstract(path):
+            self._sock.bind(str(path))  # taken while a bridge of this loop lives; freed when it dies
+        else:
+            path = Path(path)
+            with contextlib.suppress(FileNotFoundError):
+                path.unlink()  # a socket left by a killed bridge
+            path.parent.mkdir(parents=True, exist_ok=True)
+            self._sock.bind(str(path))
+            os.chmod(path, SOCKET_MODE)
+            self._inode = path.stat().st_ino  # close() removes only its own socket file, not a successor's
         self._sock.settimeout(CLOSE_POLL_S)
         self._closing = threading.Event()
         self._thread = threading.Thread(target=self._serve, name="estop-line", daemon=True)
@@ -83,6 +94,9 @@ class EstopLine:
         if self._thread.ident is not None:
             self._thread.join(timeout=1.0)
         self._sock.close()
+        if self._inode is None:
+            return
+        path = Path(self.path)
         with contextlib.suppress(OSError):
-            if self.path.stat().st_ino == self._inode:
-                self.path.unlink()
+            if path.stat().st_ino == self._inode:
+                path.unlink()

@@ -8,7 +8,7 @@ import argparse
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("bridge", help="CAN bridge: joint states to Zenoh, checked setpoints to the PCBs")
     p.add_argument("--duration", type=float, metavar="SECONDS", help="stop after this many seconds")
-    p.set_defaults(func=run)
+    p.set_defaults(func=run, loop_process="bridge")
 
 
 def run(args: argparse.Namespace) -> int:

@@ -8,7 +8,7 @@ import argparse
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("live", help="serve the live bus to Foxglove on ws://live.host:live.port (docs/live.md)")
     p.add_argument("--duration", type=float, metavar="SECONDS", help="stop after this many seconds")
-    p.set_defaults(func=run)
+    p.set_defaults(func=run, loop_process="live")
 
 
 def run(args: argparse.Namespace) -> int:

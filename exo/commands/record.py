@@ -13,7 +13,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--duration", type=float, metavar="SECONDS", help="stop after this many seconds")
     p.add_argument("--recover", metavar="FILE.mcap", help="salvage a truncated recording into a valid file")
     p.add_argument("-o", "--output", metavar="OUT.mcap", help="(--recover) output file (default: FILE-recovered.mcap)")
-    p.set_defaults(func=run)
+    p.set_defaults(func=run, loop_process=lambda a: None if a.recover else "recorder")
 
 
 def run(args: argparse.Namespace) -> int:

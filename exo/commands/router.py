@@ -8,7 +8,7 @@ import argparse
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("router", help="run the embedded Zenoh router on the configured endpoints")
     p.add_argument("--duration", type=float, help="stop after this many seconds")
-    p.set_defaults(func=run)
+    p.set_defaults(func=run, loop_process="router")
 
 
 def run(args: argparse.Namespace) -> int:

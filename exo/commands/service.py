@@ -15,7 +15,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("service", help="run one service process: " + ", ".join(names))
     p.add_argument("name", choices=names)
     p.add_argument("--duration", type=float, help="stop after this many seconds")
-    p.set_defaults(func=run)
+    p.set_defaults(func=run, loop_process=lambda a: a.name)
 
 
 def run(args: argparse.Namespace) -> int:

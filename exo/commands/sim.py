@@ -21,7 +21,7 @@ def register(sub: argparse._SubParsersAction) -> None:
                      help="do not announce the replayed subject's profile and speed as the pilot's")
     pcb.add_argument("--profile", metavar="AGE,SEX,HEIGHT_M,MASS_KG",
                      help="announce this pilot profile instead of the replayed subject's")
-    pcb.set_defaults(func=run)
+    pcb.set_defaults(func=run, loop_process="sim")
 
 
 def parse_profile(text: str) -> dict[str, object]:

@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import argparse
 
+from shared.loop_lock import LoopBusyError, LoopLock
+
 
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("up", help="start the router and every process; Ctrl-C stops all")
@@ -62,4 +64,17 @@ def run(args: argparse.Namespace) -> int:
 
         for name in ["supervisor", *(s.name for s in specs)]:
             check_credentials(security_dir(cfg.security.dir), role_of(name, cfg.security.role))
-    return Supervisor(cfg, specs, child_argv).run(args.duration)
+    with hold_loop(cfg, specs):
+        return Supervisor(cfg, specs, child_argv).run(args.duration)
+
+
+def hold_loop(cfg, specs) -> LoopLock:
+    """The loop's lock, taken before anything starts (issue 33): a second `exo up` on these endpoints,
+    or one beside processes of this loop that systemd or a shell started, exits 2 naming what runs."""
+    lock = LoopLock(cfg.zenoh, "supervisor").acquire()
+    for spec in specs:
+        other = LoopLock(cfg.zenoh, spec.name)
+        if other.is_held():
+            lock.release()
+            raise LoopBusyError(other.busy_message())
+    return lock
