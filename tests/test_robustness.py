@@ -114,6 +114,8 @@ def test_cross_pipeline_trains_on_one_pipeline_and_scores_the_shared_persons_on_
     assert out["pipeline_difference"]["offset_deg_median"] == pytest.approx(4.0, abs=1e-6)
     phase, trajectory = out["phase_knee_only"], out["trajectory_knee"]
     assert phase["same_pipeline"]["cycles"] == phase["other_pipeline"]["cycles"] == 8
-    assert phase["other_pipeline"]["rmse_pct"] != phase["same_pipeline"]["rmse_pct"]
+    # The phase model is offset-invariant (issue 16): a pipeline that differs by a constant knee offset
+    # scores the same. (Asserting a difference here contradicted the design it tests: issue 38.)
+    assert phase["other_pipeline"]["rmse_pct"] == pytest.approx(phase["same_pipeline"]["rmse_pct"], rel=1e-6)
     assert trajectory["same_pipeline"]["n"] > 0 and trajectory["other_pipeline"]["unsafe"] == 0
     assert "skipped" in cross_pipeline(df[df["dataset"] == TRAIN_PIPELINE], load_config(environ={}), ("phase",))

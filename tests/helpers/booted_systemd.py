@@ -8,7 +8,9 @@ never land at this machine's cgroup root; removed at close), fresh tmpfs /run, /
 /var/log, and the user `exo` from a copy of /etc/passwd bind-mounted in the namespace only (made by
 systemd-sysusers from the install's sysusers file). Killing `unshare` kills systemd (`--kill-child`)
 and with it every process of the namespace. The network namespace is shared: the services listen on
-the test's loopback port.
+the test's loopback port. Wherever the checkout lies (a CI clone in /tmp, a pyenv under /root), what
+the units need is carried onto the fresh mounts (`kept_paths`); the units' own PrivateTmp= is turned
+off only where the checkout lies in /tmp, which it would hide.
 """
 
 from __future__ import annotations
@@ -22,6 +24,7 @@ import uuid
 from pathlib import Path
 
 from exo.systemd import Layout
+from shared.config import PROJECT_ROOT
 
 STUB_TARGETS = ("sysinit", "basic", "shutdown", "network", "multi-user", "default")
 SYSTEMD = Path("/lib/systemd/systemd")
@@ -36,24 +39,45 @@ echo $$ > "$CGROUP/cgroup.procs"
 exec unshare --cgroup --fork --pid --mount --mount-proc --kill-child "$BOOT"
 """
 
-# Stage 2, PID 1 of the new namespaces: private mounts, then systemd.
+# Stage 2, PID 1 of the new namespaces: private mounts, then systemd. What the test needs under a
+# folder that gets a fresh tmpfs (the checkout, the install, the interpreter: a clone in /tmp, a
+# pyenv under /root) is bind-mounted aside first and moved back onto the fresh tmpfs, where the folders
+# above it are made world-traversable (user exo must reach a clone in a 0700 pytest folder, or /root).
 BOOT_SCRIPT = """#!/bin/bash
 set -eu
 mount --make-rprivate /
 umount -R -l /sys/fs/cgroup
 mount -t cgroup2 cgroup2 /sys/fs/cgroup  # rooted at the test's group: systemd runs in unified mode there
-for d in /run /tmp /var/tmp /var/log; do mount -t tmpfs tmpfs "$d"; done
+mount -t tmpfs -o mode=755 tmpfs /run
+mkdir -p /run/keep
+i=0
+for p in $KEEP; do mkdir -p /run/keep/$i && mount --rbind "$p" /run/keep/$i; i=$((i+1)); done
 mount --bind "$SYSROOT/etc/passwd" /etc/passwd
 mount --bind "$SYSROOT/etc/group" /etc/group
-if [ -n "${KEEP_UNDER_ROOT:-}" ]; then  # python under /root (mode 700, pyenv): reachable by user exo here
-    mkdir -p /run/keep && mount --rbind "$KEEP_UNDER_ROOT" /run/keep
-    mount -t tmpfs -o mode=755 tmpfs /root && mkdir -p "$KEEP_UNDER_ROOT"
-    mount --move /run/keep "$KEEP_UNDER_ROOT"
-fi
+for d in /tmp /var/tmp; do mount -t tmpfs -o mode=1777 tmpfs "$d"; done
+mount -t tmpfs -o mode=755 tmpfs /var/log
+if [ -n "$MASK_ROOT" ]; then mount -t tmpfs -o mode=755 tmpfs /root; fi
+i=0
+for p in $KEEP; do (umask 022; mkdir -p "$p") && mount --move /run/keep/$i "$p"; i=$((i+1)); done
 systemd-tmpfiles --create "$TMPFILES"
 export container=exo-test SYSTEMD_UNIT_PATH
 exec "$SYSTEMD" --system --unit=exo.target --log-target=null
 """
+
+# Folders stage 2 gives a fresh tmpfs; /root only where something the test needs lies under it.
+MASKED = (Path("/tmp"), Path("/var/tmp"), Path("/var/log"), Path("/run"), Path("/root"))
+
+
+def kept_paths(needed: list[Path]) -> list[Path]:
+    """The needed paths that lie under a masked folder, outermost first, none inside another."""
+    under = sorted({p for p in needed if any(p.is_relative_to(m) and p != m for m in MASKED)},
+                   key=lambda p: len(p.parts))
+    out: list[Path] = []
+    for p in under:
+        if not any(p.is_relative_to(q) for q in out):
+            out.append(p)
+    return out
+
 
 def cgroup2_mount() -> Path | None:
     for line in Path("/proc/mounts").read_text().splitlines():
@@ -72,14 +96,10 @@ def unavailable_reason() -> str | None:
     return f"missing {missing}" if missing else None
 
 
-def _python_home_under_root() -> str | None:
-    """The base interpreter's install folder when it lies under /root (e.g. pyenv), else None."""
-    real = Path(os.path.realpath(sys.executable))
+def _python_home() -> Path:
+    """The base interpreter's install folder (e.g. a pyenv version's), which the units' venv links to."""
     base = Path(os.path.realpath(getattr(sys, "_base_executable", sys.executable)))
-    for p in (real, base):
-        if p.is_relative_to("/root"):
-            return str(p.parents[1])  # .../versions/X.Y.Z
-    return None
+    return base.parents[1]  # .../bin/python3 -> ...
 
 
 class BootedSystemd:
@@ -100,8 +120,12 @@ class BootedSystemd:
         dropin.mkdir(exist_ok=True)
         logs = self.workdir / "logs"
         logs.mkdir(exist_ok=True)
+        keep = self._kept()
+        # A unit's PrivateTmp= hides the real /tmp: a checkout there (a CI clone) would be out of its reach.
+        private_tmp = "" if not any(p.is_relative_to(t) for p in keep for t in ("/tmp", "/var/tmp")) else \
+            "PrivateTmp=no\n"
         (dropin / "test-logs.conf").write_text(
-            f"[Service]\nStandardOutput=append:{logs}/%N.log\nStandardError=inherit\n")
+            f"[Service]\nStandardOutput=append:{logs}/%N.log\nStandardError=inherit\n{private_tmp}")
         sysroot = self.workdir / "sysroot"
         (sysroot / "etc").mkdir(parents=True, exist_ok=True)
         for name in ("passwd", "group"):
@@ -111,13 +135,18 @@ class BootedSystemd:
         for name, text in (("enter.sh", ENTER_SCRIPT), ("boot.sh", BOOT_SCRIPT)):
             (self.workdir / name).write_text(text)
             (self.workdir / name).chmod(0o755)
+        if any(" " in str(p) for p in keep):
+            raise RuntimeError(f"paths with spaces cannot be kept in the namespace: {keep}")
         env = {**os.environ, "CGROUP": str(self.cgroup), "BOOT": str(self.workdir / "boot.sh"),
                "SYSROOT": str(sysroot), "TMPFILES": str(self.layout.tmpfiles),
-               "SYSTEMD": str(SYSTEMD), "SYSTEMD_UNIT_PATH": f"{self.layout.units}:{stubs}"}
-        keep = _python_home_under_root()
-        if keep:
-            env["KEEP_UNDER_ROOT"] = keep
+               "SYSTEMD": str(SYSTEMD), "SYSTEMD_UNIT_PATH": f"{self.layout.units}:{stubs}",
+               "KEEP": " ".join(map(str, keep)),
+               "MASK_ROOT": "1" if any(p.is_relative_to("/root") for p in keep) else ""}
         return env
+
+    def _kept(self) -> list[Path]:
+        return kept_paths([PROJECT_ROOT.resolve(), self.workdir.resolve(), self.layout.units.resolve(),
+                           _python_home()])
 
     def start(self, timeout: float = 20.0) -> BootedSystemd:
         env = self._prepare()
