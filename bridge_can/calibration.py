@@ -26,13 +26,7 @@ from shared.config import Config
 from shared.keys import ALL_JOINTS
 from shared.messages import RawCanFrame
 from shared.pilot_state import CALIBRATION_JOINTS
-
-# Upright standing in the models' convention, degrees: the mean static pose of the people the models
-# learnt from (13 people, 26 legs; `python -m shared.gaitdata.static_pose`, docs/calibration.md).
-REFERENCE_POSE_DEG: dict[str, float] = {"hip_flexion": 5.41, "hip_abduction": 3.05, "knee_flexion": 0.39}
-# How far one person's upright stance lies from it (SD over those legs): a calibration makes this
-# pilot's stance the cohort's mean one, so the models' view of the pilot is no truer than this.
-REFERENCE_SD_DEG: dict[str, float] = {"hip_flexion": 6.79, "hip_abduction": 3.63, "knee_flexion": 4.09}
+from shared.pose import REFERENCE_POSE_DEG
 
 BIN_S = 0.1  # stillness is judged per bin of this length ...
 MIN_STANDING_S = 1.0  # ... over a run of bins at least this long ...

@@ -26,6 +26,7 @@ from bridge_can.protocol import FrameError, FrameKind, UnsafeSetpointError
 from bridge_can.safety import CLAMPED, NONFINITE, STALE, STEP_LIMITED, STEP_WINDOW_S, check_setpoint, hold_position
 from shared import keys
 from shared.config import Config, JointLimits
+from shared.estop import EstopLatch
 from shared.keys import JointName, Leg
 from shared.log import get_logger
 from shared.messages import STATUS_FAULT_MASK, JointSetpoint, Severity, WalkCommand
@@ -125,7 +126,7 @@ class BridgeCore:
                               last_state_ns=appear_by, last_heartbeat_ns=appear_by)
             self.channels[(leg, joint)] = ch
             self.by_node[ch.node] = ch
-        self.estop_latched = False
+        self.estop = EstopLatch()
         self.bus_up = True  # the shell says when the bus fails and when it is back
         self._stop_counter = 0
         self._last_stop_ns: int | None = None
@@ -272,23 +273,28 @@ class BridgeCore:
         return out
 
     def on_command(self, cmd: WalkCommand, t: int) -> list[Action]:
-        if cmd.mode == "estop":
-            if self.estop_latched:
+        """The loop's one latch rule (shared/estop.py): an e-stop latches, a stand releases it."""
+        was_latched = self.estop.latched
+        verdict = self.estop.on_command(cmd.mode)
+        if verdict == "latch":
+            if was_latched:
                 return [self._stop_frame("stop", t)]
-            self.estop_latched = True
             return [self._stop_frame("stop", t),
                     Report("estop", f"e-stop ({cmd.source}): stop frame broadcast, latched until a stand command",
                            "stop")]
-        if cmd.mode == "stand" and self.estop_latched:
-            self.estop_latched = False
+        if verdict == "release":
             for ch in self.channels.values():
                 self._enter_hold(ch)
                 ch.last_setpoint_ns = 0
             return [self._stop_frame("release", t),
                     Report("estop", "e-stop released by a stand command; joints held", "stop", active=False)]
-        if self.estop_latched:
+        if verdict == "refused":
             self.counters["estop_ignored_commands"] += 1
         return []
+
+    @property
+    def estop_latched(self) -> bool:
+        return self.estop.latched
 
     # -- frames ------------------------------------------------------------------------------------
     def _setpoint_frame(self, ch: JointChannel, position: float, velocity: float, mode: str, kind: str,

@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import contextlib
 import importlib
+import os
 import pkgutil
 import sys
 from typing import Any
@@ -99,12 +100,18 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     try:
         with _loop_lock(args):
-            return int(args.func(args) or 0)
+            code = int(args.func(args) or 0)
+        sys.stdout.flush()  # here, where a closed pipe is caught, not in the interpreter's teardown
+        return code
     except (UserError, ConfigError, LoopBusyError) as exc:  # the user's input: one line, exit 2 (README, Commands)
         print(f"{args.command_prog}: {' '.join(str(exc).split())}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
         return 130
+    except BrokenPipeError:  # `exo status | head`: the reader is gone; end quietly, as SIGPIPE would
+        devnull = os.open(os.devnull, os.O_WRONLY)
+        os.dup2(devnull, sys.stdout.fileno())  # the interpreter's final flush must not raise again
+        return 141
 
 
 if __name__ == "__main__":

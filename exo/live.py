@@ -27,6 +27,7 @@ import time
 from pathlib import Path
 from typing import Any
 
+from exo.commands.pilot import estop_refusal
 from shared import keys
 from shared.config import Config
 from shared.messages import PilotProfile, WalkCommand, json_schema, message_type
@@ -205,6 +206,9 @@ class LiveServer:
             topic = self._advertised.get((client.id, client_channel_id))
         try:
             fields = console_message(topic, data, self.cfg.live.allow_commands, self.cfg.pilot.speed_m_s)
+            refused = estop_refusal(self.node.session, fields["mode"]) if topic == keys.PILOT_COMMAND else None
+            if refused:
+                raise ConsoleInputError(refused)
         except ConsoleInputError as exc:
             self.node.count("commands_refused")
             self.node.log.warning("console message refused", client=client.id, reason=str(exc)[:300])

@@ -71,7 +71,8 @@ def pilot_panels() -> fl.SplitContainer:
     rules = [fl.IndicatorRule(raw_value="estop", operator="=", color="#d62728", label="E-STOP"),
              fl.IndicatorRule(raw_value="stop", operator="=", color="#ff7f0e", label="stop"),
              fl.IndicatorRule(raw_value="walk", operator="=", color="#2ca02c", label="walk"),
-             fl.IndicatorRule(raw_value="stand", operator="=", color="#1f77b4", label="stand")]
+             fl.IndicatorRule(raw_value="stand", operator="=", color="#1f77b4", label="stand"),
+             fl.IndicatorRule(raw_value="hold", operator="=", color="#9467bd", label="hold")]
     mode = fl.IndicatorPanel(title="pilot mode", config=fl.IndicatorConfig(
         path=path(cmd, "mode"), style="background", rules=rules, fallback_label="no command yet"))
     speed = _plot("commanded speed", [_series(path(cmd, "speed_m_s"), "speed", SETPOINT_COLOR)], "m/s")

@@ -30,6 +30,10 @@ from shared.node import Node
 
 BACKOFF_S = (0.5, 1.0, 2.0, 4.0, 8.0)
 HEALTHY_AFTER_S = 20.0  # a process that ran this long has its backoff reset
+# A process that fails more often than this stays down (a crash loop restarts nothing good): a `stop`
+# fault, `exo status` shows it missing, and `exo up` exits 1 when it ends (issue 35).
+RESTART_BUDGET = 5
+RESTART_WINDOW_S = 60.0
 START_TIMEOUT_S = 60.0  # model loading included
 STOP_TIMEOUT_S = 5.0
 
@@ -50,6 +54,8 @@ class Managed:
     failures_in_row: int = 0
     next_start_at: float = 0.0
     log_lines: list[str] = field(default_factory=list)
+    exits: list[float] = field(default_factory=list)  # when it exited unasked, within RESTART_WINDOW_S
+    given_up: bool = False
 
 
 def process_specs(cfg: Config, sim: bool, record: str | None, sim_args: list[str] | None = None) -> list[ProcessSpec]:
@@ -142,6 +148,8 @@ class Supervisor:
         return True
 
     def _check_one(self, m: Managed, now: float) -> None:
+        if m.given_up:
+            return
         if m.proc is None:
             if now >= m.next_start_at:
                 self._spawn(m)
@@ -154,15 +162,30 @@ class Supervisor:
             if now - m.started_at > HEALTHY_AFTER_S:
                 m.failures_in_row = 0
             return
+        m.proc = None
+        m.exits = [t for t in m.exits if now - t < RESTART_WINDOW_S] + [now]
+        if len(m.exits) > RESTART_BUDGET:
+            self._give_up(m, code)
+            return
         delay = BACKOFF_S[min(m.failures_in_row, len(BACKOFF_S) - 1)]
         m.failures_in_row += 1
-        m.proc = None
         m.next_start_at = now + delay
         self.log.warning("process exited, restarting", process=m.spec.name, exit_code=code, backoff_s=delay)
         if self.node:
             self.node.fault(
                 "process_restart", f"{m.spec.name} exited with {code}; restart in {delay:.1f} s", severity="warning"
             )
+
+    def _give_up(self, m: Managed, code: int) -> None:
+        """Past its restart budget the process stays down: one error line, a `stop` fault, exit 1."""
+        m.given_up = True
+        self.exit_code = 1
+        why = (f"{m.spec.name} exited {len(m.exits)} times within {RESTART_WINDOW_S:g} s (last with {code}):"
+               f" not restarted again; see its log above, fix the cause, then restart exo up")
+        self.log.error("process given up", process=m.spec.name, exit_code=code, exits=len(m.exits))
+        if self.node:
+            self.node.count(f"given_up:{m.spec.name}")
+            self.node.fault("process_given_up", why, severity="stop")
 
     def monitor(self, duration_s: float | None) -> None:
         deadline = None if duration_s is None else time.monotonic() + duration_s

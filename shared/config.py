@@ -69,6 +69,7 @@ class TrajectoryConfig(_Section):
     phase_deadband: Annotated[float, msgspec.Meta(ge=0.0, le=0.25)] = 0.08
     phase_correction_per_s: Annotated[float, msgspec.Meta(ge=0.0, le=0.5)] = 0.1
     unlocked_max_periods: Annotated[float, msgspec.Meta(gt=0.0)] = 4.0
+    held_fault_s: Annotated[float, msgspec.Meta(gt=0.0)] = 1.0
 
 
 class PhaseConfig(_Section):

@@ -84,7 +84,8 @@ class PilotProfile(Message):
     mass_kg: Annotated[float, msgspec.Meta(ge=20.0, le=200.0)]
 
 
-WalkMode = Literal["stand", "walk", "stop", "estop"]
+# stand / stop: to the upright standing pose; hold: freeze where commanded; estop: the drives stop, latched.
+WalkMode = Literal["stand", "walk", "stop", "hold", "estop"]
 
 
 class WalkCommand(Message):

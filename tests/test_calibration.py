@@ -22,8 +22,6 @@ from helpers.stderr_log import StderrLog
 from bridge_can import protocol
 from bridge_can.calibration import (
     MIN_SAMPLES,
-    REFERENCE_POSE_DEG,
-    REFERENCE_SD_DEG,
     CalibrationError,
     Series,
     estimate,
@@ -43,6 +41,7 @@ from shared.pilot_state import (
     write_calibration,
     write_profile,
 )
+from shared.pose import REFERENCE_POSE_DEG, REFERENCE_SD_DEG
 
 RAW_C3D = DATA_DIR / "raw" / "schreiber2019_c3d"
 # Encoder zeros of the simulated exoskeleton: every joint off, both signs, within the limits standing.

@@ -5,6 +5,7 @@ loop, an e-stop latches and holds until `stand`, nothing resumes walking without
 from __future__ import annotations
 
 import json
+import math
 import signal
 import subprocess
 import time
@@ -57,6 +58,12 @@ def test_commands_stick_estop_latches_and_nothing_walks_without_a_walk_command(o
             assert wait_for(lambda: _status(argv)[1]["estop_latched"] is True, 20)
             code, st = _status(argv)
             assert code == 1 and "bridge" in st["in_fault"] and st["faults"][0]["code"] == "estop"
+            # Issue 33: a walk while latched is refused in one line, nothing is sent, nothing tracks.
+            refused = run_exo(*argv, "pilot", "command", "--mode", "walk", "--speed", "0.8", timeout=60)
+            assert refused.returncode == 1, refused.stderr[-1000:]
+            lines = refused.stderr.strip().splitlines()
+            assert "walk refused: the e-stop is latched" in lines[-1] and "--mode stand" in lines[-1], lines
+            time.sleep(2.0)
             pilot("command", "--mode", "stand")
             assert wait_for(lambda: (lambda r: r[0] == 0 and r[1]["estop_latched"] is False)(_status(argv)), 20)
             time.sleep(4.0)  # standing after the release: no walk command, so no walking
@@ -86,6 +93,18 @@ def test_commands_stick_estop_latches_and_nothing_walks_without_a_walk_command(o
     tracked = [m for m in messages if m.key.endswith("/setpoint") and t_release + 0.5e9 < m.log_time_ns < t_walk
                and json.loads(m.data)["mode"] == "track"]
     assert not tracked, f"{len(tracked)} track setpoints while standing after an e-stop release"
+    # The release starts where the drives were held: no setpoint more than 0.5 deg from the joint's
+    # position at the release within its first 200 ms (the release once latched a pose 15 deg away).
+    t_estop = recorded[-3][0]
+    latched = [m for m in messages if m.key.endswith("/setpoint") and t_estop + 0.2e9 < m.log_time_ns < t_release]
+    assert not latched, f"{len(latched)} setpoints while the e-stop was latched"
+    for leg, joint in keys.ALL_JOINTS:
+        held = [json.loads(m.data)["position_rad"] for m in messages
+                if m.key == keys.joint_state(leg, joint) and m.log_time_ns < t_release][-1]
+        first = [json.loads(m.data) for m in messages if m.key == keys.joint_setpoint(leg, joint)
+                 and t_release <= m.log_time_ns < t_release + 0.2e9]
+        assert first and max(abs(f["position_rad"] - held) for f in first) <= math.radians(0.5), (leg, joint, held,
+                                                                                                  first[:3])
     # A clean stop: the trajectory ends every stream on a hold, the bridge holds without a timeout.
     bridge = [(m.log_time_ns, json.loads(m.data)["counters"]) for m in messages if m.key == keys.health("bridge")]
     before = [c for t, c in bridge if t < t_stop][-1]

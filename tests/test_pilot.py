@@ -68,3 +68,35 @@ def test_pilot_show_reports_what_the_running_loop_was_given_and_the_difference(r
     assert lines[0] == "running loop, command: mode=walk speed_m_s=0.4 (from pilot)"
     assert lines[1].startswith("running loop, profile: age_years=30.0 sex=F height_m=1.7 mass_kg=62.0")
     assert "differs" not in shown.stdout  # what was sent is what was saved
+
+
+def test_while_the_estop_is_latched_only_the_release_is_sent(overrides, cfg):
+    """Issue 33: the latch is the bridge's `estop` fault as the router remembers it; `exo pilot
+    command` and the console refuse every command but the release (and a stop) in one line, exit 1."""
+    from shared.node import Node
+
+    router = subprocess.Popen(exo_cmd(*set_args(overrides), "router", "--duration", "60"))
+    try:
+        with Node("bridge", cfg) as bridge, Node("observer", cfg) as observer:
+            got = []
+            observer.subscribe(keys.PILOT_COMMAND, lambda m, _k: got.append(m.mode))
+            bridge.fault("estop", "e-stop (pilot): stop frame broadcast", severity="stop")
+            time.sleep(0.3)
+            walk = run_exo(*set_args(overrides), "pilot", "command", "--mode", "walk", "--speed", "0.8", timeout=60)
+            assert walk.returncode == 1, walk.stderr[-1000:]
+            lines = walk.stderr.strip().splitlines()
+            assert "walk refused: the e-stop is latched" in lines[-1] and "--mode stand" in lines[-1], lines
+            console = subprocess.run(exo_cmd(*set_args(overrides), "pilot", "console"), input="walk 0.8\nstop\n",
+                                     capture_output=True, text=True, timeout=60)
+            assert console.returncode == 0, console.stderr[-1000:]
+            assert console.stdout.count("refused: the e-stop is latched") == 2, console.stdout
+            release = run_exo(*set_args(overrides), "pilot", "command", "--mode", "stand", timeout=60)
+            assert release.returncode == 0, release.stderr[-1000:]
+            bridge.fault("estop", "e-stop released by a stand command", severity="stop", active=False)
+            time.sleep(0.3)
+            again = run_exo(*set_args(overrides), "pilot", "command", "--mode", "walk", "--speed", "0.8", timeout=60)
+            assert again.returncode == 0, again.stderr[-1000:]
+            assert wait_for(lambda: got == ["stand", "walk"], 5), got
+    finally:
+        router.terminate()
+        router.wait(15)

@@ -2,6 +2,7 @@
 processes, rates, and an exit code that says whether everything expected is running and not in fault."""
 
 import json
+import shlex
 import subprocess
 import time
 
@@ -26,14 +27,21 @@ def test_status_ranks_faults_by_severity_names_the_mode_and_fails_while_processe
             node.fault("setpoint_step_limited", "a later warning", severity="warning")
             command.put(mode="walk", speed_m_s=0.4)
             time.sleep(0.3)
-            proc = run_exo(*set_args(overrides), "status", "--window", "1", "--json", timeout=60)
+            proc = run_exo(*set_args(overrides), "status", "--window", "3", "--json", timeout=60)
             text = run_exo(*set_args(overrides), "status", "--window", "0.5", timeout=60)
+            # A reader that is gone before status writes (`| true`): a closed pipe ends it quietly.
+            piped = subprocess.run(shlex.join([*exo_cmd(*set_args(overrides)), "status", "--window", "0.5"])
+                                   + " | true", shell=True, capture_output=True, text=True, timeout=60)
         assert proc.returncode == 1, "only a router runs: the deployment's other processes are missing"
         status = json.loads(proc.stdout)
         assert "router" in status["alive"] and "bridge" in status["missing"] and not status["ok"]
         assert [f["code"] for f in status["faults"]] == ["estop", "test_fault", "setpoint_step_limited"]
         assert status["last_fault"]["code"] == "setpoint_step_limited"
         assert status["command"]["mode"] == "walk" and status["command"]["source"] == "tester"
+        # Ages from the moment status asked, not from after its 3 s rate window (issue 33); the
+        # command went out 0.3 s before status started, which itself starts in about a second.
+        assert status["command"]["age_s"] < 2.5, status["command"]
+        assert "Traceback" not in piped.stderr and "BrokenPipe" not in piped.stderr, piped.stderr[-2000:]
         assert status["rates_hz"].get(keys.health("router"), 0) > 0
         first, *rest = text.stdout.splitlines()
         assert text.returncode == 1 and first.startswith("mode: walk 0.40 m/s (from tester") and "NOT OK" in first

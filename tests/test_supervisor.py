@@ -1,13 +1,15 @@
 """`exo up` as users run it: real processes, real router, clean stop, restarts after a crash."""
 
+import json
 import os
 import re
 import signal
 import subprocess
 import time
 
+import pytest
 from conftest import exo_cmd, set_args, wait_for
-from helpers.continuity import jumps, stalls
+from helpers.continuity import LOAD_FAULTS, jumps, unexplained_load_faults
 from helpers.recording import series
 from helpers.sched import thread_policies
 from helpers.stderr_log import StderrLog
@@ -45,14 +47,17 @@ def test_up_sim_duration_exits_zero_and_leaves_no_process(overrides, tmp_path):
     )
     assert proc.returncode == 0, proc.stderr[-3000:]
     # A nominal run (the closed loop, walking from rest, a clean stop) is silent: a warning here would
-    # teach the team to ignore warnings (issue 20). One exception, told apart by the recording: the
-    # bridge step-limits after a stall of the control process (a machine busy with other tests), when
-    # the trajectory itself never jumped (tests/helpers/continuity.py).
+    # teach the team to ignore warnings (issue 20). One exception, told apart by the recording: what a
+    # loaded machine does to a loop whose processes could not run (late, stale or step-limited
+    # setpoints, a silent simulator), excused only where a process recorded the stall that explains
+    # it (issue 38), and the trajectory itself never jumped (tests/helpers/continuity.py).
     messages = [m for path in series(rec) for m in read_all(path)[0]]
     assert not jumps(messages, load_config(overrides=overrides, environ={}))
-    excused = "code=setpoint_step_limited" if stalls(messages) else None
+    unexplained = unexplained_load_faults(messages)
+    assert not unexplained, unexplained[:5]
+    excused = [f"code={code}" for code in LOAD_FAULTS]
     loud = [line for line in proc.stderr.splitlines()
-            if ("level=WARNING" in line or "level=ERROR" in line) and not (excused and excused in line)]
+            if ("level=WARNING" in line or "level=ERROR" in line) and not any(e in line for e in excused)]
     assert not loud, "\n".join(loud[:10])
     pids = started_pids(proc.stderr)
     assert pids and pids[0][0] == "router"
@@ -95,3 +100,34 @@ def test_killed_process_is_restarted(overrides):
     assert proc.returncode == 0
     time.sleep(0.2)
     assert [p for _n, p in started_pids(log) if pid_alive(p)] == []
+
+
+@pytest.mark.slow
+def test_a_crash_looping_process_stays_down_past_its_budget_and_exo_up_exits_1(overrides):
+    """Issue 35: a process that keeps failing was restarted forever (every 8 s, a traceback each
+    time). Past RESTART_BUDGET exits within RESTART_WINDOW_S it stays down: one error line, a `stop`
+    fault, `exo status` not ok (it is missing), and `exo up` exits 1 when it ends."""
+    from exo.supervisor import RESTART_BUDGET
+
+    proc = subprocess.Popen(exo_cmd(*set_args(overrides), "up", "--sim", "--no-record"), stderr=subprocess.PIPE,
+                            text=True)
+    reader = StderrLog(proc)
+    try:
+        reader.wait_for("all processes alive", timeout_s=120)
+        for n in range(RESTART_BUDGET + 1):  # the period service dies at once after every start
+            pid = [p for name, p in started_pids(reader.text) if name == "period"][-1]
+            os.kill(pid, signal.SIGKILL)
+            if n < RESTART_BUDGET:
+                reader.wait_for('event="process started" process=period ', count=n + 2, timeout_s=60)
+        reader.wait_for('event="process given up" process=period', timeout_s=30)
+        time.sleep(2.0)
+        assert reader.text.count('event="process started" process=period ') == RESTART_BUDGET + 1
+        status = subprocess.run(exo_cmd(*set_args(overrides), "status", "--window", "0.5", "--json"),
+                                capture_output=True, text=True, timeout=60)
+        got = json.loads(status.stdout)
+        assert status.returncode == 1 and "period" in got["missing"], got["missing"]
+        assert [f for f in got["faults"] if f["code"] == "process_given_up" and f["severity"] == "stop"]
+    finally:
+        proc.send_signal(signal.SIGINT)
+        proc.wait(timeout=60)
+    assert proc.returncode == 1, reader.text[-2000:]

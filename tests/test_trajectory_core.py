@@ -20,6 +20,7 @@ from shared.artifact import ModelLoadError, save_artifact
 from shared.config import load_config
 from shared.keys import ALL_JOINTS, JOINTS, LEGS
 from shared.messages import (
+    Fault,
     GaitPeriod,
     GaitPhase,
     JointSetpoint,
@@ -29,6 +30,7 @@ from shared.messages import (
     WalkCommand,
     encode,
 )
+from shared.pose import standing_rad
 
 MS = 1_000_000
 PERIOD = 1.2
@@ -401,17 +403,44 @@ def test_a_walk_goes_on_along_its_cycle_through_stalls_of_the_process():
     assert core.counters["fallbacks"] == 0, dict(core.model.safety.counters)
 
 
-def test_stand_right_after_an_estop_holds_where_the_joint_is(model_dir):
+def test_stand_right_after_an_estop_starts_where_the_joint_is(model_dir):
     """An e-stop drops what the joints were commanded at once, not at the next tick: a stand that
-    follows within one tick holds where each joint is measured (the bridge held them there)."""
+    follows within one tick starts its way to standing where each joint is measured (the bridge held
+    them there), at rest."""
     _, rig, key, _ = held_away(model_dir, ("right", "knee_flexion"), 10.0)
     rig.feed()
     rig.send(keys.PILOT_COMMAND, WalkCommand(**header(rig.t), mode="estop", speed_m_s=0.8))
+    t_release = rig.t
     rig.send(keys.PILOT_COMMAND, WalkCommand(**header(rig.t), mode="stand", speed_m_s=0.8))
-    for _ in range(3):
+    for _ in range(4):
         rig.step()
-    out = last_sent(rig, key)
-    assert out["mode"] == "hold" and out["position_rad"] == pytest.approx(rig.held_rad, abs=1e-9)
+    first = next(f for t, k, f in rig.outputs if k == key and t > t_release)
+    assert first["position_rad"] == pytest.approx(rig.held_rad, abs=1e-4) and abs(first["velocity_rad_s"]) < 1e-2
+    assert last_sent(rig, key)["position_rad"] == pytest.approx(rig.held_rad, abs=math.radians(0.05))
+
+
+def test_a_walk_during_an_estop_is_refused_and_the_release_holds_where_the_drives_were(model_dir):
+    """Issue 33: `estop`, then `walk` (the trajectory service tracked it while the bridge held the
+    drives), then the release: the release's holds latched its own last track setpoint, 15° from
+    where the drives were held. The latch is the bridge's rule (shared/estop.py): the walk is refused,
+    nothing streams, and the release holds each joint where it is measured."""
+    _, rig, key, _ = held_away(model_dir, ("right", "hip_flexion"), 15.0)
+    core = rig.core
+    rig.feed()
+    rig.send(keys.PILOT_COMMAND, WalkCommand(**header(rig.t), mode="estop"))
+    rig.send(keys.PILOT_COMMAND, WalkCommand(**header(rig.t), mode="walk", speed_m_s=0.8))
+    assert core.counters["estop_refused"] == 1 and core.mode == "estop"
+    for _ in range(200):  # a second of e-stop: nothing goes out, no cycle is planned
+        assert [k for k, _f in rig.step() if k.endswith("/setpoint") or k.startswith("exo/trajectory")] == []
+    rig.send(keys.PILOT_COMMAND, WalkCommand(**header(rig.t), mode="stand"))
+    for _ in range(40):  # the first 200 ms after the release: on the way to standing, gently
+        out = setpoints(rig.step())
+        if key in out:
+            assert abs(out[key]["position_rad"] - rig.held_rad) <= math.radians(0.5), out[key]
+    first = next(f for t, k, f in rig.outputs if k == key and t > rig.t - 40 * 5 * MS)
+    assert first["position_rad"] == pytest.approx(rig.held_rad, abs=1e-4) and abs(first["velocity_rad_s"]) < 1e-2
+    rig.send(keys.PILOT_COMMAND, WalkCommand(**header(rig.t), mode="walk", speed_m_s=0.8))
+    assert core.mode == "walk", "released: commands are taken again"
 
 
 def test_no_period_means_hold(model_dir):
@@ -563,6 +592,8 @@ def test_no_valid_estimate_for_too_long_holds_until_one_comes(model_dir):
     rig.feed()
     rig.step()
     rig.send(keys.PILOT_COMMAND, WalkCommand(**header(rig.t), mode="walk", speed_m_s=0.8))
+    rig.step()  # the clocks start from rest ...
+    rig.velocity = 1.0  # ... then the joints move (the pilot's own motion) without a valid estimate
     limit_steps = int(cfg.trajectory.unlocked_max_periods * PERIOD / 0.005)
     for _ in range(limit_steps + 2):
         out = setpoints(rig.step())
@@ -578,9 +609,50 @@ def test_no_valid_estimate_for_too_long_holds_until_one_comes(model_dir):
     assert all(f["mode"] == "track" for f in out.values()), "a valid estimate resumes walking"
 
 
-def test_stand_and_estop_from_walking_hold_where_the_setpoints_were(model_dir):
+def unlocked_hold(model_dir) -> tuple[TrajectoryCore, Rig]:
+    """A walk whose estimate never became valid while the joints moved: both legs hold (`unlocked`)."""
+    cfg = load_config(environ={})
+    core = TrajectoryCore(cfg, model_dir)
+    rig = Rig(core)
+    rig.valid = False
+    rig.start(mode="stand")
+    rig.feed()
+    rig.step()
+    rig.send(keys.PILOT_COMMAND, WalkCommand(**header(rig.t), mode="walk", speed_m_s=0.8))
+    rig.step()
+    rig.velocity = 1.0
+    for _ in range(int(cfg.trajectory.unlocked_max_periods * PERIOD / 0.005) + 2):
+        out = setpoints(rig.step())
+    assert all(f["mode"] == "hold" for f in out.values()) and all(lp.unlocked for lp in core.legs.values())
+    return core, rig
+
+
+def test_an_unlocked_hold_whose_joints_came_to_rest_walks_again_by_itself(model_dir):
+    """Issue 33: the hold stops the joints, and a standing leg gives the estimator nothing: the
+    old core held such a leg for good (a minute of holds on a crowded machine while `walk` was
+    reported). At rest, it starts again as from a walk command, within one cycle."""
+    core, rig = unlocked_hold(model_dir)
+    rig.velocity = 0.0  # the drives followed the hold
+    resumed_at = None
+    for i in range(int(PERIOD / 0.005)):
+        out = setpoints(rig.step())
+        if len(out) == 6 and all(f["mode"] == "track" for f in out.values()):
+            resumed_at = i
+            break
+    assert resumed_at is not None and resumed_at < 5, dict(core.counters)
+    assert core.counters["resumed_from_rest"] == 2
+
+
+def test_a_new_speed_lifts_an_unlocked_hold(model_dir):
+    """A walk command that only changes the speed is a walk command too (it did not lift the hold)."""
+    core, rig = unlocked_hold(model_dir)  # the joints still moving
+    rig.send(keys.PILOT_COMMAND, WalkCommand(**header(rig.t), mode="walk", speed_m_s=1.0))
+    assert not any(lp.unlocked for lp in core.legs.values())
+
+
+def test_hold_and_estop_from_walking_freeze_where_the_setpoints_were(model_dir):
     core, rig, last = walking(model_dir, 200)
-    rig.send(keys.PILOT_COMMAND, WalkCommand(**header(rig.t), mode="stand", speed_m_s=0.8))
+    rig.send(keys.PILOT_COMMAND, WalkCommand(**header(rig.t), mode="hold", speed_m_s=0.8))
     held = setpoints(rig.step())
     for key, f in held.items():  # the pose commanded last, not the measured one (which lags it): no step
         assert f["mode"] == "hold"
@@ -588,11 +660,50 @@ def test_stand_and_estop_from_walking_hold_where_the_setpoints_were(model_dir):
     rig.send(keys.PILOT_COMMAND, WalkCommand(**header(rig.t), mode="estop"))
     assert rig.step() == []
     rig.send(keys.PILOT_COMMAND, WalkCommand(**header(rig.t), mode="stand"))
-    out = setpoints(rig.step())  # released: a hold where each joint is measured now
+    out = setpoints(rig.step())  # released: on the way to standing, from where each joint is measured now
     for (leg, joint) in ALL_JOINTS:
         f = out[keys.joint_setpoint(leg, joint)]
-        assert f["mode"] == "hold"
-        assert f["position_rad"] == pytest.approx(target(core.limits[joint], rig.angle(joint, rig.phase[leg])))
+        measured = target(core.limits[joint], rig.angle(joint, rig.phase[leg] - 0.005 / PERIOD))
+        assert f["position_rad"] == pytest.approx(measured, abs=1e-4) and abs(f["velocity_rad_s"]) < 1e-2
+
+
+@pytest.mark.parametrize("speed", [0.4, 0.8, 1.2])
+def test_stand_from_walking_ends_standing_within_one_and_a_half_cycles(model_dir, speed):
+    """Issue 33: `stand` while walking froze the joints mid-gait (knee 11°, hip -9°, a leg possibly in
+    swing). Now both legs go to the upright standing pose (shared.pose) along one smooth path from
+    what they were commanded: no step, every setpoint within the position, velocity and acceleration
+    limits, standing (mode hold at the pose) within 1.5 cycles."""
+    cfg = load_config(environ={})
+    core = TrajectoryCore(cfg, model_dir)
+    rig = FollowingRig(core)
+    rig.start(speed=speed)
+    rig.feed()
+    for _ in range(300):  # 1.5 s of walking
+        rig.step()
+    assert core.counters["generated"] > 0
+    before = setpoints([(k, f) for _t, k, f in rig.outputs[-12:]])
+    assert all(f["mode"] == "track" for f in before.values())
+    t_stand = rig.t
+    rig.send(keys.PILOT_COMMAND, WalkCommand(**header(rig.t), mode="stand", speed_m_s=speed))
+    last = {k: (f["position_rad"], f["velocity_rad_s"]) for k, f in before.items()}
+    standing_at = None
+    for _ in range(int(1.5 * PERIOD / 0.005) + 2):
+        out = setpoints(rig.step())
+        for k, f in out.items():
+            lim = core.limits[f["joint"]]
+            assert lim.position_min <= f["position_rad"] <= lim.position_max and abs(f["velocity_rad_s"]) <= \
+                lim.velocity_max, (k, f)
+            p0, v0 = last[k]
+            assert abs(f["position_rad"] - p0) <= lim.velocity_max * 0.005 + 1e-9, (k, f, p0)  # no step
+            assert abs(f["velocity_rad_s"] - v0) <= lim.acceleration_max * 0.005 * 1.05 + 1e-6, (k, f, v0)
+            last[k] = (f["position_rad"], f["velocity_rad_s"])
+        if out and all(f["mode"] == "hold" for f in out.values()) and standing_at is None:
+            standing_at = rig.t
+    assert standing_at is not None and standing_at - t_stand <= 1.5 * PERIOD * 1e9, dict(core.counters)
+    for f in setpoints(rig.step()).values():
+        assert f["mode"] == "hold" and f["velocity_rad_s"] == 0.0
+        assert f["position_rad"] == pytest.approx(target(core.limits[f["joint"]], standing_rad(f["joint"])))
+    assert core.counters["clamped"] == 0
 
 
 def test_a_moving_leg_without_a_valid_estimate_holds_instead_of_guessing_its_phase(model_dir):
@@ -890,3 +1001,35 @@ def test_a_non_finite_sample_voids_the_cycle():
     assert tally.means(1.2) == pytest.approx((0.3, 0.3))
     tally.add(301 * 5 * MS, float("nan"), 0.3)
     assert tally.means(1.2) is None
+
+
+def test_a_leg_held_while_walking_raises_a_fault_and_clears_it_when_it_tracks(model_dir):
+    """Issue 33: a hold against the pilot's `walk` longer than `trajectory.held_fault_s` is never
+    silent: one `held_against_mode` fault per leg (what, since when, why), cleared on tracking."""
+    _core, rig = unlocked_hold(model_dir)  # ~4.4 s of walking without a valid estimate, the joints moving
+    for _ in range(int(1.2 / 0.005)):  # held longer than held_fault_s (1 s)
+        rig.step()
+    raised = [(t, f) for t, k, f in rig.outputs if k == keys.FAULT and f["active"]]
+    assert sorted(f["leg"] for _t, f in raised) == ["left", "right"], raised
+    for _t, f in raised:
+        assert f["code"] == "held_against_mode" and f["service"] == "trajectory" and f["severity"] == "hold"
+        assert "while walking: no valid phase estimate while the joints move" in f["message"], f["message"]
+    rig.valid = True
+    for _ in range(5):
+        rig.step()
+    cleared = [f for _t, k, f in rig.outputs if k == keys.FAULT and not f["active"]]
+    assert sorted(f["leg"] for f in cleared) == ["left", "right"] and "tracking again" in cleared[0]["message"]
+    Fault(**header(rig.t), **cleared[0])  # a valid message
+
+
+def test_standing_or_a_short_hold_raises_no_held_fault(model_dir):
+    core, rig, _ = walking(model_dir, 100)
+    for _ in range(int(0.5 / 0.005)):  # half a second without phases: holds, shorter than held_fault_s
+        rig.step(phases=False)
+    for _ in range(100):
+        rig.step()
+    rig.send(keys.PILOT_COMMAND, WalkCommand(**header(rig.t), mode="stand", speed_m_s=0.8))
+    for _ in range(400):
+        rig.step()
+    assert not [f for _t, k, f in rig.outputs if k == keys.FAULT], core.counters
+

@@ -12,7 +12,6 @@ from dataclasses import dataclass, field
 import can
 
 from bridge_can import protocol
-from bridge_can.calibration import REFERENCE_POSE_DEG
 from bridge_can.protocol import FrameError, FrameKind
 from bridge_can.sim.faults import FaultInjector, FaultSpec
 from bridge_can.sim.motion import ReplayMotion, TrackMotion
@@ -22,6 +21,7 @@ from shared.config import Config, JointLimits
 from shared.keys import JointName, Leg
 from shared.messages import STATUS_HOLDING
 from shared.node import Node
+from shared.pose import REFERENCE_POSE_DEG
 
 HEARTBEAT_HZ = 20.0
 PHASE_HZ = 100.0

@@ -26,7 +26,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("pilot", help="announce the pilot's walk command or profile; show the pilot")
     actions = p.add_subparsers(dest="pilot_action", metavar="ACTION", required=True)
     c = actions.add_parser("command", help="publish a walk command on exo/pilot/command")
-    c.add_argument("--mode", required=True, choices=["stand", "walk", "stop", "estop"])
+    c.add_argument("--mode", required=True, choices=["stand", "walk", "stop", "hold", "estop"],
+                   help="stand/stop: to the upright standing pose; hold: freeze where commanded; estop: latched stop")
     c.add_argument("--speed", type=float, default=None, help="m/s, 0..3 (default: pilot.speed_m_s)")
     c.add_argument("--wait", type=float, default=MATCH_TIMEOUT_S, help="seconds to wait for a subscriber")
     c.set_defaults(func=run_command)
@@ -39,8 +40,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     f.set_defaults(func=run_profile)
     s = actions.add_parser("show", help="what the running loop was last given, and the saved profile")
     s.set_defaults(func=run_show)
-    k = actions.add_parser("console", help="keep a session open: type walk [SPEED] | stand | stop | estop (or"
-                                           " w/s/x/e), one per line; the message leaves at once")
+    k = actions.add_parser("console", help="keep a session open: type walk [SPEED] | stand | stop | hold | estop"
+                                           " (or w/s/x/h/e), one per line; the message leaves at once")
     k.set_defaults(func=run_console)
 
 
@@ -75,9 +76,27 @@ def connect(cfg, name: str):
         raise NoRouterError(f"no Zenoh router at {where} (is `exo up` running?)") from exc
 
 
+class EstopLatchedError(RuntimeError):
+    """A command other than the release while the e-stop is latched (shared/estop.py)."""
+
+
+def estop_refusal(session, mode: str) -> str | None:
+    """The line that refuses `mode` while the router remembers the bridge's e-stop active; None: send."""
+    from exo.bus_memory import remembered_faults
+    from shared.estop import RELEASE, latched_fault, refusal
+
+    if mode in ("estop", RELEASE):
+        return None  # a stop is always sent; the release is what a latch waits for
+    return refusal(mode, latched_fault(remembered_faults(session)))
+
+
 def publish_once(cfg, key: str, fields: dict, wait_s: float) -> bool:
-    """Publish one message on `key`; True when a subscriber was matched before sending."""
+    """Publish one message on `key`; True when a subscriber was matched before sending. A walk
+    command while the e-stop is latched is not sent (EstopLatchedError)."""
     with connect(cfg, "pilot") as node:
+        refused = estop_refusal(node.session, fields["mode"]) if key.endswith("/command") else None
+        if refused:
+            raise EstopLatchedError(refused)
         pub = node.publisher(key)
         matched = pub.wait_matched(wait_s)
         if not matched:
@@ -109,6 +128,9 @@ def run_command(args: argparse.Namespace) -> int:
     except NoRouterError as exc:
         told = "; the bridge got the e-stop on its line, the other services did not" if line else ""
         print(f"exo pilot: {exc}{told}", file=sys.stderr)
+        return 1
+    except EstopLatchedError as exc:
+        print(f"exo pilot: {exc}", file=sys.stderr)
         return 1
     print(f"published {keys.PILOT_COMMAND}: mode={fields['mode']} speed_m_s={fields['speed_m_s']}"
           + ("" if matched else " (no subscriber was listening)")
@@ -213,7 +235,7 @@ def _show_calibration(cfg) -> int:
     return 0
 
 
-CONSOLE_WORDS = {"w": "walk", "s": "stand", "x": "stop", "e": "estop"}
+CONSOLE_WORDS = {"w": "walk", "s": "stand", "x": "stop", "h": "hold", "e": "estop"}
 
 
 def parse_console_line(line: str, default_speed: float) -> dict | None:
@@ -226,7 +248,7 @@ def parse_console_line(line: str, default_speed: float) -> dict | None:
     mode = CONSOLE_WORDS.get(words[0].lower(), words[0].lower())
     speed = default_speed
     if len(words) > 2 or (len(words) == 2 and mode != "walk"):
-        raise PilotInputError(f"expected walk [SPEED] | stand | stop | estop, got {line.strip()!r}")
+        raise PilotInputError(f"expected walk [SPEED] | stand | stop | hold | estop, got {line.strip()!r}")
     if len(words) == 2:
         try:
             speed = float(words[1])
@@ -253,7 +275,8 @@ def run_console(args: argparse.Namespace) -> int:
         if not pub.wait_matched(MATCH_TIMEOUT_S):
             print("exo pilot console: no subscriber on exo/pilot/command yet; commands are sent anyway",
                   file=sys.stderr)
-        print("pilot console: walk [SPEED] | stand | stop | estop (w/s/x/e), one per line; Ctrl-D ends", flush=True)
+        print("pilot console: walk [SPEED] | stand | stop | hold | estop (w/s/x/h/e), one per line; Ctrl-D ends",
+              flush=True)
         try:
             for line in sys.stdin:
                 try:
@@ -265,6 +288,10 @@ def run_console(args: argparse.Namespace) -> int:
                     continue
                 if fields["mode"] == "estop":
                     _estop_line(cfg)  # also on the line: it stops even when the router does not answer
+                refused = estop_refusal(node.session, fields["mode"])
+                if refused:
+                    print(f"  {refused}", flush=True)
+                    continue
                 pub.put(**fields)
                 speed = fields["speed_m_s"] if fields["mode"] == "walk" else speed
                 print(f"  sent {fields['mode']}" + (f" {fields['speed_m_s']:.2f} m/s" if fields["mode"] == "walk"

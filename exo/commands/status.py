@@ -1,8 +1,9 @@
 """`exo status`: the pilot's mode and the e-stop latch first, then the faults by severity, which
 processes are alive, message rates per key and health counters.
 
-Exit code 0 when every expected process is alive and none is in `fault` (an e-stop latch is the
-bridge in `fault`); 1 otherwise, or when no router answers. Expected: what the supervisor (`exo up`)
+Exit code 0 when every expected process is alive, none is in `fault` (an e-stop latch is the
+bridge in `fault`) and no leg is held while the pilot walks (`held_against_mode`, named in the first
+line: what holds, since when, why); 1 otherwise, or when no router answers. Expected: what the supervisor (`exo up`)
 says it runs, else the deployment's processes (systemd). Scripts and health checks can use it.
 """
 
@@ -52,12 +53,10 @@ def collect(cfg, window_s: float) -> dict:
     session = open_session(cfg.zenoh, connect_timeout_ms=TOOL_CONNECT_TIMEOUT_MS, security=cfg.security,
                            role="status")
     try:
-        sub = session.declare_subscriber(keys.EVERYTHING, on_sample)
-        alive = sorted(str(r.ok.key_expr).rsplit("/", 1)[-1]
-                       for r in session.liveliness().get(keys.ALL_ALIVE, timeout=1.0) if r.ok)
-        time.sleep(window_s)
-        sub.undeclare()
-        faults = [_fault_dict(f) for f in remembered_faults(session)]
+        # What the router remembers first, every age against this one instant (the moment asked):
+        # taken after the rate window, the ages ran seconds high on a loaded machine.
+        as_of_ns = time.monotonic_ns()
+        faults = [_fault_dict(f, as_of_ns) for f in remembered_faults(session)]
         command = None
         for reply in session.get(keys.PILOT_COMMAND, timeout=1.0):
             if reply.ok is not None:
@@ -66,7 +65,12 @@ def collect(cfg, window_s: float) -> dict:
                 except PayloadError:
                     continue
                 command = {"mode": c.mode, "speed_m_s": c.speed_m_s, "source": c.source,
-                           "age_s": round((time.monotonic_ns() - c.stamp_ns) / 1e9, 1)}
+                           "age_s": _age_s(c.stamp_ns, as_of_ns)}
+        sub = session.declare_subscriber(keys.EVERYTHING, on_sample)
+        alive = sorted(str(r.ok.key_expr).rsplit("/", 1)[-1]
+                       for r in session.liveliness().get(keys.ALL_ALIVE, timeout=1.0) if r.ok)
+        time.sleep(window_s)
+        sub.undeclare()
     finally:
         session.close()
     rates = {k: round(n / window_s, 1) for k, n in sorted(counts.items())}
@@ -78,7 +82,9 @@ def collect(cfg, window_s: float) -> dict:
     status["expected"] = _expected(health)
     status["missing"] = [n for n in status["expected"] if n not in alive]
     status["in_fault"] = sorted(n for n, h in health.items() if h["state"] == "fault")
-    status["ok"] = not status["missing"] and not status["in_fault"]
+    # A leg held while the pilot walks (the trajectory's `held_against_mode`): the loop is not ok.
+    status["held"] = [f for f in faults if f["active"] and f["code"] == "held_against_mode"]
+    status["ok"] = not status["missing"] and not status["in_fault"] and not status["held"]
     status["live"] = _live(cfg, health)
     return status
 
@@ -94,9 +100,13 @@ def _live(cfg, health: dict[str, dict]) -> dict | None:
             "allow_commands": bool(c.get("allow_commands"))}
 
 
-def _fault_dict(f) -> dict:
+def _age_s(stamp_ns: int, as_of_ns: int) -> float:
+    return round(max(as_of_ns - stamp_ns, 0) / 1e9, 1)
+
+
+def _fault_dict(f, as_of_ns: int) -> dict:
     return {"service": f.service, "code": f.code, "severity": f.severity, "message": f.message, "active": f.active,
-            "leg": f.leg, "joint": f.joint, "age_s": round((time.monotonic_ns() - f.stamp_ns) / 1e9, 1)}
+            "leg": f.leg, "joint": f.joint, "age_s": _age_s(f.stamp_ns, as_of_ns)}
 
 
 def _expected(health: dict[str, dict]) -> list[str]:
@@ -114,7 +124,8 @@ def headline(status: dict) -> str:
              None: "e-stop: unknown (no bridge health)"}[status["estop_latched"]]
     verdict = "ok" if status["ok"] else "NOT OK: " + "; ".join(
         ([f"missing {', '.join(status['missing'])}"] if status["missing"] else [])
-        + ([f"in fault {', '.join(status['in_fault'])}"] if status["in_fault"] else []))
+        + ([f"in fault {', '.join(status['in_fault'])}"] if status["in_fault"] else [])
+        + [f"{f['message']} (since {f['age_s']} s ago)" for f in status.get("held", [])])
     return f"{mode} · {latch} · {verdict}"
 
 

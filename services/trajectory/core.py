@@ -5,8 +5,13 @@ new cycle, the speed / profile / period changes, walking resumes), inside `handl
 only evaluates splines. Every change cross-fades from what was being commanded to the new curve over
 `trajectory.blend_s` (smoothstep weight, its derivative enters the velocity), so nothing jumps.
 
-Modes: `walk` tracks; `stand` / `stop` hold the pose latched when the hold began (what the joint was
-commanded then, no step; see Freshness; mode "hold", velocity 0); `estop` streams nothing (the bridge holds).
+Modes: `walk` tracks; `stand` / `stop` bring both legs to the upright standing pose (`shared.pose`)
+along one smooth path from what each joint was commanded (services/trajectory/standing.py: within the
+velocity and acceleration limits, at most 1.5 cycles from walking), then hold there; `hold` freezes
+the pose latched when the hold began (what the joint was commanded then, no step; see Freshness;
+setpoint mode "hold", velocity 0); `estop` streams nothing (the bridge holds)
+and latches as the bridge does (shared/estop.py): until a `stand` releases it every other command is
+refused (`estop_refused`), and the release holds where the drives were held.
 Freshness: a joint whose newest state is older than `trajectory.stale_after_ms` gets no setpoint at all
 (we no longer know where it is); a leg whose phase messages are stale, or no period yet, holds. Each case
 is counted. A stream that paused on stale states resumes from its last setpoint while the bridge
@@ -38,7 +43,8 @@ walks out of step, and never jumps. Inside the deadband it runs free. This is wh
 (joints that follow the setpoints) stable: the joints lag the setpoints, so the estimate of the joints
 lags the clock; a clock pulled fully onto that estimate would slow down cycle after cycle. A leg whose
 estimate has not been valid for `trajectory.unlocked_max_periods` periods since the walk began (or since
-it was last valid) holds until it is valid again or the next walk command.
+it was last valid) holds until it is valid again, the next walk command (a new speed too), or its
+joints are at rest (the hold stopped them): then it starts again as from a walk command.
 """
 
 from __future__ import annotations
@@ -51,15 +57,19 @@ from typing import Any
 
 import numpy as np
 
+from services.trajectory import standing
 from services.trajectory.generator import OFFSET_MAX, TrajectoryModel, history_offset
 from services.trajectory.net import make_inputs
 from services.trajectory.safety import target
 from services.trajectory.spline import PeriodicSpline
+from services.trajectory.standing import Start, ToStand
 from shared import keys
 from shared.artifact import ModelLoadError
 from shared.config import Config
+from shared.estop import EstopLatch
 from shared.keys import ALL_JOINTS, JOINTS, LEGS, JointName, Leg
 from shared.messages import GaitPeriod, GaitPhase, JointState, Message, PilotProfile, WalkCommand
+from shared.pose import standing_rad
 from shared.service import Output
 
 PERIOD_CHANGE = 0.02  # relative period change that regenerates (the safety check depends on it)
@@ -70,6 +80,8 @@ MIN_CYCLE_COVERAGE = 0.8  # share of a cycle its samples must cover for its mean
 # Later cycles refine the first offset by at most this: a pilot (or encoder) beyond a joint limit the
 # setpoints are held at would otherwise wind the offset up, cycle after cycle, to OFFSET_MAX.
 REFINE_MAX = math.radians(3.0)
+STANDING_MODES = ("stand", "stop")  # go to the standing pose; `hold` freezes where commanded
+HELD_FAULT = "held_against_mode"  # a leg held while the pilot's mode is walk (trajectory.held_fault_s)
 
 
 class Flat:
@@ -173,6 +185,7 @@ class JointTrack:
     hold_rad: float | None = None  # latched hold position
     last_rad: float | None = None  # the last setpoint sent (track or hold) and when: a hold, or a stream that
     last_ns: int = 0  # paused on stale states, continues from it while the bridge holds the joint to it
+    last_vel: float = 0.0  # the last setpoint's velocity (a stand from walking starts with it)
     state: JointState | None = None
     state_t_ns: int = 0
     fallback: bool = False
@@ -197,6 +210,8 @@ class LegPhase:
     valid_ns: int | None = None  # last valid estimate while walking, or the clock's start
     unlocked: bool = False  # no valid estimate for too long: hold until one comes (or a walk command)
     gait_anchor: bool = False  # until the clock wraps, cycles anchor to the gait, not the pose (see _generate)
+    held_since_ns: int | None = None  # held (no track setpoint) while the mode is walk, since ...
+    held_reported: bool = False  # ... and `held_against_mode` raised for it
 
     def due_ns(self) -> float:
         return self.slot_ns + self.lock_ns
@@ -225,11 +240,13 @@ class TrajectoryCore:
         tc = cfg.trajectory
         self.deadband, self.correction_per_s = tc.phase_deadband, tc.phase_correction_per_s
         self.unlocked_max_periods = tc.unlocked_max_periods
+        self.held_fault_ns = int(tc.held_fault_s * 1e9)
         self.limits = {j: cfg.limits(j) for j in JOINTS}
         p = cfg.pilot
         self.profile = (p.age_years, p.sex, p.height_m, p.mass_kg)
         self.mode = p.mode
         self.speed = p.speed_m_s
+        self.estop = EstopLatch()
         self.period: GaitPeriod | None = None
         self.legs: dict[Leg, LegPhase] = {leg: LegPhase() for leg in LEGS}
         self.tracks: dict[tuple[Leg, JointName], JointTrack] = {lj: JointTrack() for lj in ALL_JOINTS}
@@ -257,7 +274,18 @@ class TrajectoryCore:
                 for track in self.tracks.values():  # another pilot: the last one's offsets are not theirs
                     track.forget_offset()
                 self._mark_dirty(gait_anchor=True)
-        elif isinstance(msg, WalkCommand) and (msg.mode != self.mode or msg.speed_m_s != self.speed):
+        elif isinstance(msg, WalkCommand):
+            self._on_command(msg, t_ns)
+        return []
+
+    def _on_command(self, msg: WalkCommand, t_ns: int) -> None:
+        # The loop's one latch rule (shared/estop.py), as the bridge applies it: a walk accepted while
+        # the drives are e-stopped would be tracked, and the release would start from its setpoints,
+        # not from where the drives were held (a 15° move on release, issue 33).
+        if self.estop.on_command(msg.mode) == "refused":
+            self.counters["estop_refused"] += 1
+            return
+        if msg.mode != self.mode or msg.speed_m_s != self.speed:
             self.counters[f"mode:{msg.mode}"] += msg.mode != self.mode
             if msg.mode != self.mode:
                 for leg in self.legs.values():  # a new walk starts new clocks (and lifts an unlocked hold)
@@ -266,10 +294,39 @@ class TrajectoryCore:
                     for track in self.tracks.values():  # (and what they were commanded: the bridge holds)
                         track.forget_offset()
                         track.reference, track.hold_rad, track.last_rad = None, None, None
+            elif msg.mode == "walk":
+                for leg in self.legs.values():  # a new speed is a walk command too: it lifts an unlocked hold
+                    if leg.unlocked:
+                        leg.valid_ns, leg.unlocked = None, False
             speed_change = msg.mode == self.mode
+            was = self.mode
             self.mode, self.speed = msg.mode, msg.speed_m_s
             self._mark_dirty(gait_anchor=speed_change)
-        return []
+            if self.mode in STANDING_MODES and was != self.mode and was not in STANDING_MODES:
+                self._go_standing(t_ns, from_walking=was == "walk")
+
+    def _go_standing(self, t_ns: int, from_walking: bool) -> None:
+        """Every joint whose state is fresh goes to the standing pose (services/trajectory/standing.py)
+        from what it is commanded: from walking, the last setpoint and its velocity; from a hold or
+        the release of an e-stop, where it is held, at rest."""
+        starts: dict[tuple[Leg, JointName], Start] = {}
+        for (leg, joint), track in self.tracks.items():
+            if track.state is None or t_ns - track.state_t_ns > self.stale_ns:
+                continue
+            self._expire_command(track, t_ns)
+            if from_walking and track.last_rad is not None:
+                position, velocity = track.last_rad, track.last_vel
+            else:
+                position, velocity = track.hold_rad if track.hold_rad is not None else self._commanded(track, t_ns), 0.0
+            lim = self.limits[joint]
+            starts[(leg, joint)] = Start(position, velocity, target(lim, standing_rad(joint)), lim)
+        period = self.period.period_s if self.period is not None else self.cfg.phase.default_period_s
+        for lj, start in starts.items():
+            track = self.tracks[lj]
+            duration = standing.duration_s(start, period, from_walking)
+            track.reference, track.hold_rad = ToStand(start, t_ns, duration), None
+            track.tally.reset()
+        self.counters["to_standing"] += bool(starts)
 
     def _mark_dirty(self, gait_anchor: bool = False) -> None:
         for leg in self.legs.values():
@@ -371,7 +428,14 @@ class TrajectoryCore:
         if estimate is not None:
             lp.valid_ns, lp.unlocked = t_ns, False
         if lp.unlocked:
-            return None
+            # The hold made the joints stop, and a standing leg gives the estimator nothing: waiting
+            # for a valid estimate there held the leg for good (issue 33: a minute of holds on a
+            # crowded machine, `walk` reported). A leg at rest starts walking again as from a walk
+            # command; one that moves without a valid estimate (the pilot's own motion) still holds.
+            if not self._at_rest(leg, t_ns):
+                return None
+            self.counters["resumed_from_rest"] += 1
+            lp.unlocked = False
         if lp.clock is None:
             if estimate is None and not self._at_rest(leg, t_ns):
                 self.counters["hold:moving_without_phase"] += 1  # a moving leg's phase is not ours to guess
@@ -503,7 +567,7 @@ class TrajectoryCore:
             self.counters["estop_ticks"] += 1
             for track in self.tracks.values():
                 track.reference, track.hold_rad, track.last_rad = None, None, None
-            return []
+            return [o for leg in LEGS for o in self._held_check(leg, [], t_ns)]  # clears a held fault
         out = []
         for leg, lp in self.legs.items():
             if t_ns >= lp.due_ns() + self.control_ns / 2:  # no phase sample reached this slot
@@ -521,7 +585,46 @@ class TrajectoryCore:
             if sp is not None:
                 out.append((keys.joint_setpoint(leg, joint), sp))
         self.counters["setpoints"] += len(out)
-        return out
+        return out + self._held_check(leg, out, t_ns)
+
+    def _held_check(self, leg: Leg, out: list[Output], t_ns: int) -> list[Output]:
+        """A leg held while the pilot's mode is `walk` for longer than `trajectory.held_fault_s`
+        raises `held_against_mode` (what holds, since when, why), cleared once it tracks again or
+        the mode changes: a lock-up is never silent (issue 33)."""
+        lp = self.legs[leg]
+        tracking = any(f["mode"] == "track" for _k, f in out)
+        if self.mode != "walk" or tracking:
+            lp.held_since_ns = None
+            if not lp.held_reported:
+                return []
+            lp.held_reported = False
+            why = "tracking again" if tracking else f"mode {self.mode}"
+            return [self._fault(leg, f"{leg} leg no longer held against walk ({why})", active=False)]
+        if lp.held_since_ns is None:
+            lp.held_since_ns = t_ns
+        if lp.held_reported or t_ns - lp.held_since_ns < self.held_fault_ns:
+            return []
+        lp.held_reported = True
+        self.counters["held_against_mode"] += 1
+        held_s = (t_ns - lp.held_since_ns) / 1e9
+        return [self._fault(leg, f"{leg} leg held for {held_s:.1f} s while walking: {self._why_held(leg, t_ns)}")]
+
+    def _why_held(self, leg: Leg, t_ns: int) -> str:
+        lp = self.legs[leg]
+        if self.period is None:
+            return "no gait period yet"
+        if lp.msg is None or t_ns - lp.t_ns > self.stale_ns:
+            return "phase estimates stale (the phase service is late or gone)"
+        if any(t.state is None or t_ns - t.state_t_ns > self.stale_ns for (lg, _j), t in self.tracks.items()
+               if lg == leg):
+            return "joint states stale (the bridge or the PCBs are late)"
+        if lp.unlocked or lp.clock is None:
+            return "no valid phase estimate while the joints move"
+        return "waiting for a new cycle"
+
+    def _fault(self, leg: Leg, message: str, active: bool = True) -> Output:
+        return (keys.FAULT, {"service": self.name, "code": HELD_FAULT, "severity": "hold", "message": message,
+                             "active": active, "leg": leg, "joint": None})
 
     def _setpoint(self, leg: Leg, joint: JointName, track: JointTrack, t_ns: int) -> dict | None:
         if track.state is None or t_ns - track.state_t_ns > self.stale_ns:
@@ -532,6 +635,11 @@ class TrajectoryCore:
             track.tally.reset()
             return None
         self._expire_command(track, t_ns)
+        if self.mode in STANDING_MODES and isinstance(track.reference, ToStand):
+            if not track.reference.done(t_ns):
+                pos, vel = track.reference.at(0.0, t_ns)
+                return self._sent(track, t_ns, self._fields(leg, joint, pos, vel, "track"))
+            track.hold_rad, track.reference = track.reference.target, None  # standing: hold there
         phase = self._phase_now(leg, t_ns) if self.mode == "walk" else None
         if self.mode == "walk" and phase is None:
             self.counters["hold:no_period" if self.period is None else "hold:stale_phase"] += 1
@@ -551,7 +659,7 @@ class TrajectoryCore:
 
     @staticmethod
     def _sent(track: JointTrack, t_ns: int, fields: dict) -> dict:
-        track.last_rad, track.last_ns = fields["position_rad"], t_ns
+        track.last_rad, track.last_vel, track.last_ns = fields["position_rad"], fields["velocity_rad_s"], t_ns
         return fields
 
     def _commanded(self, track: JointTrack, t_ns: int) -> float:

@@ -9,7 +9,7 @@ models' own convention:
 
     .venv/bin/python -m shared.gaitdata.static_pose     # per person and leg, then mean and SD
 
-Its output is the source of `bridge_can.calibration.REFERENCE_POSE_DEG` (docs/calibration.md).
+Its output is the source of `shared.pose.REFERENCE_POSE_DEG` (docs/calibration.md).
 """
 
 from __future__ import annotations

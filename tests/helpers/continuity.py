@@ -132,3 +132,26 @@ def unexplained_timeouts(messages: list[Any], cfg: Config, wall_offset_ns: int |
         if not paused and fresh:
             found.append(f)
     return found
+
+
+# Faults a loaded machine raises when a process cannot run in time: late setpoints (stale, step-limited
+# after a gap, timed out) and silent PCBs (the simulator's own stall).
+LOAD_FAULTS = ("setpoint_stale", "setpoint_step_limited", "setpoint_timeout", "pcb_silent")
+
+
+def unexplained_load_faults(messages: list[Any], before_s: float = 0.25, after_s: float = 0.05) -> list[dict]:
+    """The LOAD_FAULTS raised where no process reported a stall from `before_s` before the fault to
+    `after_s` after it: what the recording itself does not excuse (issue 38: a stall explains a late
+    setpoint, a wider margin does not)."""
+    windows = stall_windows(messages)
+    found = []
+    for m in messages:
+        if m.key != "exo/fault":
+            continue
+        f = json.loads(m.data)
+        if f["code"] not in LOAD_FAULTS or not f["active"]:
+            continue
+        start, end = f["stamp_ns"] - before_s * 1e9, f["stamp_ns"] + after_s * 1e9
+        if not any(a < end and b > start for a, b in windows):
+            found.append(f)
+    return found
