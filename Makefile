@@ -24,7 +24,7 @@ run: $(STAMP)
 
 test: $(STAMP)
 	$(VENV)/bin/ruff check .
-	$(PY) -m pytest -q -rs
+	$(PY) -m pytest -q -rs --durations=20
 
 # The SocketCAN suite (tests/hil) on vcan0 natively, else in a user-mode Linux guest (docs/hil.md).
 # Not part of `test` until it passes reliably in the one-CPU guest of this machine.

@@ -49,3 +49,28 @@ def test_status_ranks_faults_by_severity_names_the_mode_and_fails_while_processe
     finally:
         router.terminate()
         assert router.wait(15) == 0
+
+
+def test_status_names_a_leg_held_against_the_pilots_walk_in_its_first_line(overrides, cfg):
+    """Issue 33: a loop that holds while the pilot walks is not ok, and the first line says what
+    holds, since when and why (the trajectory service's `held_against_mode` fault)."""
+    router = subprocess.Popen(exo_cmd(*set_args(overrides), "router", "--duration", "60"))
+    try:
+        with Node("trajectory", cfg) as node:
+            command = node.publisher(keys.PILOT_COMMAND)
+            assert command.wait_matched(10)
+            command.put(mode="walk", speed_m_s=0.8)
+            node.fault("held_against_mode", "left leg held for 1.0 s while walking: phase estimates stale",
+                       severity="hold", leg="left")
+            time.sleep(0.3)
+            held = run_exo(*set_args(overrides), "status", "--window", "0.5", timeout=60)
+            node.fault("held_against_mode", "left leg no longer held against walk (tracking again)",
+                       severity="hold", leg="left", active=False)
+            time.sleep(0.3)
+            cleared = run_exo(*set_args(overrides), "status", "--window", "0.5", "--json", timeout=60)
+        first = held.stdout.splitlines()[0]
+        assert held.returncode == 1 and "left leg held for 1.0 s while walking: phase estimates stale" in first, first
+        assert json.loads(cleared.stdout)["held"] == []
+    finally:
+        router.terminate()
+        assert router.wait(15) == 0
