@@ -48,11 +48,11 @@ class Kit:
     home: Path  # $HOME of the children: caches (matplotlib's) are made once, never in a case folder
 
 
-def _write_recording(path: Path, messages: int) -> None:
+def _write_recording(path: Path, messages: int, chunk_size: int = 1 << 20) -> None:
     from mcap.writer import CompressionType, Writer
 
     with open(path, "wb") as f:
-        writer = Writer(f, compression=CompressionType.NONE, chunk_size=1 << 20)
+        writer = Writer(f, compression=CompressionType.NONE, chunk_size=chunk_size)
         writer.start(profile="", library="test_boundary")
         channel = writer.register_channel("exo/phase/left", "json", 0)
         for i in range(messages):
@@ -394,6 +394,20 @@ def test_replay_and_report_tell_no_mcap_from_no_messages(kit: Kit, tmp_path: Pat
         done = subprocess.run(exo_cmd(*argv), capture_output=True, text=True, timeout=60)
         assert done.returncode == 2 and "no readable message" in done.stderr, done.stderr
     assert not (tmp_path / "r").exists()
+
+
+def test_report_on_a_truncated_recording_reports_what_it_read_and_exits_2(kit: Kit, tmp_path: Path):
+    """Issue 35: a truncated file is reported up to its last readable chunk, with one line in the
+    terminal and the user error's exit status (it exited 0, saying nothing)."""
+    whole = tmp_path / "chunks.mcap"
+    _write_recording(whole, 200, chunk_size=2048)  # several chunks: the first ones survive the cut
+    data = whole.read_bytes()
+    cut = _bytes(tmp_path / "cut.mcap", data[: len(data) * 3 // 4])
+    done = subprocess.run(exo_cmd("report", str(cut), "--out", str(tmp_path / "r")), capture_output=True, text=True,
+                          timeout=120)
+    lines = [line for line in done.stderr.splitlines() if line.startswith("exo report:")]
+    assert done.returncode == 2 and len(lines) == 1 and "truncated" in lines[0], done.stderr[-2000:]
+    assert (tmp_path / "r" / "index.html").exists()
 
 
 def test_report_on_a_good_recording_still_works(kit: Kit, tmp_path: Path):

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import sys
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -26,12 +27,20 @@ def run(args: argparse.Namespace) -> int:
     from recorder.report import report  # matplotlib: only once the input is known to be good
 
     summary = report(files, args.out)
+    runs = summary.get("runs", [summary])
     if args.json:
         print(json.dumps(summary, indent=2))
-        return 0
-    for run in summary.get("runs", [summary]):
-        print(f"{run['index']}: {len(run['files'])} file(s), {run['messages']} messages, {run['duration_s']:.1f} s, "
-              f"{len(run['plots'])} plots")
-    if "runs" in summary:
-        print(f"{summary['index']}: index of {len(summary['runs'])} runs (files of different runs are never merged)")
+    else:
+        for run in runs:
+            print(f"{run['index']}: {len(run['files'])} file(s), {run['messages']} messages, {run['duration_s']:.1f} s,"
+                  f" {len(run['plots'])} plots")
+        if "runs" in summary:
+            print(f"{summary['index']}: index of {len(summary['runs'])} runs"
+                  " (files of different runs are never merged)")
+    truncated = [f for run in runs if not run["complete"] for f in run["files"]]
+    if truncated:  # reported on what could be read; a truncated file is a user error, exit 2 (README)
+        cut = ", ".join(map(str, truncated))
+        print(f"exo report: truncated recording, reported up to its last readable chunk ({cut});"
+              " recover it with `exo record --recover FILE`", file=sys.stderr)
+        return 2
     return 0

@@ -11,7 +11,7 @@ velocity and acceleration limits, at most 1.5 cycles from walking), then hold th
 the pose latched when the hold began (what the joint was commanded then, no step; see Freshness;
 setpoint mode "hold", velocity 0); `estop` streams nothing (the bridge holds)
 and latches as the bridge does (shared/estop.py): until a `stand` releases it every other command is
-refused (`estop_refused`), and the release holds where the drives were held.
+refused (`estop_refused`), and the release goes to standing from where the drives were held.
 Freshness: a joint whose newest state is older than `trajectory.stale_after_ms` gets no setpoint at all
 (we no longer know where it is); a leg whose phase messages are stale, or no period yet, holds. Each case
 is counted. A stream that paused on stale states resumes from its last setpoint while the bridge
