@@ -98,3 +98,52 @@ def _enlarge_receive_buffer(bus: can.BusABC) -> None:
         except OSError:
             continue
     _log.warning("receive buffer left as it is: the socket refused a larger one", bytes=UDP_RCVBUF_BYTES)
+
+
+# The simulator's fallback group where the loopback is the only interface (a container, a private
+# network namespace): IPv4 multicast can then go nowhere but lo. Never chosen where another interface
+# exists, so sim traffic never reaches a network.
+LOOPBACK_ONLY_GROUP = "239.74.163.2"
+PROBE_TIMEOUT_S = 0.5
+
+
+def udp_multicast_works(channel: str) -> str | None:
+    """None where two udp_multicast buses on `channel` (a free port of their own) hear each other
+    here, else why not, in a few words."""
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    buses: list[can.BusABC] = []
+    try:
+        buses = [can.Bus(interface="udp_multicast", channel=channel, port=port) for _ in range(2)]
+        buses[0].send(can.Message(arbitration_id=0x7FF, data=b"probe", is_extended_id=False))
+        got = buses[1].recv(PROBE_TIMEOUT_S)
+        return None if got is not None else "a frame sent on it never arrived"
+    except (can.CanError, OSError) as exc:
+        return str(exc) or type(exc).__name__
+    finally:
+        for bus in buses:
+            bus.shutdown()
+
+
+def loopback_only() -> bool:
+    return [name for _i, name in socket.if_nameindex()] == ["lo"]
+
+
+def simulated_bus(udp_channel: str) -> tuple[str, str]:
+    """The udp_multicast group `exo up --sim` runs its PCBs and bridge on, and a line for the log:
+    `sim.udp_channel` where it works here, else (loopback-only hosts) an IPv4 group on lo. Raises
+    ConfigError with the cause and the fix where neither can carry a frame (issue 35)."""
+    why = udp_multicast_works(udp_channel)
+    if why is None:
+        return udp_channel, f"simulated CAN bus: udp_multicast {udp_channel}"
+    if loopback_only():
+        fallback = udp_multicast_works(LOOPBACK_ONLY_GROUP)
+        if fallback is None:
+            return LOOPBACK_ONLY_GROUP, (f"simulated CAN bus: udp_multicast {LOOPBACK_ONLY_GROUP} on lo "
+                                         f"({udp_channel} cannot be used here: {why})")
+        fix = ("loopback-only here: enable multicast on it (`ip link set lo multicast on && ip route add "
+               "239.0.0.0/8 dev lo`), or give a SocketCAN bus (`--can socketcan:vcan0`)")
+    else:
+        fix = "give a SocketCAN bus (`--can socketcan:vcan0`) or another sim.udp_channel"
+    raise ConfigError(f"the simulated CAN bus cannot be opened (udp_multicast {udp_channel}: {why}); {fix}")

@@ -30,10 +30,11 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from bridge_can.bus import can_overrides
+    from bridge_can.bus import can_overrides, simulated_bus
     from exo.boundary import output_file
     from exo.cli import config_from_args, global_argv
     from exo.supervisor import Supervisor, default_recording_path, process_specs
+    from shared.log import get_logger
 
     secure = {"security.enabled": True} if args.secure else {}
     cfg = config_from_args(args, secure)
@@ -43,7 +44,9 @@ def run(args: argparse.Namespace) -> int:
     if args.sim and not can and cfg.can.interface == "virtual":
         # Separate processes cannot share python-can's in-process `virtual` bus: the simulated PCBs
         # and the bridge meet on an interface-local IPv6 multicast group that never leaves the host.
-        can = {"can.interface": "udp_multicast", "can.channel": cfg.sim.udp_channel}
+        channel, line = simulated_bus(cfg.sim.udp_channel)  # where none works: one line, exit 2, nothing started
+        get_logger("supervisor").info(line)
+        can = {"can.interface": "udp_multicast", "can.channel": channel}
     cfg = config_from_args(args, {**secure, **can})
     record = None if args.no_record else (args.record or default_recording_path(cfg))
     sim_args = []
