@@ -583,32 +583,6 @@ def test_clock_hands_over_to_the_estimate_at_a_bounded_rate_never_backwards(mode
     assert core.legs["left"].clock == pytest.approx((clock0 + 0.5 / PERIOD) % 1.0, abs=1e-6)
 
 
-def test_no_valid_estimate_for_too_long_holds_until_one_comes(model_dir):
-    cfg = load_config(environ={})
-    core = TrajectoryCore(cfg, model_dir)
-    rig = Rig(core)
-    rig.valid = False
-    rig.start(mode="stand")
-    rig.feed()
-    rig.step()
-    rig.send(keys.PILOT_COMMAND, WalkCommand(**header(rig.t), mode="walk", speed_m_s=0.8))
-    rig.step()  # the clocks start from rest ...
-    rig.velocity = 1.0  # ... then the joints move (the pilot's own motion) without a valid estimate
-    limit_steps = int(cfg.trajectory.unlocked_max_periods * PERIOD / 0.005)
-    for _ in range(limit_steps + 2):
-        out = setpoints(rig.step())
-    assert all(f["mode"] == "hold" for f in out.values()) and core.counters["hold:unlocked"] > 0
-    held = {k: f["position_rad"] for k, f in out.items()}
-    for _ in range(40):  # still invalid: it stays on the hold, no step
-        out = setpoints(rig.step())
-        assert all(f["mode"] == "hold" and f["position_rad"] == held.setdefault(k, f["position_rad"])
-                   for k, f in out.items())
-    rig.valid = True
-    for _ in range(3):
-        out = setpoints(rig.step())
-    assert all(f["mode"] == "track" for f in out.values()), "a valid estimate resumes walking"
-
-
 def unlocked_hold(model_dir) -> tuple[TrajectoryCore, Rig]:
     """A walk whose estimate never became valid while the joints moved: both legs hold (`unlocked`)."""
     cfg = load_config(environ={})
@@ -625,6 +599,21 @@ def unlocked_hold(model_dir) -> tuple[TrajectoryCore, Rig]:
         out = setpoints(rig.step())
     assert all(f["mode"] == "hold" for f in out.values()) and all(lp.unlocked for lp in core.legs.values())
     return core, rig
+
+
+def test_no_valid_estimate_for_too_long_holds_until_one_comes(model_dir):
+    core, rig = unlocked_hold(model_dir)  # the joints move (the pilot's own motion) without a valid estimate
+    assert core.counters["hold:unlocked"] > 0
+    out = setpoints(rig.step())
+    held = {k: f["position_rad"] for k, f in out.items()}
+    for _ in range(40):  # still invalid: it stays on the hold, no step
+        out = setpoints(rig.step())
+        assert all(f["mode"] == "hold" and f["position_rad"] == held.setdefault(k, f["position_rad"])
+                   for k, f in out.items())
+    rig.valid = True
+    for _ in range(3):
+        out = setpoints(rig.step())
+    assert all(f["mode"] == "track" for f in out.values()), "a valid estimate resumes walking"
 
 
 def test_an_unlocked_hold_whose_joints_came_to_rest_walks_again_by_itself(model_dir):
