@@ -222,3 +222,18 @@ def test_systemd_check_reports_every_units_certificate(certs, tmp_path):
     assert found and all(f.level == "OK" for f in found), [f.line() for f in found]
     cfg = load_config(overrides={"security.enabled": True, "security.dir": str(tmp_path / "none")}, environ={})
     assert all(f.level == "FAIL" and "no such file" in f.message for f in check_security(cfg))
+
+
+def test_the_hint_certs_init_prints_is_a_command_line_that_parses(tmp_path):
+    """Issue 35: it printed `exo up --secure --set security.dir=…`, which fails (`--set` is global)."""
+    import shlex
+
+    from exo.cli import build_parser
+
+    done = run_exo("certs", "init", str(tmp_path / "pki"), timeout=60)
+    assert done.returncode == 0, done.stderr
+    hint = done.stdout.split("turn it on with `", 1)[1].split("`", 1)[0]
+    argv = shlex.split(hint)
+    assert argv[0] == "exo"
+    args = build_parser().parse_args(argv[1:])
+    assert args.command == "up" and args.secure and args.set == [f"security.dir={tmp_path / 'pki'}"]

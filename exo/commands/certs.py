@@ -31,7 +31,7 @@ def run_init(args: argparse.Namespace) -> int:
     directory = output_dir(args.dir, "certs folder")
     written = init(directory, [*DEFAULT_HOSTS, *args.host], args.days, args.force)
     print(f"{len(written)} files in {directory} (keys 0600); `exo certs show {directory}`;"
-          f" turn it on with `exo up --secure --set security.dir={directory}`")
+          f" turn it on with `exo --set security.dir={directory} up --secure`")  # --set is global: first
     return 0
 
 
