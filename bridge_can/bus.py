@@ -107,20 +107,25 @@ LOOPBACK_ONLY_GROUP = "239.74.163.2"
 PROBE_TIMEOUT_S = 0.5
 
 
-def udp_multicast_works(channel: str) -> str | None:
-    """None where two udp_multicast buses on `channel` (a free port of their own) hear each other
-    here, else why not, in a few words."""
+def udp_multicast_probe(channel: str) -> tuple[bool, str | None]:
+    """Two udp_multicast buses on `channel` (a free port of their own): (whether they could open,
+    i.e. join the group; None where a frame sent on one arrived on the other, else why not)."""
     with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
         s.bind(("127.0.0.1", 0))
         port = s.getsockname()[1]
     buses: list[can.BusABC] = []
     try:
         buses = [can.Bus(interface="udp_multicast", channel=channel, port=port) for _ in range(2)]
+    except (can.CanError, OSError) as exc:
+        for bus in buses:
+            bus.shutdown()
+        return False, str(exc) or type(exc).__name__
+    try:
         buses[0].send(can.Message(arbitration_id=0x7FF, data=b"probe", is_extended_id=False))
         got = buses[1].recv(PROBE_TIMEOUT_S)
-        return None if got is not None else "a frame sent on it never arrived"
-    except (can.CanError, OSError) as exc:
-        return str(exc) or type(exc).__name__
+        return True, None if got is not None else "a frame sent on it never arrived"
+    except (can.CanError, OSError) as exc:  # a send can fail for a moment (an address not yet ready)
+        return True, str(exc) or type(exc).__name__
     finally:
         for bus in buses:
             bus.shutdown()
@@ -132,16 +137,21 @@ def loopback_only() -> bool:
 
 def simulated_bus(udp_channel: str) -> tuple[str, str]:
     """The udp_multicast group `exo up --sim` runs its PCBs and bridge on, and a line for the log:
-    `sim.udp_channel` where it works here, else (loopback-only hosts) an IPv4 group on lo. Raises
-    ConfigError with the cause and the fix where neither can carry a frame (issue 35)."""
-    why = udp_multicast_works(udp_channel)
-    if why is None:
+    `sim.udp_channel` where it carries a frame here; on a loopback-only host where it does not, an
+    IPv4 group on lo where that does; `sim.udp_channel` still where it opens (a frame that did not
+    arrive at once is named in the line, the loop's own faults tell the rest). Raises ConfigError
+    with the cause and the fix where no group can even be joined (issue 35)."""
+    opened, why = udp_multicast_probe(udp_channel)
+    if opened and why is None:
         return udp_channel, f"simulated CAN bus: udp_multicast {udp_channel}"
     if loopback_only():
-        fallback = udp_multicast_works(LOOPBACK_ONLY_GROUP)
-        if fallback is None:
+        fallback_opened, fallback_why = udp_multicast_probe(LOOPBACK_ONLY_GROUP)
+        if fallback_opened and fallback_why is None:
             return LOOPBACK_ONLY_GROUP, (f"simulated CAN bus: udp_multicast {LOOPBACK_ONLY_GROUP} on lo "
                                          f"({udp_channel} cannot be used here: {why})")
+    if opened:
+        return udp_channel, f"simulated CAN bus: udp_multicast {udp_channel} (its probe: {why})"
+    if loopback_only():
         fix = ("loopback-only here: enable multicast on it (`ip link set lo multicast on && ip route add "
                "239.0.0.0/8 dev lo`), or give a SocketCAN bus (`--can socketcan:vcan0`)")
     else:

@@ -75,8 +75,8 @@ def test_a_second_loop_is_refused_and_the_first_sees_nothing_of_it(overrides, tm
         second = subprocess.run(exo_cmd(*set_args(overrides), "up", "--sim", "--no-record", "--duration", "10"),
                                 capture_output=True, text=True, timeout=60)
         assert second.returncode == 2, second.stderr[-2000:]
-        lines = second.stderr.strip().splitlines()
-        assert len(lines) == 1 and f"PID {first.pid}" in lines[0] and "already runs" in lines[0], lines
+        lines = [line for line in second.stderr.splitlines() if line.startswith("exo up:")]
+        assert len(lines) == 1 and f"PID {first.pid}" in lines[0] and "already runs" in lines[0], second.stderr
         assert "process started" not in second.stderr
         alone = subprocess.run(exo_cmd(*set_args(overrides), "bridge"), capture_output=True, text=True, timeout=60)
         assert alone.returncode == 2 and "bridge process already runs" in alone.stderr, alone.stderr[-2000:]
