@@ -46,8 +46,13 @@ def latched_fault(faults: Iterable[Fault]) -> Fault | None:
     return found[-1] if found and found[-1].active else None
 
 
+def always_sent(mode: str) -> bool:
+    """A stop is always sent, and the release is what a latch waits for: neither needs the latch."""
+    return mode in ("estop", RELEASE)
+
+
 def refusal(mode: str, fault: Fault | None) -> str | None:
     """The one line a tool prints instead of sending `mode` while the e-stop is latched; None: send."""
-    if fault is None or mode in ("estop", RELEASE):
+    if fault is None or always_sent(mode):
         return None
     return f"{mode} refused: the e-stop is latched ({fault.message}); {HOW_TO_RELEASE}"

@@ -71,17 +71,24 @@ class LoopLock:
         self._fd: int | None = None
 
     def acquire(self) -> LoopLock:
-        fd = self._open()
-        try:
-            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
-        except BlockingIOError:
-            os.close(fd)
-            raise LoopBusyError(self.busy_message()) from None
+        fd = self._locked()
+        if fd is None:
+            raise LoopBusyError(self.busy_message())
         with contextlib.suppress(OSError):  # a file another user made may be read-only to us
             os.ftruncate(fd, 0)
             os.write(fd, f"{os.getpid()}\n".encode())
         self._fd = fd
         return self
+
+    def _locked(self) -> int | None:
+        """A descriptor holding the lock, None where another holds it."""
+        fd = self._open()
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            os.close(fd)
+            return None
+        return fd
 
     def _open(self) -> int:
         try:
@@ -99,11 +106,10 @@ class LoopLock:
         """Whether someone (not this object) holds it now."""
         if self._fd is not None:
             return False
-        try:
-            self.acquire()
-        except LoopBusyError:
+        fd = self._locked()  # a probe: the file keeps naming its last holder
+        if fd is None:
             return True
-        self.release()
+        os.close(fd)
         return False
 
     def busy_message(self) -> str:

@@ -83,10 +83,10 @@ class EstopLatchedError(RuntimeError):
 def estop_refusal(session, mode: str) -> str | None:
     """The line that refuses `mode` while the router remembers the bridge's e-stop active; None: send."""
     from exo.bus_memory import remembered_faults
-    from shared.estop import RELEASE, latched_fault, refusal
+    from shared.estop import always_sent, latched_fault, refusal
 
-    if mode in ("estop", RELEASE):
-        return None  # a stop is always sent; the release is what a latch waits for
+    if always_sent(mode):
+        return None  # no query of the router: an e-stop leaves without it
     return refusal(mode, latched_fault(remembered_faults(session)))
 
 

@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
@@ -46,9 +47,7 @@ class ToStand:
 
     def at(self, phase: float, t_ns: int) -> tuple[float, float]:
         s = min(max((t_ns - self.t0_ns) / 1e9, 0.0), self.duration_s)
-        c = self._coef
-        pos = c[0] + s * (c[1] + s * (c[2] + s * (c[3] + s * (c[4] + s * c[5]))))
-        vel = c[1] + s * (2 * c[2] + s * (3 * c[3] + s * (4 * c[4] + s * 5 * c[5])))
+        pos, vel, _acc = _evaluate(self._coef, s)
         return pos, vel
 
     def done(self, t_ns: int) -> bool:
@@ -65,20 +64,24 @@ def _quintic(p0: float, v0: float, p1: float, T: float) -> tuple[float, ...]:
             (12 * h - 6 * v0 * T) / (2 * T**5))
 
 
-def _within_limits(start: Start, T: float, from_rest: bool) -> bool:
-    c = _quintic(start.position, start.velocity, start.target, T)
-    s = _CHECK * T
+def _evaluate(c: tuple[float, ...], s: Any) -> tuple[Any, Any, Any]:
+    """Position, velocity and acceleration of the quintic `c` at s (a float or an array), Horner."""
     pos = c[0] + s * (c[1] + s * (c[2] + s * (c[3] + s * (c[4] + s * c[5]))))
     vel = c[1] + s * (2 * c[2] + s * (3 * c[3] + s * (4 * c[4] + s * 5 * c[5])))
     acc = 2 * c[2] + s * (6 * c[3] + s * (12 * c[4] + s * 20 * c[5]))
+    return pos, vel, acc
+
+
+def _within_limits(start: Start, T: float, from_rest: bool) -> bool:
+    c = _quintic(start.position, start.velocity, start.target, T)
+    pos, vel, acc = _evaluate(c, _CHECK * T)
     lim = start.limits
     if np.min(pos) < lim.position_min or np.max(pos) > lim.position_max:
         return False
-    if np.max(np.abs(vel)) > start.limits.velocity_max or np.max(np.abs(acc)) > start.limits.acceleration_max:
+    if np.max(np.abs(vel)) > lim.velocity_max or np.max(np.abs(acc)) > lim.acceleration_max:
         return False
     if from_rest:
-        w = min(START_WINDOW_S, T)
-        moved = c[3] * w**3 + c[4] * w**4 + c[5] * w**5 + c[1] * w
+        moved = _evaluate(c, min(START_WINDOW_S, T))[0] - start.position
         return abs(moved) <= START_MOVE_RAD
     return True
 
