@@ -1022,3 +1022,29 @@ def test_standing_or_a_short_hold_raises_no_held_fault(model_dir):
         rig.step()
     assert not [f for _t, k, f in rig.outputs if k == keys.FAULT], core.counters
 
+
+
+def test_a_stand_given_while_the_states_are_late_still_ends_standing(model_dir):
+    """Seen in `exo up --sim` on the loaded machine: the states were stale at the `stand`, no joint
+    started its way to standing, and the legs froze mid-gait (knee 25.7°). A joint whose state
+    returns starts then, from where it is commanded, at rest."""
+    core = TrajectoryCore(load_config(environ={}), model_dir)
+    rig = FollowingRig(core)
+    rig.start(speed=0.8)
+    rig.feed()
+    for _ in range(300):
+        rig.step()
+    for _ in range(12):  # 60 ms without states: every joint stale
+        rig.step(states=False)
+    rig.send(keys.PILOT_COMMAND, WalkCommand(**header(rig.t), mode="stand", speed_m_s=0.8))
+    last: dict[str, float] = {}
+    for _ in range(int(6.5 / 0.005)):
+        for k, f in setpoints(rig.step()).items():
+            if k in last:  # no step once states are back
+                assert abs(f["position_rad"] - last[k]) <= core.limits[f["joint"]].velocity_max * 0.005 + 1e-9
+            last[k] = f["position_rad"]
+    out = setpoints(rig.step())
+    assert len(out) == 6, out
+    for f in out.values():
+        assert f["mode"] == "hold"
+        assert f["position_rad"] == pytest.approx(target(core.limits[f["joint"]], standing_rad(f["joint"])))

@@ -27,7 +27,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(func=run)
 
 
-def collect(cfg, window_s: float) -> dict:
+def collect(cfg, window_s: float, asked_ns: int | None = None) -> dict:
+    """`asked_ns`: when the operator asked (CLOCK_MONOTONIC), every age is against it; default now."""
     from exo.bus_memory import remembered_faults
     from shared import keys
     from shared.messages import Health, PayloadError, WalkCommand, decode
@@ -53,9 +54,9 @@ def collect(cfg, window_s: float) -> dict:
     session = open_session(cfg.zenoh, connect_timeout_ms=TOOL_CONNECT_TIMEOUT_MS, security=cfg.security,
                            role="status")
     try:
-        # What the router remembers first, every age against this one instant (the moment asked):
-        # taken after the rate window, the ages ran seconds high on a loaded machine.
-        as_of_ns = time.monotonic_ns()
+        # Every age against one instant, the moment asked: taken after the rate window (or after this
+        # process's start-up, seconds on a loaded machine), the ages ran seconds high.
+        as_of_ns = asked_ns if asked_ns is not None else time.monotonic_ns()
         faults = [_fault_dict(f, as_of_ns) for f in remembered_faults(session)]
         command = None
         for reply in session.get(keys.PILOT_COMMAND, timeout=1.0):
@@ -132,9 +133,10 @@ def headline(status: dict) -> str:
 def run(args: argparse.Namespace) -> int:
     from exo.cli import config_from_args
 
+    asked_ns = time.monotonic_ns()
     cfg = config_from_args(args)
     try:
-        status = collect(cfg, args.window)
+        status = collect(cfg, args.window, asked_ns)
     except ConnectionError as exc:
         print(f"exo status: no router reachable ({exc})")
         return 1

@@ -186,6 +186,7 @@ class JointTrack:
     last_rad: float | None = None  # the last setpoint sent (track or hold) and when: a hold, or a stream that
     last_ns: int = 0  # paused on stale states, continues from it while the bridge holds the joint to it
     last_vel: float = 0.0  # the last setpoint's velocity (a stand from walking starts with it)
+    stood: bool = True  # reached the standing pose since the last stand command (or none was given)
     state: JointState | None = None
     state_t_ns: int = 0
     fallback: bool = False
@@ -308,25 +309,28 @@ class TrajectoryCore:
     def _go_standing(self, t_ns: int, from_walking: bool) -> None:
         """Every joint whose state is fresh goes to the standing pose (services/trajectory/standing.py)
         from what it is commanded: from walking, the last setpoint and its velocity; from a hold or
-        the release of an e-stop, where it is held, at rest."""
-        starts: dict[tuple[Leg, JointName], Start] = {}
-        for (leg, joint), track in self.tracks.items():
+        the release of an e-stop, where it is held, at rest. A joint whose state is stale now (a
+        loaded machine) starts at rest once its states return (`_setpoint`): it froze mid-gait."""
+        for (_leg, joint), track in self.tracks.items():
+            track.stood = False
             if track.state is None or t_ns - track.state_t_ns > self.stale_ns:
                 continue
             self._expire_command(track, t_ns)
-            if from_walking and track.last_rad is not None:
-                position, velocity = track.last_rad, track.last_vel
-            else:
-                position, velocity = track.hold_rad if track.hold_rad is not None else self._commanded(track, t_ns), 0.0
-            lim = self.limits[joint]
-            starts[(leg, joint)] = Start(position, velocity, target(lim, standing_rad(joint)), lim)
+            walking = from_walking and track.last_rad is not None
+            self._stand_up(joint, track, t_ns, walking)
+        self.counters["to_standing"] += 1
+
+    def _stand_up(self, joint: JointName, track: JointTrack, t_ns: int, from_walking: bool) -> None:
+        if from_walking:
+            position, velocity = track.last_rad, track.last_vel
+        else:
+            position, velocity = track.hold_rad if track.hold_rad is not None else self._commanded(track, t_ns), 0.0
+        lim = self.limits[joint]
+        start = Start(position, velocity, target(lim, standing_rad(joint)), lim)  # type: ignore[arg-type]
         period = self.period.period_s if self.period is not None else self.cfg.phase.default_period_s
-        for lj, start in starts.items():
-            track = self.tracks[lj]
-            duration = standing.duration_s(start, period, from_walking)
-            track.reference, track.hold_rad = ToStand(start, t_ns, duration), None
-            track.tally.reset()
-        self.counters["to_standing"] += bool(starts)
+        track.reference = ToStand(start, t_ns, standing.duration_s(start, period, from_walking))
+        track.hold_rad = None
+        track.tally.reset()
 
     def _mark_dirty(self, gait_anchor: bool = False) -> None:
         for leg in self.legs.values():
@@ -635,11 +639,14 @@ class TrajectoryCore:
             track.tally.reset()
             return None
         self._expire_command(track, t_ns)
-        if self.mode in STANDING_MODES and isinstance(track.reference, ToStand):
+        if self.mode in STANDING_MODES and not track.stood:
+            if not isinstance(track.reference, ToStand):  # its state was stale at the command, or since
+                self._stand_up(joint, track, t_ns, from_walking=False)
+            assert isinstance(track.reference, ToStand)
             if not track.reference.done(t_ns):
                 pos, vel = track.reference.at(0.0, t_ns)
                 return self._sent(track, t_ns, self._fields(leg, joint, pos, vel, "track"))
-            track.hold_rad, track.reference = track.reference.target, None  # standing: hold there
+            track.hold_rad, track.reference, track.stood = track.reference.target, None, True  # standing: hold
         phase = self._phase_now(leg, t_ns) if self.mode == "walk" else None
         if self.mode == "walk" and phase is None:
             self.counters["hold:no_period" if self.period is None else "hold:stale_phase"] += 1
