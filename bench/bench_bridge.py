@@ -43,6 +43,9 @@ def _set_args(overrides: dict[str, Any]) -> list[str]:
     return [a for k, v in overrides.items() for a in ("--set", f"{k}={dump_toml_value(v)}")]
 
 
+PCB_STATE_HZ = 500.0  # the real PCBs' rate (docs/can_protocol.md), not the simulator's default
+
+
 def bench_bridge(seconds: float = 60.0, can: str | None = None,
                  settings: dict[str, Any] | None = None) -> dict[str, Any]:
     """The `bridge` section of `exo bench --json`; `can` (e.g. socketcan:vcan0) instead of udp_multicast,
@@ -53,6 +56,7 @@ def bench_bridge(seconds: float = 60.0, can: str | None = None,
     base = load_config(environ={})
     overrides: dict[str, Any] = {
         "zenoh.router_listen": [endpoint], "zenoh.connect": [endpoint], "rates.health_hz": 2.0,
+        "rates.sim_joint_hz": PCB_STATE_HZ,
         **can_overrides(can or "udp_multicast", base.sim.udp_channel), **(settings or {}),
     }
     if overrides["can.interface"] == "udp_multicast":

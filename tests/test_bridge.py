@@ -80,7 +80,7 @@ def test_states_and_raw_frames_reach_zenoh(make_rig):
 
     rig.tester.subscribe(keys.ALL_JOINT_STATES, count)
     time.sleep(1.0)
-    assert all(n >= 5 for n in counts.values()), counts  # 500 Hz per joint; rates are the benchmark's job
+    assert all(n >= 5 for n in counts.values()), counts  # rates.sim_joint_hz per joint; rates are the benchmark's job
     assert {"State", "Heartbeat"} <= {f.name for f in rx}
     assert {f.name for f in tx} == {"Setpoint"}  # no setpoints arrive: the bridge holds every joint
     assert all(f.data_hex and f.dlc == len(f.data_hex) // 2 for f in rx[:50])

@@ -102,7 +102,7 @@ def test_replay_frames_on_the_bus_and_ground_truth_phase(vcfg, bus_pair, router)
     nodes = {vcfg.node_id(leg, j) for leg, j in keys.ALL_JOINTS}
     assert {s.frame.node for s in states} == nodes
     per_node = len(states) / 6
-    assert per_node > 200  # 500 Hz per joint configured; generous bound on a shared machine
+    assert per_node > 0.4 * vcfg.rates.sim_joint_hz  # generous bound on a shared machine: rates are the bench's
     assert {s.frame.node for s in observer.of(FrameKind.HEARTBEAT)} == nodes
     counters = [s.frame.signals["counter"] for s in states if s.frame.node == 3]
     assert all((b - a) % 16 == 1 for a, b in itertools.pairwise(counters))
