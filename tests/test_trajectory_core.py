@@ -1048,3 +1048,27 @@ def test_a_stand_given_while_the_states_are_late_still_ends_standing(model_dir):
     for f in out.values():
         assert f["mode"] == "hold"
         assert f["position_rad"] == pytest.approx(target(core.limits[f["joint"]], standing_rad(f["joint"])))
+
+
+def test_a_path_to_standing_through_repeated_stale_states_ends_standing(model_dir):
+    """Seen in test_operator_day on a loaded machine: every stale state restarted the path at rest from
+    the held position, and for 20 s the joints crept along the gentle start (0.3 deg). A path paused by
+    stale states goes on from the point sent last: it arrives (a little later), never with a step."""
+    core = TrajectoryCore(load_config(environ={}), model_dir)
+    rig = FollowingRig(core)
+    rig.start(speed=0.8)
+    rig.feed()
+    for _ in range(300):
+        rig.step()
+    rig.send(keys.PILOT_COMMAND, WalkCommand(**header(rig.t), mode="stand", speed_m_s=0.8))
+    last: dict[str, float] = {}
+    for i in range(int(12.0 / 0.005)):  # every 100 ms, 60 ms without states: more than half the time stale
+        for k, f in setpoints(rig.step(states=i % 20 >= 12)).items():
+            if k in last:
+                assert abs(f["position_rad"] - last[k]) <= core.limits[f["joint"]].velocity_max * 0.005 + 1e-9
+            last[k] = f["position_rad"]
+    out = setpoints(rig.step())
+    assert len(out) == 6, out
+    for f in out.values():
+        assert f["mode"] == "hold"
+        assert f["position_rad"] == pytest.approx(target(core.limits[f["joint"]], standing_rad(f["joint"])))

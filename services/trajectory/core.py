@@ -634,17 +634,23 @@ class TrajectoryCore:
         if track.state is None or t_ns - track.state_t_ns > self.stale_ns:
             self.counters["stale_state"] += 1
             # Where it is now is unknown: no setpoint, and the walk's reference goes (`last_rad` stays:
-            # the bridge holds the joint to it until its setpoint timeout, see `_commanded`).
-            track.reference, track.hold_rad = None, None
+            # the bridge holds the joint to it until its setpoint timeout, see `_commanded`); a path
+            # to standing pauses (`ToStand.resume`).
+            if not isinstance(track.reference, ToStand):
+                track.reference = None
+            track.hold_rad = None
             track.tally.reset()
             return None
         self._expire_command(track, t_ns)
         if self.mode in STANDING_MODES and not track.stood:
-            if not isinstance(track.reference, ToStand):  # its state was stale at the command, or since
+            if not isinstance(track.reference, ToStand):  # its state was stale at the command
                 self._stand_up(joint, track, t_ns, from_walking=False)
-            assert isinstance(track.reference, ToStand)
-            if not track.reference.done(t_ns):
-                pos, vel = track.reference.at(0.0, t_ns)
+            path = track.reference
+            assert isinstance(path, ToStand)
+            path.resume(t_ns, self.control_ns)
+            if not path.done(t_ns):
+                pos, vel = path.at(0.0, t_ns)
+                path.sent_ns = t_ns
                 return self._sent(track, t_ns, self._fields(leg, joint, pos, vel, "track"))
             track.hold_rad, track.reference, track.stood = track.reference.target, None, True  # standing: hold
         phase = self._phase_now(leg, t_ns) if self.mode == "walk" else None

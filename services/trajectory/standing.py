@@ -44,6 +44,15 @@ class ToStand:
     def __init__(self, start: Start, t0_ns: int, duration_s: float) -> None:
         self.target, self.t0_ns, self.duration_s = start.target, t0_ns, duration_s
         self._coef = _quintic(start.position, start.velocity, start.target, duration_s)
+        self.sent_ns: int | None = None  # when a point of it last went out
+
+    def resume(self, t_ns: int, step_ns: int) -> None:
+        """Nothing of the path went out for longer than a control step (the joint's state was stale,
+        or the process stalled; the bridge held the joint): it goes on from the point sent last, not
+        from where the clock would have taken it (a step), nor from rest again (under repeated stale
+        states, restarts at rest crept 0.3 deg in 20 s on a loaded machine)."""
+        if self.sent_ns is not None and t_ns - self.sent_ns > 2 * step_ns:
+            self.t0_ns += t_ns - self.sent_ns - step_ns
 
     def at(self, phase: float, t_ns: int) -> tuple[float, float]:
         s = min(max((t_ns - self.t0_ns) / 1e9, 0.0), self.duration_s)
