@@ -36,7 +36,7 @@ from pathlib import Path
 import can
 import jsonschema
 import pytest
-from conftest import exo_cmd, free_port, overrides_for_port, set_args
+from conftest import TEST_RATES, exo_cmd, free_port, overrides_for_port, set_args
 from helpers.can_rig import free_udp_port
 from helpers.continuity import jumps, stalls
 from helpers.recording import Alive, series, wait_for
@@ -120,7 +120,7 @@ class Walk:
         udp_channel = load_config(environ={}).sim.udp_channel
         self.overrides = {**overrides_for_port(free_port()), "record.dir": str(tmp / "rec"),
                           "pilot.state_file": str(tmp / "pilot.toml"), "can.interface": "udp_multicast",
-                          "can.channel": udp_channel, "can.options.port": free_udp_port()}
+                          "can.channel": udp_channel, "can.options.port": free_udp_port(), **TEST_RATES}
         self.cfg = load_config(overrides=self.overrides, environ={})
         self.record = tmp / "walk.mcap"
         self.log_lines: list[str] = []

@@ -17,11 +17,13 @@ import time
 from collections.abc import Iterator
 
 import pytest
-from conftest import PROJECT_ROOT, exo_cmd, run_exo, set_args, wait_for
+from conftest import PROJECT_ROOT, TEST_RATES, exo_cmd, run_exo, set_args, wait_for
+from helpers.continuity import unexplained_timeouts
 from helpers.stderr_log import StderrLog
 
 from recorder.reader import read_all
 from shared import keys
+from shared.config import load_config
 
 pytestmark = pytest.mark.slow
 CUT_S = 2.0
@@ -108,7 +110,7 @@ def test_remote_station_commands_records_and_survives_a_cut_link(hosts, tmp_path
     done = run_exo("certs", "init", str(certs), "--host", hosts.main_ip, timeout=60)
     assert done.returncode == 0, done.stderr
     common = {"security.dir": str(certs), "pilot.state_file": str(tmp_path / "pilot.toml"), "live.enabled": False,
-              "rates.health_hz": 4.0}
+              "rates.health_hz": 4.0, **TEST_RATES}
     main = set_args({**common, "zenoh.router_listen": [f"tcp/127.0.0.1:{port}", f"tcp/{hosts.main_ip}:{port}"],
                      "zenoh.connect": [f"tcp/127.0.0.1:{port}"]})
     remote = set_args({**common, "security.enabled": True, "zenoh.connect": [f"tls/{hosts.main_ip}:{port}"]})
@@ -171,8 +173,13 @@ def test_remote_station_commands_records_and_survives_a_cut_link(hosts, tmp_path
         seqs = [json.loads(m.data)["seq"] for m in main_msgs
                 if m.key == key and t_cut - 1e9 < m.log_time_ns < t_back + 1e9]
         assert seqs and all(b == a + 1 for a, b in itertools.pairwise(seqs)), (key, len(seqs))
-    stamps = [m.log_time_ns for m in main_msgs if m.key == keys.CAN_TX and t_cut - 1e9 < m.log_time_ns < t_back + 1e9]
-    pause = max(b - a for a, b in itertools.pairwise(stamps)) / 1e9
     # A stalled remote link must not stall the exoskeleton's own streams (it did for 3.9 s before the
-    # router's drop wait was cut to 50 us: shared/zenoh_session.py); 16 ms measured here.
-    assert pause < 1.0, f"the main side's CAN tx stream paused {pause:.2f} s across the cut"
+    # router's drop wait was cut to 50 us: shared/zenoh_session.py): the router carried every setpoint
+    # to the bridge in time, so no timeout across the cut that a stall of the loop's own processes
+    # does not explain. (Not the recorder's arrival times: the recorder runs at nice +5 and a slow
+    # machine pauses it for seconds, with nothing lost, the seq check above.)
+    window = [m for m in main_msgs if t_cut - 1e9 < m.log_time_ns < t_back + 1e9]
+    stamps = [m.log_time_ns for m in window if m.key == keys.CAN_TX]
+    pause = max(b - a for a, b in itertools.pairwise(stamps)) / 1e9
+    timeouts = unexplained_timeouts(window, load_config(environ={}), None)
+    assert not timeouts, (f"setpoints held up across the cut (recorder's CAN tx pause {pause:.2f} s)", timeouts)
