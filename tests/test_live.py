@@ -18,7 +18,7 @@ import jsonschema
 import pytest
 from conftest import exo_cmd, run_exo, set_args, wait_for
 from helpers.can_rig import free_udp_port
-from helpers.continuity import jumps, stalls
+from helpers.continuity import jumps, stall_windows, stalls
 from helpers.foxglove_client import FoxgloveClient
 from helpers.stderr_log import StderrLog
 
@@ -117,6 +117,7 @@ class _Observer:
         self.setpoints: list[tuple[int, str, str, int]] = []  # (arrival ns, key, mode, the sender's stamp_ns)
         self.raw_setpoints: list[SimpleNamespace] = []  # as recorded messages (key, data): for continuity
         self.faults: list[dict] = []
+        self.health: list[SimpleNamespace] = []  # as recorded messages: the processes' reported stalls
         self._lock = threading.Lock()
         node.subscribe_raw(keys.EVERYTHING, self._on)
 
@@ -131,6 +132,8 @@ class _Observer:
                 self.raw_setpoints.append(SimpleNamespace(key=key, data=data))
             elif key == keys.FAULT:
                 self.faults.append(json.loads(sample.payload.to_bytes()))
+            elif key.startswith("exo/health/"):
+                self.health.append(SimpleNamespace(key=key, data=sample.payload.to_bytes()))
 
 
 def _up(overrides: dict, *extra: str) -> tuple[subprocess.Popen, StderrLog]:
@@ -196,10 +199,16 @@ def test_up_sim_serves_every_key_and_survives_a_killed_server(overrides):
             time.sleep(1.0)
             window = [(stamp, k, m) for _t, k, m, stamp in seen.setpoints[before:] if stamp > killed]
         # The walk never noticed: every joint kept tracking, and the trajectory service kept its rate (the
-        # senders' stamps: this observer's own arrival times wander with the shared machine).
+        # senders' stamps: this observer's own arrival times wander with the shared machine). A hold is
+        # excused only where a process of the loop reported a stall that made its inputs stale (issue 38).
+        cfg = load_config(overrides=overrides, environ={})
+        stale_ns = int((cfg.trajectory.stale_after_ms + 50.0) * 1e6)
+        windows = stall_windows(seen.health)
         for leg, joint in keys.ALL_JOINTS:
             mine = [(t, m) for t, k, m in window if k == keys.joint_setpoint(leg, joint)]
-            assert len(mine) > 100 and {m for _t, m in mine} == {"track"}, (leg, joint, len(mine))
+            unexplained = [t for t, m in mine if m != "track" and not any(
+                a <= t <= b + stale_ns for a, b in windows)]
+            assert len(mine) > 100 and not unexplained, (leg, joint, len(mine), unexplained[:5], windows[-5:])
             gap_ms = max(b - a for (a, _), (b, _) in itertools.pairwise(mine)) / 1e6
             assert gap_ms < 150, f"{leg} {joint}: {gap_ms:.0f} ms between setpoints after the kill"
         # Nor did the bridge: no fault, but for one told apart by the setpoints themselves — a step

@@ -4,6 +4,7 @@ loop, an e-stop latches and holds until `stand`, nothing resumes walking without
 
 from __future__ import annotations
 
+import itertools
 import json
 import math
 import signal
@@ -20,6 +21,7 @@ from recorder.reader import read_all
 from shared import keys
 from shared.config import load_config
 from shared.node import Node
+from shared.pose import standing_rad
 
 pytestmark = pytest.mark.slow
 
@@ -66,7 +68,7 @@ def test_commands_stick_estop_latches_and_nothing_walks_without_a_walk_command(o
             time.sleep(2.0)
             pilot("command", "--mode", "stand")
             assert wait_for(lambda: (lambda r: r[0] == 0 and r[1]["estop_latched"] is False)(_status(argv)), 20)
-            time.sleep(4.0)  # standing after the release: no walk command, so no walking
+            time.sleep(6.0)  # to standing from the release (at most 6 s from rest); no walk command: no walking
             code, st = _status(argv)
             assert code == 0 and st["command"]["mode"] == "stand"
             pilot("command", "--mode", "walk", "--speed", "1.2")
@@ -88,11 +90,20 @@ def test_commands_stick_estop_latches_and_nothing_walks_without_a_walk_command(o
                                                            ("stand", 0.6), ("walk", 1.2)]
     profiles = [json.loads(m.data) for m in messages if m.key == keys.PILOT_PROFILE]
     assert profiles[-1]["sex"] == "F" and profiles[-1]["source"] == "pilot"
-    # Between the release (stand) and the last walk command the trajectory only held.
+    # Between the release (stand) and the last walk command the joints go to standing and stay there
+    # (issue 33): each joint's setpoints run one way (the standing path), ending at the upright pose;
+    # a walk would swing them back and forth.
     t_release, t_walk = recorded[-2][0], recorded[-1][0]
-    tracked = [m for m in messages if m.key.endswith("/setpoint") and t_release + 0.5e9 < m.log_time_ns < t_walk
-               and json.loads(m.data)["mode"] == "track"]
-    assert not tracked, f"{len(tracked)} track setpoints while standing after an e-stop release"
+    for leg, joint in keys.ALL_JOINTS:
+        sent = [json.loads(m.data) for m in messages
+                if m.key == keys.joint_setpoint(leg, joint) and t_release < m.log_time_ns < t_walk]
+        path = [s["position_rad"] for s in sent if s["mode"] == "track"]
+        steps = [b - a for a, b in itertools.pairwise(path)]
+        assert all(d <= 1e-4 for d in steps) or all(d >= -1e-4 for d in steps), \
+            (f"{leg} {joint}: the setpoints after the release turn back (walking?)",
+             [(s["mode"], round(math.degrees(s["position_rad"]), 2)) for s in sent][::10])
+        upright = pytest.approx(standing_rad(joint), abs=math.radians(0.5))
+        assert sent and sent[-1]["position_rad"] == upright, (leg, joint, sent[-1])
     # The release starts where the drives were held: no setpoint more than 0.5 deg from the joint's
     # position at the release within its first 200 ms (the release once latched a pose 15 deg away).
     t_estop = recorded[-3][0]
@@ -120,5 +131,5 @@ def test_commands_stick_estop_latches_and_nothing_walks_without_a_walk_command(o
     cycles = [json.loads(m.data) for m in messages if m.key.startswith("exo/trajectory/")]
     assert cycles and not [c for c in cycles if c["fallback"]], "a cycle fell back to the population mean"
     resting = [abs(json.loads(m.data)["velocity_rad_s"]) for m in messages if m.key.endswith("/state")
-               and t_release + 1e9 < m.log_time_ns < t_walk]
+               and t_walk - 1e9 < m.log_time_ns < t_walk]  # standing by then: the path takes at most 6 s
     assert resting and max(resting) < 0.05, f"joints moved while standing: {max(resting):.3f} rad/s"
