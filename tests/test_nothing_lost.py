@@ -71,7 +71,11 @@ def test_killed_recorder_leaves_no_gap_in_the_joint_streams_of_exo_up(overrides,
     fetched_s = calendar.timegm(time.strptime(fetched[:19], "%Y-%m-%dT%H:%M:%S")) + float(fetched[19:23])
     down_s = fetched_s - (last_written + wall_minus_monotonic_ns(read_all(paths[0])[1])) / 1e9
     if down_s > 0.9 * overrides["record.cache_s"]:
-        pytest.skip(f"machine too loaded: the recorder was down {down_s:.1f} s, beyond the cache horizon")
+        # Beyond the caches' horizon (a loaded machine: the killed recorder had fallen behind its
+        # queue by more than the caches keep): the design then guarantees the gap is reported exactly,
+        # and that is asserted instead of its absence (issue 38: a skip is not a pass).
+        _assert_gaps_reported_exactly(paths)
+        return
     rec = load_recording(paths)
     summary = summarize(rec)
     gaps = collections.defaultdict(list)
@@ -84,6 +88,18 @@ def test_killed_recorder_leaves_no_gap_in_the_joint_streams_of_exo_up(overrides,
     assert sum(summary["keys"][k]["copies"] for k in JOINT_KEYS) > 0
     # ... and the report does see a gap where there is one: health is not cached.
     assert gaps[keys.health("router")], "the recorder was down for a while: uncached health must show a gap"
+
+
+def _assert_gaps_reported_exactly(paths: list[Path]) -> None:
+    """Per joint stream: what is recorded and what the seq check reports missing are disjoint and make
+    up every seq from the first recorded to the last, each recorded once."""
+    _messages, check = read_series(paths)
+    for key in JOINT_KEYS:
+        seqs = _seqs(paths, key)
+        missing = {s for g in check.gaps if g.key == key for s in range(g.first, g.last + 1)}
+        assert seqs and not missing & set(seqs), key
+        assert sorted(missing | set(seqs)) == list(range(seqs[0], seqs[-1] + 1)), key
+        assert len(seqs) == len(set(seqs)), f"{key}: copies are counted once"
 
 
 @pytest.mark.slow
