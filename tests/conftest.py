@@ -62,14 +62,9 @@ def port() -> int:
 # simulator ~48 %, trajectory ~30 %, phase ~23 %, 2026-12-24), leaving the test itself, the `exo`
 # commands it runs and the recorder (nice +5) to starve; the loop's behaviours (holds, faults, commands,
 # recording) do not depend on the rate. The production rates run in `make run`, in `exo bench` and in
-# `test_loop.py::test_up_sim_records_the_whole_loop_walking` (PRODUCTION_RATES).
+# test_systemd's installed units.
 TEST_RATES: dict[str, object] = {"rates.sim_joint_hz": 100.0, "bridge.state_publish_hz": 100.0,
                                  "rates.control_hz": 100.0}
-
-
-def production_rates(overrides: dict[str, object]) -> dict[str, object]:
-    """`overrides` without the suite's TEST_RATES: the loop at its defaults."""
-    return {k: v for k, v in overrides.items() if k not in TEST_RATES}
 
 
 @pytest.fixture

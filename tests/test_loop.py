@@ -14,7 +14,7 @@ import time
 import can
 import numpy as np
 import pytest
-from conftest import SCHREIBER, exo_cmd, production_rates, set_args
+from conftest import SCHREIBER, exo_cmd, set_args
 from helpers.stderr_log import StderrLog
 
 from bridge_can import protocol
@@ -100,7 +100,6 @@ def online_phase_rmse_pct(recorded, leg: str, period_s: float, skip_s: float = 4
 
 
 def test_up_sim_records_the_whole_loop_walking(loop_overrides, tmp_path):
-    loop_overrides = production_rates(loop_overrides)  # the main job as it ships
     rec = tmp_path / "run.mcap"
     duration = 20.0
     # replay: the phase is scored against the simulator's truth (the recorded gait's)

@@ -462,7 +462,7 @@ def test_offline_rerun_reruns_the_bridge_on_the_recorded_frames_with_the_recorde
     assert "bridge" in result.cores
     messages, _ = read_all(tmp_path / "new.mcap")
     states = [json.loads(m.data) for m in messages if m.key == keys.joint_state(*knee)]
-    assert len(states) >= 190
+    assert len(states) >= 0.95 * min(200.0, cfg.bridge.state_publish_hz)  # 1 s of frames, decimated
     assert all(abs(s["position_rad"] - (encoder - math.radians(2.0))) < 2e-4 for s in states)
     node = cfg.node_id(*knee)
     sent = [f for m in messages if m.key == keys.CAN_TX for f in json.loads(m.data)["frames"]
