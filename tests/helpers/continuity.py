@@ -61,13 +61,24 @@ class Jump:
                 f"t={self.stamp_ns})")
 
 
+WATCHDOG_S = 0.010  # the bridge notices a setpoint timeout at its next watchdog tick
+
+
 def jumps(messages: Iterable[Any], cfg: Config) -> list[Jump]:
-    """Setpoints further from the previous one than the joint's velocity limit allows (+ JITTER_S)."""
+    """Setpoints further from the previous one than the joint's velocity limit allows (+ JITTER_S).
+    Not across a pause longer than the bridge's setpoint timeout: the bridge held the joint where it
+    was meanwhile, and the stream resumes from there, not from its last setpoint (by design:
+    `TrajectoryCore._expire_command`, `resumed_after_timeout`; test_trajectory_core checks the
+    resume against the held joint). A CAN delay drill once paused a hip 99 ms mid-swing: the resume
+    was 48 deg from the last setpoint and at the held position."""
     found = []
+    resumed_s = cfg.bridge.setpoint_timeout_ms / 1e3 + WATCHDOG_S
     for (leg, joint), stream in setpoint_streams(messages).items():
         vmax = cfg.limits(joint).velocity_max
         for a, b in pairwise(stream):
             dt = (b["stamp_ns"] - a["stamp_ns"]) / 1e9
+            if dt > resumed_s:
+                continue
             step = abs(b["position_rad"] - a["position_rad"])
             if step > vmax * (dt + JITTER_S) + TOLERANCE_RAD:
                 found.append(Jump(leg, joint, step, dt, b["stamp_ns"], (a["mode"], b["mode"]), (a["seq"], b["seq"])))
