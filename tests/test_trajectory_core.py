@@ -1024,46 +1024,22 @@ def test_standing_or_a_short_hold_raises_no_held_fault(model_dir):
 
 
 
-def test_a_stand_given_while_the_states_are_late_still_ends_standing(model_dir):
-    """Seen in `exo up --sim` on the loaded machine: the states were stale at the `stand`, no joint
-    started its way to standing, and the legs froze mid-gait (knee 25.7°). A joint whose state
-    returns starts then, from where it is commanded, at rest."""
+def _walking_at(model_dir, speed: float) -> tuple[TrajectoryCore, FollowingRig]:
     core = TrajectoryCore(load_config(environ={}), model_dir)
     rig = FollowingRig(core)
-    rig.start(speed=0.8)
+    rig.start(speed=speed)
     rig.feed()
     for _ in range(300):
         rig.step()
-    for _ in range(12):  # 60 ms without states: every joint stale
-        rig.step(states=False)
-    rig.send(keys.PILOT_COMMAND, WalkCommand(**header(rig.t), mode="stand", speed_m_s=0.8))
-    last: dict[str, float] = {}
-    for _ in range(int(6.5 / 0.005)):
-        for k, f in setpoints(rig.step()).items():
-            if k in last:  # no step once states are back
-                assert abs(f["position_rad"] - last[k]) <= core.limits[f["joint"]].velocity_max * 0.005 + 1e-9
-            last[k] = f["position_rad"]
-    out = setpoints(rig.step())
-    assert len(out) == 6, out
-    for f in out.values():
-        assert f["mode"] == "hold"
-        assert f["position_rad"] == pytest.approx(target(core.limits[f["joint"]], standing_rad(f["joint"])))
+    return core, rig
 
 
-def test_a_path_to_standing_through_repeated_stale_states_ends_standing(model_dir):
-    """Seen in test_operator_day on a loaded machine: every stale state restarted the path at rest from
-    the held position, and for 20 s the joints crept along the gentle start (0.3 deg). A path paused by
-    stale states goes on from the point sent last: it arrives (a little later), never with a step."""
-    core = TrajectoryCore(load_config(environ={}), model_dir)
-    rig = FollowingRig(core)
-    rig.start(speed=0.8)
-    rig.feed()
-    for _ in range(300):
-        rig.step()
-    rig.send(keys.PILOT_COMMAND, WalkCommand(**header(rig.t), mode="stand", speed_m_s=0.8))
+def _stand_without_a_step(core: TrajectoryCore, rig: FollowingRig, seconds: float, states=lambda _i: True) -> None:
+    """`seconds` of 5 ms steps (states where `states(i)`): no setpoint steps beyond the velocity limit;
+    then every joint holds the standing pose."""
     last: dict[str, float] = {}
-    for i in range(int(12.0 / 0.005)):  # every 100 ms, 60 ms without states: more than half the time stale
-        for k, f in setpoints(rig.step(states=i % 20 >= 12)).items():
+    for i in range(int(seconds / 0.005)):
+        for k, f in setpoints(rig.step(states=states(i))).items():
             if k in last:
                 assert abs(f["position_rad"] - last[k]) <= core.limits[f["joint"]].velocity_max * 0.005 + 1e-9
             last[k] = f["position_rad"]
@@ -1072,3 +1048,24 @@ def test_a_path_to_standing_through_repeated_stale_states_ends_standing(model_di
     for f in out.values():
         assert f["mode"] == "hold"
         assert f["position_rad"] == pytest.approx(target(core.limits[f["joint"]], standing_rad(f["joint"])))
+
+
+def test_a_stand_given_while_the_states_are_late_still_ends_standing(model_dir):
+    """Seen in `exo up --sim` on the loaded machine: the states were stale at the `stand`, no joint
+    started its way to standing, and the legs froze mid-gait (knee 25.7°). A joint whose state
+    returns starts then, from where it is commanded, at rest."""
+    core, rig = _walking_at(model_dir, 0.8)
+    for _ in range(12):  # 60 ms without states: every joint stale
+        rig.step(states=False)
+    rig.send(keys.PILOT_COMMAND, WalkCommand(**header(rig.t), mode="stand", speed_m_s=0.8))
+    _stand_without_a_step(core, rig, 6.5)
+
+
+def test_a_path_to_standing_through_repeated_stale_states_ends_standing(model_dir):
+    """Seen in test_operator_day on a loaded machine: every stale state restarted the path at rest from
+    the held position, and for 20 s the joints crept along the gentle start (0.3 deg). A path paused by
+    stale states goes on from the point sent last: it arrives (a little later), never with a step."""
+    core, rig = _walking_at(model_dir, 0.8)
+    rig.send(keys.PILOT_COMMAND, WalkCommand(**header(rig.t), mode="stand", speed_m_s=0.8))
+    # every 100 ms, 60 ms without states: more than half the time stale
+    _stand_without_a_step(core, rig, 12.0, states=lambda i: i % 20 >= 12)
