@@ -118,3 +118,33 @@ def show(directory: Path) -> list[dict[str, str]]:
             row.update(expires=f"{expires:%Y-%m-%d %H:%M}Z", days_left=str((expires - now).days), status="ok")
         rows.append(row)
     return rows
+
+
+def enable(directory: Path, site: Path, tool_role: str = "pilot") -> bool:
+    """Make security the site setting: `[security] enabled = true, dir = DIR` in `site`, the file every
+    `exo` command reads (shared/config.py), so the operator's tools connect as the loop does. The
+    operator's credentials (`tool_role`) must be usable first. False: `site` already said so.
+    UserError where `site` sets `[security]` otherwise: this never rewrites what a person wrote."""
+    from exo.boundary import UserError
+    from shared.config import ConfigError, dump_toml_value, read_site
+
+    try:
+        check_credentials(directory, tool_role)
+    except SecurityError as exc:
+        raise UserError(f"{str(exc).removeprefix('security: ')}; run `exo certs init {directory}` first") from exc
+    text = site.read_text() if site.exists() else ""
+    try:
+        current = read_site(site).get("security") if text.strip() else None
+    except ConfigError as exc:
+        raise UserError(str(exc)) from exc
+    wanted = {"enabled": True, "dir": str(directory)}
+    if current is not None:
+        if {k: current.get(k) for k in wanted} == wanted:
+            return False
+        raise UserError(f"site config already has a [security] section; set enabled = true and dir ="
+                        f" {dump_toml_value(str(directory))} there", site)
+    site.parent.mkdir(parents=True, exist_ok=True)
+    lines = "".join(f"{k} = {dump_toml_value(v)}\n" for k, v in wanted.items())
+    site.write_text(f"{text}{'' if not text or text.endswith(chr(10)) else chr(10)}\n"
+                    f"[security]  # `exo certs enable` (docs/security.md)\n{lines}")
+    return True

@@ -1,7 +1,8 @@
 """One configuration for every process: embedded defaults, a site TOML file, env overrides.
 
-Precedence (last wins): `shared/default_config.toml` → the site file (`--config`, `$EXO_CONFIG` or
-`./exo.toml`) → environment variables `EXO__SECTION__KEY=value` → explicit overrides from CLI flags.
+Precedence (last wins): `shared/default_config.toml` → the site file (`--config`, else `$EXO_CONFIG`,
+else `./exo.toml` or the user's `$XDG_CONFIG_HOME/exo-hlc/exo.toml`, the first that exists) →
+environment variables `EXO__SECTION__KEY=value` → explicit overrides from CLI flags.
 Invalid configuration raises `ConfigError` naming the offending key.
 """
 
@@ -292,16 +293,22 @@ def env_overrides(environ: Mapping[str, str]) -> list[tuple[str, Any]]:
     return found
 
 
-def _site_file(explicit: str | os.PathLike[str] | None) -> Path | None:
+def user_config_path() -> Path:
+    """The operator's own site file (`exo certs enable`, `exo systemd install --user` write it)."""
+    base = os.environ.get("XDG_CONFIG_HOME") or os.path.expanduser("~/.config")
+    return Path(base) / "exo-hlc" / "exo.toml"
+
+
+def site_file(explicit: str | os.PathLike[str] | None = None) -> Path | None:
+    """The site file every `exo` command reads (module docstring: the order); None: defaults only."""
     if explicit:
         return Path(explicit)
     if os.environ.get(ENV_CONFIG):
         return Path(os.environ[ENV_CONFIG])
-    local = Path.cwd() / "exo.toml"
-    return local if local.exists() else None
+    return next((p for p in (Path.cwd() / "exo.toml", user_config_path()) if p.exists()), None)
 
 
-def _read_site(site: Path) -> dict[str, Any]:
+def read_site(site: Path) -> dict[str, Any]:
     """The site file's TOML; ConfigError (naming the file) when it is missing, unreadable or not TOML."""
     try:
         text = site.read_bytes().decode()
@@ -329,9 +336,9 @@ def load_config(
     """Load and validate the configuration. `overrides` maps dotted keys to values (CLI flags)."""
     raw = tomllib.loads(default_config_text())
     sources = ["<embedded defaults>"]
-    site = _site_file(path)
+    site = site_file(path)
     if site is not None:
-        raw = _merge(raw, _read_site(site))
+        raw = _merge(raw, read_site(site))
         sources.append(str(site))
     pairs = env_overrides(os.environ if environ is None else environ) + list((overrides or {}).items())
     for dotted, value in pairs:

@@ -62,3 +62,29 @@ def open_session(cfg: ZenohConfig, mode: str = "client", connect_timeout_ms: int
 
             where = secure_endpoints(where)
         raise ConnectionError(f"cannot open Zenoh {mode} session on {where}: {exc}") from exc
+
+
+def unreachable(cfg: ZenohConfig, security: SecurityConfig, role: str) -> str:
+    """Why a tool's client session did not open, in one line: nobody listens on the endpoints, or a
+    router listens and refused the session (a secure loop and a plain tool, or the other way round)."""
+    import socket
+
+    from shared.security import role_of, secure_endpoints, security_dir
+
+    endpoints = secure_endpoints(cfg.connect) if security.enabled else cfg.connect
+    for endpoint in endpoints:
+        proto, _, address = endpoint.partition("/")
+        host, _, port = address.split("#")[0].rpartition(":")
+        if proto not in ("tcp", "tls") or not port.isdigit():
+            continue
+        try:
+            socket.create_connection((host.strip("[]"), int(port)), timeout=0.5).close()
+        except OSError:
+            continue
+        if not security.enabled:
+            return (f"the router at {endpoint} refused a session without credentials: it runs secure; make"
+                    f" security this site's setting: `exo certs enable {security_dir(security.dir)}`")
+        return (f"the router at {endpoint} refused this command's credentials (role"
+                f" {role_of(role, security.role)}, {security_dir(security.dir)}), or it runs without security:"
+                f" `exo certs show {security_dir(security.dir)}`; the loop must use the same certs folder")
+    return f"no Zenoh router at {', '.join(endpoints)} (is `exo up` running?)"

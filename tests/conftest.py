@@ -6,6 +6,7 @@ import os
 import socket
 import subprocess
 import sys
+import tempfile
 import time
 from collections.abc import Iterator
 from pathlib import Path
@@ -13,6 +14,10 @@ from pathlib import Path
 import pytest
 
 from shared.config import PROJECT_ROOT, Config, load_config
+
+# A developer's own site file (~/.config/exo-hlc/exo.toml, shared/config.py) must not reach the suite's
+# processes: they read an empty user config folder instead.
+os.environ["XDG_CONFIG_HOME"] = tempfile.mkdtemp(prefix="exo-test-xdg-")
 
 DATA_DIR = Path(os.environ.get("EXO_DATA_DIR", PROJECT_ROOT.parent / "shared" / "data"))
 SCHREIBER = DATA_DIR / "schreiber2019_strides.parquet"

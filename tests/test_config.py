@@ -24,6 +24,25 @@ def test_site_file_env_and_flags_override_in_order(tmp_path):
     assert cfg.rates.control_hz == 50.0
 
 
+def test_the_site_file_is_found_in_order_explicit_env_local_user(tmp_path, monkeypatch):
+    def site(folder, hz: float):
+        folder.mkdir(parents=True, exist_ok=True)
+        (folder / "exo.toml").write_text(f"[rates]\ncontrol_hz = {hz}\n")
+        return folder / "exo.toml"
+
+    monkeypatch.delenv("EXO_CONFIG", raising=False)
+    monkeypatch.setenv("XDG_CONFIG_HOME", str(tmp_path / "xdg"))
+    monkeypatch.chdir(tmp_path)
+    assert load_config(environ={}).rates.control_hz == 200.0  # nothing found: the defaults
+    site(tmp_path / "xdg" / "exo-hlc", 90.0)
+    assert load_config(environ={}).rates.control_hz == 90.0  # the operator's own file
+    site(tmp_path, 80.0)
+    assert load_config(environ={}).rates.control_hz == 80.0  # ./exo.toml before it
+    monkeypatch.setenv("EXO_CONFIG", str(site(tmp_path / "env", 70.0)))
+    assert load_config(environ={}).rates.control_hz == 70.0
+    assert load_config(site(tmp_path / "flag", 60.0), environ={}).rates.control_hz == 60.0
+
+
 @pytest.mark.parametrize(
     "overrides, message",
     [

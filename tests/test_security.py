@@ -155,29 +155,50 @@ def test_router_lets_no_one_in_without_credentials_and_drops_wrong_role_puts(cer
     assert "access denied" in log.text and "role=recorder" in log.text
 
 
-def _status(argv: list[str]) -> dict:
-    done = run_exo(*argv, "status", "--window", "1.5", "--json", timeout=60)
+def _site_env(settings: dict, tmp_path: Path) -> dict[str, str]:
+    """The environment of an operator whose site config (EXO_CONFIG) holds `settings`: no flags."""
+    from shared.config import dump_toml_value
+
+    site = tmp_path / "site.toml"
+    site.write_text("".join(f"{k} = {dump_toml_value(v)}\n" for k, v in settings.items()))
+    return {**os.environ, "EXO_CONFIG": str(site)}
+
+
+def _status(env: dict[str, str]) -> dict:
+    done = run_exo("status", "--window", "1.5", "--json", timeout=60, env=env)
     return json.loads(done.stdout)
 
 
 @pytest.mark.slow
 def test_secure_loop_walks_refuses_an_intruder_and_obeys_the_pilot(certs, overrides, tmp_path):
+    """Issue 35: security is the site setting; `exo up`, `exo status`, `exo pilot` and `exo live` read it
+    from the site config and connect as their roles with no security flag on any command line."""
     from recorder.reader import read_all
 
-    secure = {**_secure(overrides, certs), "can.options.port": free_udp_port(), "rates.health_hz": 4.0}
-    argv = set_args(secure)
+    secure = {**_secure(overrides, certs), "can.options.port": free_udp_port(), "rates.health_hz": 4.0,
+              "live.enabled": False}  # `exo live` is started below, as the operator would
+    env = _site_env(secure, tmp_path)
+    argv = set_args(secure)  # the intruder's: a helper script, not an exo command
     out = tmp_path / "secure.mcap"
-    up = subprocess.Popen(exo_cmd(*set_args({k: v for k, v in secure.items() if k != "security.enabled"}),
-                                  "up", "--sim", "--secure", "--record", str(out)), stderr=subprocess.PIPE, text=True)
+    up = subprocess.Popen(exo_cmd("up", "--sim", "--record", str(out)), stderr=subprocess.PIPE, text=True, env=env)
     log = StderrLog(up)
+    live = None
     try:
         assert wait_for(lambda: "all processes alive" in log.text, 180), log.text[-3000:]
         last: dict = {}
 
         def walking() -> bool:
-            last.update(_status(argv))
+            last.update(_status(env))
             return last["ok"] and (last["command"] or {}).get("mode") == "walk"
         assert wait_for(walking, 90), {k: last.get(k) for k in ("command", "missing", "in_fault", "alive")}
+        live = subprocess.Popen(exo_cmd("live", "--duration", "60"), stderr=subprocess.PIPE, text=True, env=env)
+        live_log = StderrLog(live)
+        with _foxglove(f"ws://127.0.0.1:{secure['live.port']}") as client:
+            setpoint = keys.joint_setpoint("left", "knee_flexion")
+            assert client.pump_until(lambda: setpoint in client.topics(), 30), (sorted(client.topics()),
+                                                                                live_log.text[-2000:])
+            client.subscribe([client.topics()[setpoint]["id"]])
+            assert client.pump_until(lambda: len(client.messages) >= 10, 15), "exo live passed on no setpoint"
         t0 = time.time_ns()
         done = subprocess.run([sys.executable, INTRUDER, "recorder", "100", *argv], capture_output=True, text=True,
                               timeout=60, cwd=PROJECT_ROOT)
@@ -186,17 +207,20 @@ def test_secure_loop_walks_refuses_an_intruder_and_obeys_the_pilot(certs, overri
         seen: dict = {}
 
         def refused_and_walking() -> bool:
-            st = _status(argv)
+            st = _status(env)
             seen.update(st)
             router = st["health"].get("router", {}).get("counters", {})
             return (st["estop_latched"] is False and (st["command"] or {}).get("source") == "sim"
                     and router.get(f"acl_denied:recorder:{keys.PILOT_COMMAND}") == 1
                     and router.get("acl_denied") == 7)  # the command and six setpoint keys, none of the loop's own
         assert wait_for(refused_and_walking, 40), {k: seen.get(k) for k in ("estop_latched", "command", "health")}
-        done = run_exo(*argv, "pilot", "command", "--mode", "stand", timeout=60)
+        done = run_exo("pilot", "command", "--mode", "stand", timeout=60, env=env)
         assert done.returncode == 0, done.stderr[-1000:]
-        assert wait_for(lambda: (_status(argv)["command"] or {}).get("mode") == "stand", 20)
+        assert wait_for(lambda: (_status(env)["command"] or {}).get("mode") == "stand", 20)
     finally:
+        if live is not None:
+            live.send_signal(signal.SIGINT)
+            live.wait(60)
         up.send_signal(signal.SIGINT)
         up.wait(120)
     assert up.returncode == 0, log.text[-3000:]
@@ -214,6 +238,45 @@ def test_secure_loop_walks_refuses_an_intruder_and_obeys_the_pilot(certs, overri
     assert during > 0.8 * before > 0, (during, before)
 
 
+def _foxglove(url: str, timeout: float = 30.0):
+    from helpers.foxglove_client import FoxgloveClient
+
+    deadline = time.monotonic() + timeout
+    while True:
+        try:
+            return FoxgloveClient(url)
+        except OSError:
+            if time.monotonic() > deadline:
+                raise
+            time.sleep(0.2)
+
+
+def test_a_plain_tool_at_a_secure_router_is_told_so_and_its_hint_turns_security_on(certs, overrides, tmp_path):
+    """Issue 35: `exo status` without security at a secure loop said "no Zenoh router". It names the
+    cause and a command; that command, run, makes security the site setting the tool then connects with."""
+    import shlex
+
+    secure = _secure({**overrides, "rates.health_hz": 10.0}, certs)
+    proc, _log = _router(secure)
+    try:
+        env = _site_env(overrides, tmp_path)  # the operator's site config: security off
+        done = run_exo("status", "--window", "0.5", timeout=60, env=env)
+        assert done.returncode == 1 and "refused a session without credentials: it runs secure" in done.stdout, (
+            done.stdout, done.stderr[-1000:])
+        hint = shlex.split(done.stdout.split("`", 1)[1].split("`", 1)[0])
+        assert hint[:3] == ["exo", "certs", "enable"]
+        hint[3] = str(certs)  # the hint names the default folder; this operator's certificates are here
+        enabled = run_exo(*hint[1:], timeout=60, env=env)
+        assert enabled.returncode == 0 and "security on in" in enabled.stdout, enabled.stderr
+        again = run_exo("certs", "enable", str(certs), timeout=60, env=env)
+        assert again.returncode == 0 and "already on" in again.stdout, again.stderr
+        done = run_exo("status", "--window", "0.5", "--json", timeout=60, env=env)
+        assert "router" in json.loads(done.stdout)["alive"], done.stdout[-2000:]
+    finally:
+        proc.send_signal(signal.SIGINT)
+        proc.wait(30)
+
+
 def test_systemd_check_reports_every_units_certificate(certs, tmp_path):
     from exo.systemd_check import check_security
 
@@ -224,16 +287,22 @@ def test_systemd_check_reports_every_units_certificate(certs, tmp_path):
     assert all(f.level == "FAIL" and "no such file" in f.message for f in check_security(cfg))
 
 
-def test_the_hint_certs_init_prints_is_a_command_line_that_parses(tmp_path):
-    """Issue 35: it printed `exo up --secure --set security.dir=…`, which fails (`--set` is global)."""
+def test_the_hint_certs_init_prints_is_a_command_that_works(tmp_path):
+    """Issue 35: it printed `exo up --secure --set security.dir=…`, which failed (`--set` is global);
+    now the hint makes security the site setting, and running it does."""
     import shlex
-
-    from exo.cli import build_parser
 
     done = run_exo("certs", "init", str(tmp_path / "pki"), timeout=60)
     assert done.returncode == 0, done.stderr
-    hint = done.stdout.split("turn it on with `", 1)[1].split("`", 1)[0]
-    argv = shlex.split(hint)
-    assert argv[0] == "exo"
-    args = build_parser().parse_args(argv[1:])
-    assert args.command == "up" and args.secure and args.set == [f"security.dir={tmp_path / 'pki'}"]
+    argv = shlex.split(done.stdout.split("for every exo command with `", 1)[1].split("`", 1)[0])
+    assert argv[:3] == ["exo", "certs", "enable"]
+    site = tmp_path / "exo.toml"
+    site.write_text("[log]\nlevel = \"INFO\"\n")  # a site file of the operator's: kept as it was
+    enabled = run_exo("--config", str(site), *argv[1:], timeout=60)
+    assert enabled.returncode == 0, enabled.stderr
+    cfg = load_config(site, environ={})
+    assert cfg.security.enabled and Path(cfg.security.dir) == tmp_path / "pki" and cfg.log.level == "INFO"
+    site.write_text("[security]\nenabled = false\n")
+    refused = run_exo("--config", str(site), *argv[1:], timeout=60)
+    assert refused.returncode == 2 and "already has a [security] section" in refused.stderr, refused.stderr
+    assert site.read_text() == "[security]\nenabled = false\n"

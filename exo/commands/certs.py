@@ -1,4 +1,5 @@
-"""`exo certs init DIR` / `exo certs show DIR`: the identities of mutual TLS (docs/security.md)."""
+"""`exo certs init|enable|show DIR`: the identities of mutual TLS, and security as the site setting
+(docs/security.md)."""
 
 from __future__ import annotations
 
@@ -6,7 +7,8 @@ import argparse
 
 
 def register(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser("certs", help="local CA and one certificate per role, for `exo up --secure`")
+    p = sub.add_parser("certs", help="local CA and one certificate per role; security on for the site"
+                                      " (docs/security.md)")
     verbs = p.add_subparsers(dest="verb", metavar="VERB", required=True)
     init = verbs.add_parser("init", help="a CA and, per role, a certificate, key, password (0600) in DIR")
     init.add_argument("dir", metavar="DIR")
@@ -16,6 +18,11 @@ def register(sub: argparse._SubParsersAction) -> None:
     init.add_argument("--days", type=int, default=365, help="validity (default 365)")
     init.add_argument("--force", action="store_true", help="replace an existing CA and every certificate")
     init.set_defaults(func=run_init)
+    enable = verbs.add_parser("enable", help="make security the site setting every exo command reads"
+                                              " ([security] in the site config: $EXO_CONFIG, ./exo.toml or"
+                                              " ~/.config/exo-hlc/exo.toml)")
+    enable.add_argument("dir", metavar="DIR")
+    enable.set_defaults(func=run_enable)
     show = verbs.add_parser("show", help="every role's certificate, expiry and status; exit 1 if one is unusable")
     show.add_argument("dir", metavar="DIR")
     show.set_defaults(func=run_show)
@@ -31,7 +38,20 @@ def run_init(args: argparse.Namespace) -> int:
     directory = output_dir(args.dir, "certs folder")
     written = init(directory, [*DEFAULT_HOSTS, *args.host], args.days, args.force)
     print(f"{len(written)} files in {directory} (keys 0600); `exo certs show {directory}`;"
-          f" turn it on with `exo --set security.dir={directory} up --secure`")  # --set is global: first
+          f" turn it on for every exo command with `exo certs enable {directory}`")
+    return 0
+
+
+def run_enable(args: argparse.Namespace) -> int:
+    from exo.boundary import input_dir
+    from exo.certs import enable
+    from shared.config import site_file, user_config_path
+
+    directory = input_dir(args.dir, "certs folder").absolute()
+    site = site_file(args.config) or user_config_path()
+    changed = enable(directory, site)
+    print(f"security {'on' if changed else 'already on'} in {site} (dir {directory}): every exo command"
+          " reading it connects with its role's certificate; start the loop with `exo up --sim`")
     return 0
 
 

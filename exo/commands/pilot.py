@@ -67,13 +67,12 @@ class NoRouterError(ConnectionError):
 
 def connect(cfg, name: str):
     from shared.node import Node
-    from shared.zenoh_session import TOOL_CONNECT_TIMEOUT_MS
+    from shared.zenoh_session import TOOL_CONNECT_TIMEOUT_MS, unreachable
 
     try:
         return Node(name, cfg, connect_timeout_ms=TOOL_CONNECT_TIMEOUT_MS)
     except ConnectionError as exc:
-        where = ", ".join(cfg.zenoh.connect)
-        raise NoRouterError(f"no Zenoh router at {where} (is `exo up` running?)") from exc
+        raise NoRouterError(unreachable(cfg.zenoh, cfg.security, name)) from exc
 
 
 class EstopLatchedError(RuntimeError):

@@ -65,7 +65,7 @@ def run(args: argparse.Namespace) -> int:
     from recorder.replay import load, replay, select, without_control
     from shared import keys
     from shared.node import Node
-    from shared.zenoh_session import TOOL_CONNECT_TIMEOUT_MS
+    from shared.zenoh_session import TOOL_CONNECT_TIMEOUT_MS, unreachable
 
     messages = select(load(files), args.keys)
     if not messages:
@@ -74,8 +74,7 @@ def run(args: argparse.Namespace) -> int:
     try:
         node = Node("replay", cfg, connect_timeout_ms=TOOL_CONNECT_TIMEOUT_MS)
     except ConnectionError:
-        print(f"exo replay: no Zenoh router at {', '.join(cfg.zenoh.connect)} (is `exo up` or `exo router`"
-              " running?)", file=sys.stderr)
+        print(f"exo replay: {unreachable(cfg.zenoh, cfg.security, 'replay')}", file=sys.stderr)
         return 1
     with node:
         prefix = ""

@@ -137,8 +137,10 @@ def run(args: argparse.Namespace) -> int:
     cfg = config_from_args(args)
     try:
         status = collect(cfg, args.window, asked_ns)
-    except ConnectionError as exc:
-        print(f"exo status: no router reachable ({exc})")
+    except ConnectionError:
+        from shared.zenoh_session import unreachable
+
+        print(f"exo status: {unreachable(cfg.zenoh, cfg.security, 'status')}")
         return 1
     if args.json:
         print(json.dumps(status, indent=2))

@@ -65,8 +65,9 @@ def _next_steps(layout) -> None:
 
 def _user(args: argparse.Namespace, cfg) -> int:
     from exo import systemd
+    from shared.config import user_config_path
 
-    config_path = args.config_path or Path("~/.config/exo-hlc/exo.toml").expanduser()
+    config_path = args.config_path or user_config_path()
     if args.action == "print":
         for name, text in systemd.render_units(cfg, systemd.user_paths(cfg, config_path)).items():
             print(f"# ---- {name}\n{text}")

@@ -67,6 +67,11 @@ def run(args: argparse.Namespace) -> int:
 
         for name in ["supervisor", *(s.name for s in specs)]:
             check_credentials(security_dir(cfg.security.dir), role_of(name, cfg.security.role))
+        if args.secure and not config_from_args(args).security.enabled:
+            # The operator's tools read the site config, not this flag: without it they cannot connect.
+            get_logger("supervisor").warning(
+                "security is on for this loop only: exo pilot, exo status and exo live connect to it once it"
+                f" is the site setting: `exo certs enable {security_dir(cfg.security.dir)}`")
     with hold_loop(cfg, specs):
         return Supervisor(cfg, specs, child_argv).run(args.duration)
 
