@@ -8,12 +8,15 @@ waits for the stop frame, then `stand` (release). Two ways of giving it:
   Zenoh connection count: what a script or a shell gives);
 - `console`: one `exo pilot console` kept open, a line written to its stdin (what an operator who
   keeps the console open gets).
-Reported per way: p50 / p99 / max in ms over the runs.
+And `command`: an ordinary one-shot `exo pilot command --mode walk|stand` (a new process), from its
+start to its message arriving on exo/pilot/command at a subscriber of the bench's own.
+Reported per way: p50 / p95 / p99 / max in ms over the runs.
 """
 
 from __future__ import annotations
 
 import argparse
+import json
 import socket
 import subprocess
 import sys
@@ -52,8 +55,8 @@ def _stats(ms: list[float]) -> dict[str, Any]:
     if not ms:
         return {"n": 0}
     a = np.asarray(ms)
-    return {"n": len(a), "p50_ms": float(np.percentile(a, 50)), "p99_ms": float(np.percentile(a, 99)),
-            "max_ms": float(a.max())}
+    return {"n": len(a), "p50_ms": float(np.percentile(a, 50)), "p95_ms": float(np.percentile(a, 95)),
+            "p99_ms": float(np.percentile(a, 99)), "max_ms": float(a.max())}
 
 
 def bench_estop(runs: int = 50) -> dict[str, Any]:
@@ -74,8 +77,10 @@ def bench_estop(runs: int = 50) -> dict[str, Any]:
         bus = open_bus(can_cfg)
         notifier = can.Notifier(bus, [tap], timeout=0.1)
         try:
-            result["one_shot"] = _stats(_runs(runs, tap, lambda mode: subprocess.run(
-                [*exo, "pilot", "command", "--mode", mode], capture_output=True, timeout=30)))
+            one_shot = lambda mode: subprocess.run([*exo, "pilot", "command", "--mode", mode],  # noqa: E731
+                                                   capture_output=True, timeout=30)
+            result["one_shot"] = _stats(_runs(runs, tap, one_shot))
+            result["command"] = _stats(_command_runs(runs, cfg, one_shot))
             console = subprocess.Popen([*exo, "pilot", "console"], stdin=subprocess.PIPE, stdout=subprocess.PIPE,
                                        stderr=subprocess.DEVNULL, text=True)
             console.stdout.readline()  # its prompt: connected
@@ -110,6 +115,35 @@ def _runs(runs: int, tap: StopTap, give) -> list[float]:
         sender.join()
         give("stand")  # release: the bridge stops repeating the stop frame
         time.sleep(0.3)
+    return out
+
+
+def _command_runs(runs: int, cfg, give) -> list[float]:
+    """Start of `give(mode)` → its message on exo/pilot/command, alternating walk and stand."""
+    from shared import keys
+    from shared.zenoh_session import open_session
+
+    arrived: list[tuple[float, str]] = []
+    event = threading.Event()
+
+    def on_command(sample) -> None:
+        arrived.append((time.monotonic(), json.loads(sample.payload.to_bytes())["mode"]))
+        event.set()
+
+    session = open_session(cfg.zenoh)
+    session.declare_subscriber(keys.PILOT_COMMAND, on_command)
+    out = []
+    try:
+        for i in range(runs):
+            mode = ("walk", "stand")[i % 2]
+            event.clear()
+            t0 = time.monotonic()
+            give(mode)
+            if event.wait(STOP_WAIT_S) and arrived[-1][1] == mode:
+                out.append((arrived[-1][0] - t0) * 1e3)
+            time.sleep(0.3)
+    finally:
+        session.close()
     return out
 
 

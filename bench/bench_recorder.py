@@ -203,8 +203,8 @@ def _synthetic_walk(path: Path, cfg: Any, seconds: float) -> int:
 
 def bench_offline(seconds: float = 60.0) -> dict[str, Any]:
     """Wall time of the offline re-run of a `seconds`-long recording."""
-    from exo import registry
     from exo.offline import rerun
+    from shared import processes
 
     cfg = load_config(environ={})
     models = cfg.resolve(cfg.models.dir)
@@ -215,7 +215,7 @@ def bench_offline(seconds: float = 60.0) -> dict[str, Any]:
                                               keys.ALL_GAIT_PHASES, keys.ALL_JOINT_STATES), cfg.rates.control_hz),
     }
     cores, kinds = [], {}
-    for process in registry.model_services():
+    for process in processes.model_services():
         service = process.name
         try:
             cores.append(process.core_class()(cfg, models))

@@ -11,7 +11,6 @@ import sys
 from typing import Any
 
 import exo.commands
-import exo.registry
 from exo.boundary import UserError
 from shared.config import Config, ConfigError, load_config
 from shared.log import configure

@@ -46,11 +46,10 @@ from tqdm import tqdm
 from bridge_can import protocol
 from bridge_can.core import calibration_offsets
 from bridge_can.offline import OfflineBridge, one_per_frame
-from exo import registry
 from recorder.reader import ScanResult, SeqCheck, metadata_dict, scan, wall_minus_monotonic_ns
 from recorder.recorder import model_versions
 from recorder.writer import RecordingWriter
-from shared import keys
+from shared import keys, processes
 from shared.config import Config
 from shared.messages import GaitPhase, Health, JointState, Message, PayloadError, decode, encode, matches, message_type
 from shared.pilot_state import PilotStateError, validate_profile
@@ -68,10 +67,10 @@ class OfflineError(RuntimeError):
 
 
 def build_cores(cfg: Config, model_dir: Path) -> list[ServiceCore]:
-    """The model services' cores (exo/registry.py) on the models of `model_dir` (a clear error if one
+    """The model services' cores (shared/processes.py) on the models of `model_dir` (a clear error if one
     cannot load). Their table order breaks ties between events at the same instant."""
     cores = []
-    for service in registry.model_services():
+    for service in processes.model_services():
         try:
             core_class = service.core_class()
         except ImportError as exc:

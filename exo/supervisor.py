@@ -1,7 +1,7 @@
 """`exo up`: starts the router and every process as separate OS processes, restarts crashed ones
 with backoff, and shuts everything down in order on SIGINT/SIGTERM or after `--duration`.
 
-Start order (exo/registry.py): router → recorder → live (Foxglove server) → simulator (with `--sim`) →
+Start order (shared/processes.py): router → recorder → live (Foxglove server) → simulator (with `--sim`) →
 bridge → phase → period → trajectory.
 Stop order is the reverse, so that the trajectory service stops streaming first (the bridge then
 holds the joints), the bridge stops before the simulated PCBs, and the recorder, last before the
@@ -21,9 +21,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from exo import registry
 from exo.supervised import PROCESS_NAME_ENV, SUPERVISED_ENV
-from shared import keys
+from shared import keys, processes
 from shared.config import Config
 from shared.log import get_logger
 from shared.node import Node
@@ -59,12 +58,12 @@ class Managed:
 
 
 def process_specs(cfg: Config, sim: bool, record: str | None, sim_args: list[str] | None = None) -> list[ProcessSpec]:
-    """The processes `exo up` runs, in start order (exo/registry.py), with their arguments."""
+    """The processes `exo up` runs, in start order (shared/processes.py), with their arguments."""
     wanted = {"always": True, "embedded_router": cfg.zenoh.embedded_router, "record": record is not None,
               "live": cfg.live.enabled, "sim": sim}
     extra = {"recorder": ["--out", record] if record is not None else [], "sim": sim_args or []}
     return [ProcessSpec(p.name, [*p.argv, *extra.get(p.name, [])], p.module)
-            for p in registry.PROCESSES if wanted[p.start] and p.available]
+            for p in processes.PROCESSES if wanted[p.start] and p.available]
 
 
 class Supervisor:

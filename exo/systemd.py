@@ -30,10 +30,9 @@ import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from exo import registry
-from exo.registry import ProcessEntry
-from shared import scheduling
+from shared import processes, scheduling
 from shared.config import PROJECT_ROOT, Config, dump_toml_value, load_config
+from shared.processes import ProcessEntry
 
 TEMPLATES = PROJECT_ROOT / "deploy" / "systemd"
 SERVICE_USER = "exo"
@@ -51,7 +50,7 @@ def unit_file(name: str) -> str:
 
 
 def unit_names() -> list[str]:
-    return [unit_file(s.name) for s in registry.units()] + ["exo.target"]
+    return [unit_file(s.name) for s in processes.units()] + ["exo.target"]
 
 
 @dataclass(frozen=True)
@@ -180,7 +179,7 @@ def render_units(cfg: Config, paths: UnitPaths) -> dict[str, str]:
     template = _template("exo-service.template")
     user_lines = "" if paths.user else f"User={SERVICE_USER}\nGroup={SERVICE_USER}\nSupplementaryGroups=dialout\n"
     units = {}
-    for spec in registry.units():
+    for spec in processes.units():
         units[unit_file(spec.name)] = template.format(
             description=spec.description,
             name=spec.name,
@@ -195,7 +194,7 @@ def render_units(cfg: Config, paths: UnitPaths) -> dict[str, str]:
             scheduling_lines="" if paths.user else _scheduling_lines(spec.scheduling, cfg.scheduling.realtime_priority),
             rw_paths=" ".join(f"-{p}" for p in paths.rw_paths),
         )
-    target = _template("exo.target").format(units=" ".join(unit_file(s.name) for s in registry.units()))
+    target = _template("exo.target").format(units=" ".join(unit_file(s.name) for s in processes.units()))
     if paths.user:
         target = target.replace("WantedBy=multi-user.target", "WantedBy=default.target")
     units["exo.target"] = target

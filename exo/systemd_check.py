@@ -20,8 +20,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Literal
 
-from exo import registry
 from exo.systemd import SERVICE_USER, Layout, unit_file, unit_names
+from shared import processes
 from shared.config import Config, ConfigError, load_config
 
 Level = Literal["OK", "WARN", "FAIL"]
@@ -214,7 +214,7 @@ def check_realtime(cfg: Config, layout: Layout, rt_runtime: Path = RT_RUNTIME) -
     if prio <= 0:
         return [Finding("OK", "realtime", "scheduling.realtime_priority = 0: normal scheduling, nice levels")]
     out = []
-    for spec in registry.units():
+    for spec in processes.units():
         path = layout.units / unit_file(spec.name)
         if not spec.scheduling.realtime or not path.exists():
             continue
@@ -267,7 +267,7 @@ def check_security(cfg: Config) -> list[Finding]:
     if not cfg.security.enabled:
         return [Finding("OK", "security", "off: the bus is loopback only (docs/security.md)")]
     out, directory = [], security_dir(cfg.security.dir)
-    for spec in registry.units():
+    for spec in processes.units():
         try:
             expires = check_credentials(directory, role_of(spec.name))
         except SecurityError as exc:

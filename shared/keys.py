@@ -72,6 +72,7 @@ ALL_TRAJECTORIES = "exo/trajectory/*/*"
 ALL_HEALTH = "exo/health/*"
 ALL_SIM_PHASES = "exo/sim/*/phase"
 ALL_ALIVE = "exo/alive/*"
+ALL_CAN = "exo/can/*"
 
 
 def parse_joint_key(key: str) -> tuple[Leg, JointName]:

@@ -1,4 +1,4 @@
-"""CPU scheduling of each process (the policies are rows of exo/registry.py), for `exo up`, the
+"""CPU scheduling of each process (the policies are rows of shared/processes.py), for `exo up`, the
 systemd units and the processes themselves.
 
 The control path (router, bridge, phase, trajectory, and in simulation the PCBs that stand in for
@@ -40,13 +40,11 @@ class Scheduling:
     realtime: bool = False  # SCHED_FIFO at `scheduling.realtime_priority` once ready, where permitted
 
 
-# Each process's policy by name, filled by the process table (exo/registry.py) when the `exo` command
-# line loads; a name it does not list (a test's own node) gets normal scheduling.
-POLICIES: dict[str, Scheduling] = {}
-
-
 def for_process(name: str) -> Scheduling:
-    return POLICIES.get(name, Scheduling())
+    """The process table's policy of `name`; a name it does not list (a test's own node): normal."""
+    from shared.processes import PROCESSES  # the table's rows are built of this module's Scheduling
+
+    return next((p.scheduling for p in PROCESSES if p.name == name), Scheduling())
 
 
 def apply_nice(name: str) -> None:

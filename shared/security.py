@@ -15,10 +15,16 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from shared import keys
 from shared.config import ConfigError
+from shared.processes import PROCESSES
 
-# One certificate per role. `router` is the server side of every TLS link; the rest are clients.
-ROLES = ("router", "bridge", "phase", "period", "trajectory", "recorder", "live", "pilot", "sim", "supervisor")
+# The operator's tools (`exo pilot`, `exo status`, `exo replay`, `exo calibrate`: the pilot interface)
+# and the supervisor of `exo up` are roles without a row in the process table.
+TOOL_ROLES = ("pilot", "supervisor")
+# One certificate per role: every process of the table and the tools. `router` is the server side of
+# every TLS link; the rest are clients.
+ROLES = (*(p.name for p in PROCESSES), *TOOL_ROLES)
 CA_CERT, CA_KEY = "ca.pem", "ca.key"
 USERS_FILE = "users.txt"  # the router's dictionary of every role's password (0600)
 LOOPBACK_INTERFACE = "lo"
@@ -63,31 +69,27 @@ class Rule:
     subscribes: tuple[str, ...] = ()
 
 
-PILOT_KEYS = ("exo/pilot/*",)
-# Besides these, every role puts its own exo/health/<name>, exo/fault and its liveliness token.
+PILOT_KEYS = (keys.ALL_PILOT,)
+# Besides these, every role puts its own exo/health/<name>, exo/fault and its liveliness token. The
+# processes' rows come from the table (shared/processes.py: `puts`, `subscribes`); the router's own
+# session is inside the router, no rule applies to it.
 RULES: tuple[Rule, ...] = (
-    Rule("bridge", ("exo/joint/*/*/state", "exo/can/*"), subscribes=("exo/pilot/command",)),
-    Rule("trajectory", ("exo/joint/*/*/setpoint", "exo/trajectory/*/*"), subscribes=("exo/pilot/*", "exo/gait/period")),
-    Rule("phase", ("exo/gait/*/phase", "exo/gait/period"), subscribes=("exo/pilot/*",)),
-    Rule("period", ("exo/gait/*/phase", "exo/gait/period"), subscribes=("exo/pilot/*",)),
-    Rule("pilot", (*PILOT_KEYS, "replay/**"), names=tuple(NODE_ROLES)),
-    Rule("live", ()),  # + PILOT_KEYS when live.allow_commands (access_control(live_commands=True))
-    Rule("sim", ("exo/sim/*/phase", *PILOT_KEYS)),  # announces the replayed subject as the pilot (--sim only)
-    Rule("recorder", ()),
+    *(Rule(p.name, p.puts, subscribes=p.subscribes) for p in PROCESSES if p.name != "router"),
+    Rule("pilot", (*PILOT_KEYS, f"{keys.REPLAY_PREFIX}/**"), names=tuple(NODE_ROLES)),
     Rule("supervisor", ()),
 )
 # What every authenticated role may read: subscribe, receive, query the router's memory, watch liveliness.
-READABLE = ("exo/**", "replay/**")
+READABLE = (keys.EVERYTHING, f"{keys.REPLAY_PREFIX}/**")
 _ADV = "/@adv/**"  # zenoh-ext advanced publishers: liveliness + history queryable under the key
 
 
 def _own(rule: Rule) -> tuple[str, ...]:
     names = (rule.role, *rule.names)
-    return (*(f"exo/health/{n}" for n in names), "exo/fault")
+    return (*(keys.health(n) for n in names), keys.FAULT)
 
 
 def _alive(rule: Rule) -> list[str]:
-    return [f"exo/alive/{n}" for n in (rule.role, *rule.names)]
+    return [keys.alive(n) for n in (rule.role, *rule.names)]
 
 
 def access_control(live_commands: bool = False) -> dict[str, Any]:

@@ -9,8 +9,7 @@ import pytest
 from bench.bench_recorder import SINE_GAIT_PERIOD_S, sine_gait
 from bridge_can import protocol
 from bridge_can.offline import OfflineBridge
-from exo import registry
-from shared import keys
+from shared import keys, processes
 from shared.config import load_config
 from shared.messages import (
     CanFrames,
@@ -63,7 +62,7 @@ def synthetic_walk(cfg) -> list:
 
 def cores(cfg):
     """Each process's core: the model services on the shipped models, and the bridge's."""
-    made = [(p.name, lambda p=p: p.core_class()(cfg, cfg.resolve(cfg.models.dir))) for p in registry.model_services()]
+    made = [(p.name, lambda p=p: p.core_class()(cfg, cfg.resolve(cfg.models.dir))) for p in processes.model_services()]
     return [*made, ("bridge", lambda: OfflineBridge(cfg, T0))]
 
 

@@ -1,15 +1,14 @@
-"""One process table (exo/registry.py, issue 21): a model service added as one row is started by
-`exo up`, runnable as `exo service NAME`, re-run offline, installed as a systemd unit and scheduled,
-with no other file naming it."""
+"""One process table (shared/processes.py, issues 21 and 36): a model service added as one row is
+started by `exo up`, runnable as `exo service NAME`, re-run offline, installed as a systemd unit,
+scheduled and given its keys on a secure bus, with no other file naming it."""
 
 from __future__ import annotations
 
 import pytest
 
-from exo import registry
-from exo.registry import ProcessEntry
-from shared import scheduling
+from shared import processes, scheduling
 from shared.config import load_config
+from shared.processes import ProcessEntry
 
 TOY = ProcessEntry("toy", "toy period service", ("service", "toy"), "helpers.toy_service",
                    after=("router", "bridge"), core="helpers.toy_service:ToyCore")
@@ -17,7 +16,7 @@ TOY = ProcessEntry("toy", "toy period service", ("service", "toy"), "helpers.toy
 
 @pytest.fixture
 def with_toy(monkeypatch):
-    monkeypatch.setattr(registry, "PROCESSES", (*registry.PROCESSES, TOY))
+    monkeypatch.setattr(processes, "PROCESSES", (*processes.PROCESSES, TOY))
     return load_config(environ={})
 
 
@@ -46,14 +45,38 @@ def test_absent_modules_are_skipped_and_names_are_unique(monkeypatch):
     from exo.supervisor import process_specs
 
     ghost = ProcessEntry("ghost", "not installed", ("ghost",), "services.ghost.core")
-    monkeypatch.setattr(registry, "PROCESSES", (*registry.PROCESSES, ghost))
+    monkeypatch.setattr(processes, "PROCESSES", (*processes.PROCESSES, ghost))
     assert "ghost" not in [s.name for s in process_specs(load_config(environ={}), sim=True, record=None)]
-    names = [p.name for p in registry.PROCESSES]
+    names = [p.name for p in processes.PROCESSES]
     assert len(names) == len(set(names))
     with pytest.raises(KeyError, match="no process"):
-        registry.entry("nope")
+        processes.entry("nope")
 
 
 def test_each_process_looks_its_scheduling_up_in_the_table():
-    for p in registry.PROCESSES:
+    for p in processes.PROCESSES:
         assert scheduling.for_process(p.name) == p.scheduling
+
+
+def test_scheduling_comes_with_the_table_however_the_process_starts():
+    """A process not started through the `exo` command line (the table was filled only by an import
+    of exo/cli.py's) ran without real-time scheduling, silently."""
+    import subprocess
+    import sys
+
+    probe = "from shared.scheduling import for_process; print(for_process('bridge').realtime)"
+    done = subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True, timeout=60)
+    assert done.stdout.strip() == "True", done.stderr
+
+
+def test_each_role_on_the_secure_bus_may_put_its_rows_keys_and_no_other_rows():
+    from shared import keys
+    from shared.security import RULES, may_put
+
+    rules = {r.role: r for r in RULES}
+    for p in processes.PROCESSES:
+        if p.name != "router":  # inside the router: no rule applies to it
+            assert rules[p.name].puts == p.puts and rules[p.name].subscribes == p.subscribes
+    assert may_put("phase", keys.gait_phase("left")) and not may_put("phase", keys.GAIT_PERIOD)
+    assert may_put("period", keys.GAIT_PERIOD) and not may_put("period", keys.gait_phase("right"))
+    assert not may_put("trajectory", keys.joint_state("left", "knee_flexion"))

@@ -361,10 +361,10 @@ def test_offline_loop_with_one_core_matches_drive_offline(cfg, tmp_path):
 
 def _real_cores_where_they_load(cfg):
     """Each service's real core where its module and model load here, else its stand-in."""
-    from exo import registry
+    from shared import processes
 
     cores, real = [], []
-    for service, fake in zip(registry.model_services(), (FakePhase, FakePeriod, FakeTrajectory), strict=True):
+    for service, fake in zip(processes.model_services(), (FakePhase, FakePeriod, FakeTrajectory), strict=True):
         try:
             core = service.core_class()(cfg, cfg.resolve(cfg.models.dir))
             real.append(core.name)

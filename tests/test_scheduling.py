@@ -7,8 +7,7 @@ import sys
 import pytest
 from helpers.sched import thread_policies
 
-from exo import registry
-from shared import scheduling
+from shared import processes, scheduling
 from shared.config import PROJECT_ROOT
 from shared.scheduling import realtime_permitted
 
@@ -16,7 +15,6 @@ from shared.scheduling import realtime_permitted
 # starts one more; it prints the policy and stays up for inspection.
 CHILD = """
 import sys, threading, time
-import exo.registry  # the processes' policies
 from shared import scheduling
 from shared.config import PROJECT_ROOT
 threads = [threading.Thread(target=time.sleep, args=(5,), daemon=True) for _ in range(3)]
@@ -65,10 +63,10 @@ def test_other_processes_and_priority_zero_stay_normal(name, rt_priority):
 
 
 def test_the_policies_are_the_process_tables():
-    """One table (exo/registry.py): the processes look their policy up by name, the control path is
+    """One table (shared/processes.py): the processes look their policy up by name, the control path is
     real-time, a name the table lacks is normal."""
-    assert {n: scheduling.for_process(n) for n in (p.name for p in registry.PROCESSES)} == {
-        p.name: p.scheduling for p in registry.PROCESSES}
-    assert {p.name for p in registry.PROCESSES if p.scheduling.realtime} == {"router", "bridge", "phase",
+    assert {n: scheduling.for_process(n) for n in (p.name for p in processes.PROCESSES)} == {
+        p.name: p.scheduling for p in processes.PROCESSES}
+    assert {p.name for p in processes.PROCESSES if p.scheduling.realtime} == {"router", "bridge", "phase",
                                                                              "trajectory", "sim"}
     assert scheduling.for_process("a test's own node") == scheduling.Scheduling()

@@ -14,8 +14,8 @@ from helpers.recording import series
 from helpers.sched import thread_policies
 from helpers.stderr_log import StderrLog
 
-from exo import registry
 from recorder.reader import read_all
+from shared import processes
 from shared.config import load_config
 from shared.scheduling import realtime_permitted
 
@@ -76,7 +76,7 @@ def test_killed_process_is_restarted(overrides):
         pids = dict(started_pids(reader.text))
         realtime = realtime_permitted()
         for name, pid in pids.items():  # the control path on SCHED_FIFO once ready, every thread
-            fifo = registry.entry(name).scheduling.realtime and realtime
+            fifo = processes.entry(name).scheduling.realtime and realtime
             expected = {os.SCHED_FIFO if fifo else os.SCHED_OTHER}
             assert wait_for(lambda pid=pid, expected=expected: thread_policies(pid) == expected, 20), name
         if not realtime:  # each control-path process says so once it is ready

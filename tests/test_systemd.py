@@ -17,7 +17,8 @@ import pytest
 from conftest import free_port, overrides_for_port, wait_for
 from helpers.booted_systemd import BootedSystemd, unavailable_reason
 
-from exo import registry, systemd
+from exo import systemd
+from shared import processes
 from shared.config import PROJECT_ROOT, load_config
 
 ANALYZE = shutil.which("systemd-analyze")
@@ -173,7 +174,7 @@ def test_user_units_verify(tmp_path, user):
     paths = systemd.install_user(cfg, config, tmp_path / "units", reload=False)
     assert config in paths and load_config(config, environ={})  # the units' EXO_CONFIG exists
     units = {p.name: p.read_text() for p in paths if p.suffix in (".service", ".target")}
-    assert len(units) == len(registry.units()) + 1 and "WantedBy=default.target" in units["exo.target"]
+    assert len(units) == len(processes.units()) + 1 and "WantedBy=default.target" in units["exo.target"]
     for text in units.values():
         assert "User=exo" not in text and "LimitRTPRIO" not in text
     if ANALYZE is not None:
@@ -181,7 +182,7 @@ def test_user_units_verify(tmp_path, user):
             if p.suffix in (".service", ".target"):
                 proc = subprocess.run([ANALYZE, "verify", "--man=no", str(p)], capture_output=True, text=True)
                 assert proc.returncode == 0 and "rror" not in proc.stderr, (p.name, proc.stderr)
-    assert len(systemd.uninstall_user(tmp_path / "units", reload=False)) == len(registry.units()) + 1
+    assert len(systemd.uninstall_user(tmp_path / "units", reload=False)) == len(processes.units()) + 1
 
 
 # ---------------------------------------------------------------------- real systemd (slow, root only)

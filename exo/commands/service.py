@@ -1,4 +1,4 @@
-"""`exo service NAME`: run one model service (a row of exo/registry.py with a core) alone."""
+"""`exo service NAME`: run one model service (a row of shared/processes.py with a core) alone."""
 
 from __future__ import annotations
 
@@ -7,11 +7,11 @@ import logging
 import os
 import sys
 
-from exo import registry
+from shared import processes
 
 
 def register(sub: argparse._SubParsersAction) -> None:
-    names = [p.name for p in registry.model_services()]
+    names = [p.name for p in processes.model_services()]
     p = sub.add_parser("service", help="run one service process: " + ", ".join(names))
     p.add_argument("name", choices=names)
     p.add_argument("--duration", type=float, help="stop after this many seconds")
@@ -25,7 +25,7 @@ def run(args: argparse.Namespace) -> int:
 
     cfg = config_from_args(args)
     input_dir(cfg.resolve(cfg.models.dir), "models.dir")  # each service names its own model file's faults
-    code = run_core(registry.entry(args.name).core_class(), cfg, duration_s=args.duration)
+    code = run_core(processes.entry(args.name).core_class(), cfg, duration_s=args.duration)
     # Its session closed and its last outputs sent, the process leaves without the interpreter's
     # teardown: there, a native (Zenoh) thread still calling into Python was ended mid-call and the
     # process aborted ("FATAL: exception not rethrown", SIGABRT) after a clean stop, which systemd and

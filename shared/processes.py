@@ -1,7 +1,9 @@
-"""Every process of exo-hlc in one table (issue 21): what `exo up` starts and in which order, what
-`exo service NAME` runs, which cores `exo replay --offline` re-runs, the systemd units, and each
-process's CPU scheduling all derive from `PROCESSES`. A new model service is one row here (and its
-package with a `ServiceCore`, see shared/service.py); nothing else needs to name it.
+"""Every process of exo-hlc in one table (issues 21, 36), where every layer can read it: what `exo up`
+starts and in which order, what `exo service NAME` runs, which cores `exo replay --offline` re-runs,
+the systemd units, each process's CPU scheduling (shared/scheduling.py) and what its role may put on
+the bus (shared/security.py) all derive from `PROCESSES`. A new model service is one row here (and its
+package with a `ServiceCore`, see shared/service.py); nothing else needs to name it. Modules are named
+as strings: this table imports none of them.
 
 The order of the rows is the start order (the stop order is its reverse, see exo/supervisor.py):
 the router first, then what must see everything from the start (the recorder, the live viewer), the
@@ -16,7 +18,7 @@ import importlib.util
 from dataclasses import dataclass
 from typing import Any, Literal
 
-from shared import scheduling
+from shared import keys
 from shared.scheduling import Scheduling
 
 # When `exo up` starts the process: always, or only with the embedded router, a recording, the live
@@ -38,6 +40,11 @@ class ProcessEntry:
     core: str | None = None  # "module:Class" of a model service's ServiceCore (`exo service`, offline)
     unit: bool = True  # a systemd unit (not the simulated PCBs: on the exoskeleton the PCBs are real)
     watchdog_s: int = 5  # systemd WatchdogSec
+    # The key expressions its role may put (the router drops the rest, shared/security.py), besides its
+    # own health, exo/fault and its liveliness token; and those it subscribes to one by one but may not
+    # put (Zenoh's log of a refusal on them may be the subscription's, exo/acl_log.py).
+    puts: tuple[str, ...] = ()
+    subscribes: tuple[str, ...] = ()
 
     @property
     def available(self) -> bool:
@@ -54,35 +61,39 @@ class ProcessEntry:
 
 
 PROCESSES: tuple[ProcessEntry, ...] = (
+    # Its own session is inside the router: no rule applies to it.
     ProcessEntry("router", "Zenoh router", ("router",), "exo.commands.router", start="embedded_router", after=(),
                  scheduling=Scheduling(realtime=True)),
     # Normal priority, not +5: beside one busy process at nice 0, +5 left it a quarter of a core.
     ProcessEntry("recorder", "MCAP recorder", ("record",), "recorder.recorder", start="record", watchdog_s=10),
-    # A viewer: normal scheduling, it drops for slow clients (exo/live.py).
+    # A viewer: normal scheduling, it drops for slow clients (exo/live.py). It puts the pilot's keys
+    # only with live.allow_commands (shared/security.py).
     ProcessEntry("live", "Foxglove live server", ("live",), "exo.live", start="live", watchdog_s=10),
-    # Stands in for hardware that keeps its own time.
+    # Stands in for hardware that keeps its own time; announces the replayed subject as the pilot.
     ProcessEntry("sim", "simulated joint PCBs", ("sim", "pcb"), "bridge_can.sim", start="sim", scheduling=CONTROL,
-                 unit=False),
+                 unit=False, puts=(keys.ALL_SIM_PHASES, keys.ALL_PILOT)),
     ProcessEntry("bridge", "CAN bridge to the joint PCBs", ("bridge",), "bridge_can.bridge",
-                 scheduling=Scheduling(nice=-10, realtime=True)),
+                 scheduling=Scheduling(nice=-10, realtime=True), puts=(keys.ALL_JOINT_STATES, keys.ALL_CAN),
+                 subscribes=(keys.PILOT_COMMAND,)),
     ProcessEntry("phase", "gait phase service", ("service", "phase"), "services.phase.core",
-                 after=("router", "bridge"), scheduling=CONTROL, core="services.phase.core:PhaseCore"),
+                 after=("router", "bridge"), scheduling=CONTROL, core="services.phase.core:PhaseCore",
+                 puts=(keys.ALL_GAIT_PHASES,), subscribes=(keys.ALL_PILOT,)),
     # Changes with the speed command only.
     ProcessEntry("period", "gait period service", ("service", "period"), "services.period.core",
-                 after=("router", "bridge"), scheduling=Scheduling(nice=5), core="services.period.core:PeriodCore"),
+                 after=("router", "bridge"), scheduling=Scheduling(nice=5), core="services.period.core:PeriodCore",
+                 puts=(keys.GAIT_PERIOD,), subscribes=(keys.ALL_PILOT,)),
     ProcessEntry("trajectory", "trajectory service", ("service", "trajectory"), "services.trajectory.core",
                  after=("router", "bridge", "period", "phase"), scheduling=CONTROL,
-                 core="services.trajectory.core:TrajectoryCore"),
+                 core="services.trajectory.core:TrajectoryCore",
+                 puts=(keys.ALL_JOINT_SETPOINTS, keys.ALL_TRAJECTORIES),
+                 subscribes=(keys.ALL_PILOT, keys.GAIT_PERIOD)),
 )
-
-# The processes apply their own scheduling (shared/node.py); they look it up by name.
-scheduling.POLICIES.update({p.name: p.scheduling for p in PROCESSES})
 
 
 def entry(name: str) -> ProcessEntry:
     found = [p for p in PROCESSES if p.name == name]
     if not found:
-        raise KeyError(f"no process {name!r} (exo/registry.py)")
+        raise KeyError(f"no process {name!r} (shared/processes.py)")
     return found[0]
 
 
