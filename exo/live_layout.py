@@ -18,10 +18,12 @@ import foxglove.layouts as fl
 
 from shared import keys
 from shared.config import PROJECT_ROOT
+from shared.processes import PROCESSES
 
 LAYOUT_PATH = PROJECT_ROOT / "deploy" / "foxglove" / "exo-hlc.json"
 SETPOINT_COLOR, STATE_COLOR, SIM_COLOR = "#1f77b4", "#ff7f0e", "#2ca02c"
-SERVICES = ("bridge", "trajectory", "phase", "period", "sim", "recorder", "live", "supervisor", "router")
+# A health tab per process of the table (shared/processes.py), the control path's end first, and the supervisor.
+SERVICES = (*(p.name for p in reversed(PROCESSES)), "supervisor")
 
 
 def path(key: str, field: str = "") -> str:

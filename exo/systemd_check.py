@@ -94,16 +94,13 @@ def check_can(cfg: Config) -> list[Finding]:
 
 
 def check_models(cfg: Config) -> list[Finding]:
-    """Each service's model, loaded the way the service loads it."""
-    from services.period.core import PeriodCore
-    from services.phase.core import PhaseCore
-    from services.trajectory.core import TrajectoryCore
-
+    """Each model service's model, loaded the way the service loads it."""
     out = []
-    for name, core in (("phase", PhaseCore), ("period", PeriodCore), ("trajectory", TrajectoryCore)):
+    for service in processes.model_services():
+        name = service.name
         path = cfg.model_path(name)  # type: ignore[arg-type]
         try:
-            core(cfg)
+            service.core_class()(cfg)
         except Exception as exc:  # any load failure is the finding
             out.append(Finding("FAIL", "models", f"{name}: {path}: {type(exc).__name__}: {exc}"))
         else:

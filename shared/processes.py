@@ -53,6 +53,12 @@ class ProcessEntry:
         except ModuleNotFoundError:  # its package is absent too
             return False
 
+    @property
+    def package(self) -> str:
+        """A model service's package: its model, `<package>.train` and `<package>.evaluate`."""
+        assert self.core is not None, f"{self.name} has no core"
+        return self.core.split(":")[0].rsplit(".", 1)[0]
+
     def core_class(self) -> Any:
         """The ServiceCore class of a model service (ImportError where its module is absent)."""
         assert self.core is not None, f"{self.name} has no core"

@@ -1,6 +1,7 @@
 """`exo eval --data FILE... --json OUT [--models DIR] [--plots DIR]`: evaluate shipped models.
 
-Each service owns its evaluation in `services/<name>/evaluate.py`, exposing
+Each model service of the process table (shared/processes.py) owns its evaluation in
+`<its package>.evaluate` (services/<name>/evaluate.py), exposing
 `evaluate(df, model_dir, cfg, plots_dir) -> dict`; the JSON holds one section per service.
 """
 
@@ -11,7 +12,9 @@ import importlib
 import json
 from pathlib import Path
 
-SECTIONS = ("trajectory", "phase", "period")
+from shared.processes import entry, model_services
+
+SECTIONS = tuple(p.name for p in model_services())
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -71,7 +74,7 @@ def evaluate(args: argparse.Namespace, cfg, model_dir: Path, sections) -> dict:
         "models": str(model_dir),
     }
     for name in sections:
-        module = importlib.import_module(f"services.{name}.evaluate")
+        module = importlib.import_module(f"{entry(name).package}.evaluate")
         plots = args.plots / name if args.plots else None
         try:
             result[name] = module.evaluate(df, model_dir, cfg, plots, data_paths=tuple(args.data))

@@ -16,8 +16,6 @@ import threading
 import time
 
 SEVERITY_RANK = {"stop": 0, "hold": 1, "warning": 2, "info": 3}
-# Without a supervisor (systemd), these run on the main computer.
-DEPLOYED = ("router", "recorder", "live", "bridge", "period", "phase", "trajectory")
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -113,7 +111,11 @@ def _fault_dict(f, as_of_ns: int) -> dict:
 def _expected(health: dict[str, dict]) -> list[str]:
     supervisor = health.get("supervisor", {}).get("counters", {})
     names = [k.split(":", 1)[1] for k in supervisor if k.startswith("expected:")]
-    return sorted(names) if names else list(DEPLOYED)
+    if names:
+        return sorted(names)
+    from shared.processes import units
+
+    return [p.name for p in units()]  # without a supervisor (systemd): the deployed processes
 
 
 def headline(status: dict) -> str:

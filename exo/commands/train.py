@@ -1,6 +1,7 @@
-"""`exo train trajectory|phase|period|all`: train shipped models from standard stride tables.
+"""`exo train phase|period|trajectory|all`: train shipped models from standard stride tables.
 
-Each service owns its training in `services/<name>/train.py`, exposing
+Each model service of the process table (shared/processes.py) owns its training in
+`<its package>.train` (services/<name>/train.py), exposing
 `train(paths, out_dir, report_dir, cfg, seed) -> dict` (a summary; the artifact goes to
 `out_dir / cfg.models.<name>`).
 """
@@ -12,7 +13,9 @@ import importlib
 import json
 from pathlib import Path
 
-MODELS = ("period", "phase", "trajectory")
+from shared.processes import entry, model_services
+
+MODELS = tuple(p.name for p in model_services())
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -43,7 +46,7 @@ def run(args: argparse.Namespace) -> int:
     out_dir.mkdir(parents=True, exist_ok=True)
     summaries = {}
     for name in MODELS if args.model == "all" else (args.model,):
-        module = importlib.import_module(f"services.{name}.train")
+        module = importlib.import_module(f"{entry(name).package}.train")
         report = args.report / name if args.report else None
         summaries[name] = module.train(list(paths), out_dir, report, cfg, seed=args.seed)
     print(json.dumps(summaries, indent=2, default=str))
