@@ -50,6 +50,18 @@ def global_argv(args: argparse.Namespace) -> list[str]:
     return argv
 
 
+# What every command's exit status means (README, "Exit codes"); a command module's own EXIT_STATUS
+# adds its cases, and `exo COMMAND --help` lists them all.
+EXIT_STATUS = {0: "done", 1: "an internal error (a traceback) or a run that ended badly",
+               2: "a user error, one line on stderr"}
+
+
+def exit_statuses(module: Any) -> dict[int, str]:
+    own = getattr(module, "EXIT_STATUS", {})
+    return {code: f"{EXIT_STATUS[code]} (here: {own[code]})" if code in own else EXIT_STATUS[code]
+            for code in sorted(EXIT_STATUS)}
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="exo", description="exo-hlc: ML high-level exoskeleton controller")
     parser.add_argument("--config", metavar="FILE.toml",
@@ -62,6 +74,8 @@ def build_parser() -> argparse.ArgumentParser:
     for info in sorted(pkgutil.iter_modules(exo.commands.__path__), key=lambda m: m.name):
         module = importlib.import_module(f"exo.commands.{info.name}")
         module.register(sub)
+        sub.choices[info.name].epilog = "exit status: " + "; ".join(
+            f"{code} {what}" for code, what in exit_statuses(module).items())
     _name_commands(parser)
     return parser
 

@@ -23,6 +23,10 @@ LIVE_S = 2.0
 RECORDED_MAX_S = 60.0  # of a recording, the standing span is sought in its first minute before a walk
 
 
+# Beyond the exit statuses every command shares (exo/cli.py: EXIT_STATUS); README agrees (a test checks).
+EXIT_STATUS = {1: "no router reachable"}
+
+
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("calibrate", help="zero offsets of the joint encoders from a standing pose, stored with the "
                                          "pilot (applied by the bridge from its next start)")

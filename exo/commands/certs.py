@@ -5,6 +5,10 @@ from __future__ import annotations
 
 import argparse
 
+# Beyond the exit statuses every command shares (exo/cli.py: EXIT_STATUS); README agrees (a test checks).
+EXIT_STATUS = {1: "`show`: a role's certificate is unusable",
+               2: "`enable`: the site config already sets [security] otherwise"}
+
 
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("certs", help="local CA and one certificate per role; security on for the site"

@@ -13,6 +13,10 @@ from pathlib import Path
 IMPORT_FORMATS = ("fukuchi", "embry", "c3d")
 
 
+# Beyond the exit statuses every command shares (exo/cli.py: EXIT_STATUS); README agrees (a test checks).
+EXIT_STATUS = {1: "`import`: the table does not validate (nothing written)"}
+
+
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("data", help="gait data: import public datasets, inspect tables, synthesize gait")
     dsub = p.add_subparsers(dest="data_command", required=True, metavar="ACTION")

@@ -22,6 +22,10 @@ MATCH_TIMEOUT_S = 3.0
 FLUSH_S = 0.2
 
 
+# Beyond the exit statuses every command shares (exo/cli.py: EXIT_STATUS); README agrees (a test checks).
+EXIT_STATUS = {1: "no router reachable, or a command refused while the e-stop is latched"}
+
+
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("pilot", help="announce the pilot's walk command or profile; show the pilot")
     actions = p.add_subparsers(dest="pilot_action", metavar="ACTION", required=True)

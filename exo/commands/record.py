@@ -4,6 +4,9 @@ from __future__ import annotations
 
 import argparse
 
+# Beyond the exit statuses every command shares (exo/cli.py: EXIT_STATUS); README agrees (a test checks).
+EXIT_STATUS = {1: "some messages could not be recorded"}
+
 
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("record", help="record every message to MCAP (or --recover a truncated file)")

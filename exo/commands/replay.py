@@ -7,6 +7,9 @@ from __future__ import annotations
 import argparse
 import json
 
+# Beyond the exit statuses every command shares (exo/cli.py: EXIT_STATUS); README agrees (a test checks).
+EXIT_STATUS = {1: "no router reachable, or nothing matches --keys"}
+
 
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("replay", help="replay a recording into Zenoh, or --offline re-run the models on it")

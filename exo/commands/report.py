@@ -7,6 +7,9 @@ import argparse
 import json
 import sys
 
+# Beyond the exit statuses every command shares (exo/cli.py: EXIT_STATUS); README agrees (a test checks).
+EXIT_STATUS = {2: "a truncated recording (reported up to its last readable chunk)"}
+
 
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("report", help="plots and summary of a recording as an HTML page")

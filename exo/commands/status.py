@@ -18,6 +18,10 @@ import time
 SEVERITY_RANK = {"stop": 0, "hold": 1, "warning": 2, "info": 3}
 
 
+# Beyond the exit statuses every command shares (exo/cli.py: EXIT_STATUS); README agrees (a test checks).
+EXIT_STATUS = {1: "a process is missing or in fault, a leg is held against the pilot's mode, or no router is reachable"}
+
+
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("status", help="mode, e-stop, faults by severity, processes, rates, counters (exit 1: not ok)")
     p.add_argument("--window", type=float, default=2.0, help="seconds to listen for rates (default 2)")

@@ -6,6 +6,9 @@ import argparse
 import sys
 from pathlib import Path
 
+# Beyond the exit statuses every command shares (exo/cli.py: EXIT_STATUS); README agrees (a test checks).
+EXIT_STATUS = {1: "`install`/`uninstall` failed, or `check` found a FAIL"}
+
 
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("systemd", help="install, check or remove the systemd deployment of every process")

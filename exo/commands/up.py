@@ -6,6 +6,10 @@ import argparse
 
 from shared.loop_lock import LoopBusyError, LoopLock
 
+# Beyond the exit statuses every command shares (exo/cli.py: EXIT_STATUS); README agrees (a test checks).
+EXIT_STATUS = {1: "a process failed past its restart budget",
+               2: "a loop already runs on these endpoints in this network namespace (its PID named)"}
+
 
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("up", help="start the router and every process; Ctrl-C stops all")
