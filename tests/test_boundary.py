@@ -259,6 +259,8 @@ ROWS = [
         lambda p, k, c: ["--set", f"pilot.state_file='{p}'", "calibrate", "--from", str(k.recording)]),
     Row("exo certs init", "dir", "out-dir", lambda p, k, c: ["certs", "init", str(p)]),
     Row("exo certs show", "dir", "in-dir", lambda p, k, c: ["certs", "show", str(p)]),
+    Row("exo certs enable", "dir", "in-dir",
+        lambda p, k, c: ["--config", str(c / "site.toml"), "certs", "enable", str(p)]),
     Row("exo bench", "json", "out-file", lambda p, k, c: ["bench", "--json", str(p), "--e2e-seconds", "1"]),
     Row("exo bench", "models", "in-dir",
         lambda p, k, c: ["bench", "--json", _out(c), "--models", str(p), "--e2e-seconds", "1"]),

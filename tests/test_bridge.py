@@ -245,8 +245,11 @@ def test_every_injected_fault_holds_its_leg_and_raises_a_fault(make_rig):
         # spurious silences of all nodes (the simulator starved); those fall outside the window.
         w0 = origin + FIRST_AT_S + i * EVERY_S
         w1 = w0 + WINDOW_S + 0.5
-        evidence = [(t, f) for t, f in list(rig.faults_seen)
-                    if f.code == code and f.leg == leg and f.joint == joint and w0 - 0.3 <= t <= w1]
+        of_joint = [(t, f) for t, f in list(rig.faults_seen) if f.code == code and f.leg == leg and f.joint == joint]
+        # Raised in the window, or still active from before it (a starved start had raised it already:
+        # the leg is held all the same, and a fault already up is not raised again).
+        before = [f for t, f in of_joint if t < w0 - 0.3]
+        evidence = [(t, f) for t, f in of_joint if w0 - 0.3 <= t <= w1] or [(w0, f) for f in before[-1:] if f.active]
         seen = [(round(t - w0, 3), f.code, f.active) for t, f in rig.faults_seen if f.joint == joint and f.leg == leg]
         assert evidence, f"{spec}: no {code} fault for {leg} {joint} in its window: {seen}"
         assert all(f.severity == "hold" for _, f in evidence)
