@@ -7,7 +7,7 @@ STAMP := $(VENV)/.installed
 # torch first, pinned: a bare `torch` requirement could pull a multi-GB CUDA build.
 TORCH := torch==2.13.0
 
-.PHONY: setup run test test-hil test-fast lint bench eval train clean
+.PHONY: setup bytecode run test test-hil test-fast lint bench eval train clean
 
 $(STAMP): pyproject.toml
 	@bash deploy/system-packages.sh
@@ -19,25 +19,31 @@ $(STAMP): pyproject.toml
 
 setup: $(STAMP)
 
-run: $(STAMP)
+# Every `exo` process imports the project's modules at start: compiled once here, not by each start
+# where bytecode is not written (PYTHONDONTWRITEBYTECODE; a one-shot `exo pilot command` spent 0.1 s
+# of its 0.4 s of CPU compiling, docs/benchmarks.md). Only changed files are recompiled.
+bytecode: $(STAMP)
+	@$(PY) -m compileall -q -j 0 shared exo services bridge_can recorder bench tests > /dev/null
+
+run: bytecode
 	$(VENV)/bin/exo up --sim
 
-test: $(STAMP)
+test: bytecode
 	$(VENV)/bin/ruff check .
 	$(PY) -m pytest -q -rs --durations=20
 
 # The SocketCAN suite (tests/hil) on vcan0 natively, else in a user-mode Linux guest (docs/hil.md).
 # Not part of `test` until it passes reliably in the one-CPU guest of this machine.
-test-hil: $(STAMP)
+test-hil: bytecode
 	$(PY) tests/hil/run.py
 
-test-fast: $(STAMP)
+test-fast: bytecode
 	$(PY) -m pytest -q -rs -m "not slow"
 
 lint: $(STAMP)
 	$(VENV)/bin/ruff check .
 
-bench: $(STAMP)
+bench: bytecode
 	$(VENV)/bin/exo bench --json bench/results.json
 
 eval: $(STAMP)

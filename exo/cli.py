@@ -62,7 +62,23 @@ def exit_statuses(module: Any) -> dict[int, str]:
             for code in sorted(EXIT_STATUS)}
 
 
-def build_parser() -> argparse.ArgumentParser:
+GLOBAL_WITH_VALUE = ("--config", "--set", "--log-level")
+
+
+def command_of(argv: list[str]) -> str | None:
+    """The sub-command `argv` names (the first word after the global options), or None."""
+    words = iter(argv)
+    for word in words:
+        if word in GLOBAL_WITH_VALUE:
+            next(words, None)
+        elif not word.startswith("-"):
+            return word
+    return None
+
+
+def build_parser(command: str | None = None) -> argparse.ArgumentParser:
+    """Every sub-command, or (`command`, as `main` passes it) only that one where it exists: a
+    one-shot `exo pilot command` then imports one command module, not nineteen."""
     parser = argparse.ArgumentParser(prog="exo", description="exo-hlc: ML high-level exoskeleton controller")
     parser.add_argument("--config", metavar="FILE.toml",
                         help="site config TOML (default: $EXO_CONFIG or ./exo.toml if present)")
@@ -71,10 +87,11 @@ def build_parser() -> argparse.ArgumentParser:
     )
     parser.add_argument("--log-level", choices=["DEBUG", "INFO", "WARNING", "ERROR"])
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
-    for info in sorted(pkgutil.iter_modules(exo.commands.__path__), key=lambda m: m.name):
-        module = importlib.import_module(f"exo.commands.{info.name}")
+    names = sorted(m.name for m in pkgutil.iter_modules(exo.commands.__path__))
+    for name in [command] if command in names else names:
+        module = importlib.import_module(f"exo.commands.{name}")
         module.register(sub)
-        sub.choices[info.name].epilog = "exit status: " + "; ".join(
+        sub.choices[name].epilog = "exit status: " + "; ".join(
             f"{code} {what}" for code, what in exit_statuses(module).items())
     _name_commands(parser)
     return parser
@@ -106,7 +123,8 @@ def main(argv: list[str] | None = None) -> int:
     from exo.supervised import supervised_child_setup
 
     supervised_child_setup()
-    parser = build_parser()
+    argv = sys.argv[1:] if argv is None else argv
+    parser = build_parser(command_of(argv))
     args = parser.parse_args(argv)
     if not getattr(args, "func", None):
         parser.print_help()

@@ -15,6 +15,10 @@ import os
 import resource
 
 PRIORITY = 21  # the control path's default (scheduling.realtime_priority = 20) + 1
+# The pilot's other one-shot commands (walk, stand, a profile) go ahead of everything on the machine
+# but the control path: behind it, so that their start-up (~0.3 s of CPU) never delays a setpoint;
+# ahead of the recorder, the viewers and other users' jobs, which had held a `stand` for seconds.
+COMMAND_PRIORITY = PRIORITY - 2
 RTTIME_US = (1_000_000, 2_000_000)  # as shared.scheduling; start-up reads from the page cache without blocking
 
 
@@ -22,10 +26,20 @@ def is_estop(argv: list[str]) -> bool:
     return "pilot" in argv and "estop" in argv
 
 
-def run_ahead() -> bool:
-    """Switch this process to SCHED_FIFO at PRIORITY; whether it worked."""
+def priority_of(argv: list[str]) -> int | None:
+    """The real-time priority a command line starts at: an e-stop ahead of the loop, the pilot's other
+    one-shot commands just behind it; None: normal scheduling."""
+    if is_estop(argv):
+        return PRIORITY
+    if "pilot" in argv and ("command" in argv or "profile" in argv):
+        return COMMAND_PRIORITY
+    return None
+
+
+def run_ahead(priority: int = PRIORITY) -> bool:
+    """Switch this process to SCHED_FIFO at `priority`; whether it worked."""
     with contextlib.suppress(OSError, ValueError):
         resource.setrlimit(resource.RLIMIT_RTTIME, RTTIME_US)
-        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(PRIORITY))
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
         return True
     return False

@@ -70,3 +70,28 @@ def test_the_policies_are_the_process_tables():
     assert {p.name for p in processes.PROCESSES if p.scheduling.realtime} == {"router", "bridge", "phase",
                                                                              "trajectory", "sim"}
     assert scheduling.for_process("a test's own node") == scheduling.Scheduling()
+
+
+@pytest.mark.skipif(sys.platform != "linux", reason="Linux scheduling API")
+@pytest.mark.parametrize(("argv", "priority"), [(["pilot", "command", "--mode", "estop"], 21),
+                                                (["pilot", "command", "--mode", "stand"], 19),
+                                                (["pilot", "console"], None)])
+def test_the_pilots_one_shot_commands_start_real_time_around_the_control_path(argv, priority, port):
+    """The e-stop one step ahead of the control path (20), the pilot's other commands one step behind
+    it, ahead of normal jobs (a `stand` waited seconds behind them, issue 35); the console is normal."""
+    import time
+
+    from conftest import exo_cmd, overrides_for_port, set_args
+
+    proc = subprocess.Popen(exo_cmd(*set_args(overrides_for_port(port)), *argv), stdin=subprocess.PIPE,
+                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, cwd=PROJECT_ROOT)
+    try:
+        time.sleep(0.8)  # no router on this port: it waits for one, 1.5 s
+        if priority is None or not realtime_permitted():
+            assert thread_policies(proc.pid) == {os.SCHED_OTHER}
+        else:
+            assert thread_policies(proc.pid) == {os.SCHED_FIFO}
+            assert os.sched_getparam(proc.pid).sched_priority == priority
+    finally:
+        proc.kill()
+        proc.wait()
