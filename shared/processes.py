@@ -83,7 +83,7 @@ PROCESSES: tuple[ProcessEntry, ...] = (
                  subscribes=(keys.PILOT_COMMAND,)),
     ProcessEntry("phase", "gait phase service", ("service", "phase"), "services.phase.core",
                  after=("router", "bridge"), scheduling=CONTROL, core="services.phase.core:PhaseCore",
-                 puts=(keys.ALL_GAIT_PHASES,), subscribes=(keys.ALL_PILOT,)),
+                 puts=(keys.ALL_GAIT_PHASES,), subscribes=(keys.ALL_PILOT, keys.GAIT_PERIOD)),
     # Changes with the speed command only.
     ProcessEntry("period", "gait period service", ("service", "period"), "services.period.core",
                  after=("router", "bridge"), scheduling=Scheduling(nice=5), core="services.period.core:PeriodCore",

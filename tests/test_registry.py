@@ -80,3 +80,15 @@ def test_each_role_on_the_secure_bus_may_put_its_rows_keys_and_no_other_rows():
     assert may_put("phase", keys.gait_phase("left")) and not may_put("phase", keys.GAIT_PERIOD)
     assert may_put("period", keys.GAIT_PERIOD) and not may_put("period", keys.gait_phase("right"))
     assert not may_put("trajectory", keys.joint_state("left", "knee_flexion"))
+
+
+def test_each_model_service_row_names_the_keys_its_core_subscribes_to_one_by_one():
+    """A concrete input the role may not put is in its row's `subscribes`: else the router's log of
+    the subscription reads as a refused put (acl_denied:phase:exo/gait/period, found by the secure loop)."""
+    import zenoh
+
+    for p in processes.model_services():
+        covered = [zenoh.KeyExpr(k) for k in (*p.puts, *p.subscribes)]
+        for key in p.core_class().inputs:
+            if "*" not in key:
+                assert any(c.includes(zenoh.KeyExpr(key)) for c in covered), f"{p.name}: {key} not in its row"

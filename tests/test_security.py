@@ -213,7 +213,10 @@ def test_secure_loop_walks_refuses_an_intruder_and_obeys_the_pilot(certs, overri
             return (st["estop_latched"] is False and (st["command"] or {}).get("source") == "sim"
                     and router.get(f"acl_denied:recorder:{keys.PILOT_COMMAND}") == 1
                     and router.get("acl_denied") == 7)  # the command and six setpoint keys, none of the loop's own
-        assert wait_for(refused_and_walking, 40), {k: seen.get(k) for k in ("estop_latched", "command", "health")}
+        refused = wait_for(refused_and_walking, 40)
+        router = seen.get("health", {}).get("router", {}).get("counters", {})
+        assert refused, (seen.get("estop_latched"), seen.get("command"),
+                         {k: v for k, v in router.items() if k.startswith("acl")})
         done = run_exo("pilot", "command", "--mode", "stand", timeout=60, env=env)
         assert done.returncode == 0, done.stderr[-1000:]
         assert wait_for(lambda: (_status(env)["command"] or {}).get("mode") == "stand", 20)
