@@ -397,19 +397,24 @@ def test_calibrate_live_then_the_restarted_bridge_puts_the_loop_in_the_models_co
         assert refused.stderr.strip().splitlines()[-1].startswith("exo calibrate: refused: the loop is walking")
     finally:
         _down(up, log)
-    stored = read_calibration(cfg)
-    assert stored is not None and stored["source"] == "live"
-    for name, offset in OFFSETS_DEG.items():
-        assert stored["zero_offset_deg"][name] == pytest.approx(offset, abs=TOLERANCE_DEG), name
-    replayed = run_exo(*argv, "calibrate", "--from", str(rec), "--dry-run", timeout=60)
-    assert replayed.returncode == 0, replayed.stderr
-    assert _offsets(replayed.stdout) == pytest.approx(OFFSETS_DEG, abs=TOLERANCE_DEG)
-
     messages, _scan = read_all(rec)
     t_walk = next(m.log_time_ns for m in messages if m.key == keys.PILOT_COMMAND)
     t_cal = next(m.log_time_ns for m in messages if m.key == keys.health("bridge")
                  and json.loads(m.data)["counters"].get("calibrated") == 1)
     seen = _positions(messages, cfg)
+    # The offsets are those of the pose the joints stood in: a simulated joint settles away from its
+    # upright start (a hold latched 0.1 deg off it was seen), and the recording shows by how much.
+    settled = {f"{leg}_{joint}": float(np.ptp(np.degrees([p for t, p in seen["rx"][(leg, joint)] if t < t_cal])))
+               for leg, joint in keys.ALL_JOINTS}
+    stored = read_calibration(cfg)
+    assert stored is not None and stored["source"] == "live"
+    replayed = run_exo(*argv, "calibrate", "--from", str(rec), "--dry-run", timeout=60)
+    assert replayed.returncode == 0, replayed.stderr
+    for name, offset in OFFSETS_DEG.items():
+        assert settled[name] < SETTLE_DEG, (name, settled[name])
+        within = TOLERANCE_DEG + settled[name]
+        assert stored["zero_offset_deg"][name] == pytest.approx(offset, abs=within), (name, settled[name])
+        assert _offsets(replayed.stdout)[name] == pytest.approx(offset, abs=within), (name, settled[name])
     for leg, joint in keys.ALL_JOINTS:
         reference, offset = REFERENCE_POSE_DEG[joint], OFFSETS_DEG[f"{leg}_{joint}"]
         standing = {kind: np.degrees([p for t, p in series[(leg, joint)] if t < t_walk])
