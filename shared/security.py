@@ -151,9 +151,15 @@ def _local(roles: list[str]) -> dict[str, Any]:
     return {"usernames": roles, "interfaces": [LOOPBACK_INTERFACE]}
 
 
+def endpoint_address(endpoint: str) -> tuple[str, str, str]:
+    """`tcp/[::1]:7447#iface=lo` → ("tcp", "::1", "7447")."""
+    proto, _, address = endpoint.partition("/")
+    host, _, port = address.split("#")[0].rpartition(":")
+    return proto, host.strip("[]"), port
+
+
 def is_loopback(endpoint: str) -> bool:
-    host = endpoint.split("/", 1)[-1].rsplit(":", 1)[0].strip("[]").split("#")[0]
-    return host in ("127.0.0.1", "::1", "localhost")
+    return endpoint_address(endpoint)[1] in ("127.0.0.1", "::1", "localhost")
 
 
 def secure_endpoints(endpoints: list[str]) -> list[str]:

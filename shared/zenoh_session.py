@@ -69,16 +69,15 @@ def unreachable(cfg: ZenohConfig, security: SecurityConfig, role: str) -> str:
     router listens and refused the session (a secure loop and a plain tool, or the other way round)."""
     import socket
 
-    from shared.security import role_of, secure_endpoints, security_dir
+    from shared.security import endpoint_address, role_of, secure_endpoints, security_dir
 
     endpoints = secure_endpoints(cfg.connect) if security.enabled else cfg.connect
     for endpoint in endpoints:
-        proto, _, address = endpoint.partition("/")
-        host, _, port = address.split("#")[0].rpartition(":")
+        proto, host, port = endpoint_address(endpoint)
         if proto not in ("tcp", "tls") or not port.isdigit():
             continue
         try:
-            socket.create_connection((host.strip("[]"), int(port)), timeout=0.5).close()
+            socket.create_connection((host, int(port)), timeout=0.5).close()
         except OSError:
             continue
         if not security.enabled:

@@ -19,7 +19,7 @@ import pytest
 from conftest import exo_cmd, run_exo, set_args, wait_for
 from helpers.can_rig import free_udp_port
 from helpers.continuity import jumps, stall_windows, stalls
-from helpers.foxglove_client import FoxgloveClient
+from helpers.foxglove_client import connect_when_listening
 from helpers.stderr_log import StderrLog
 
 from exo.live import ConsoleInputError, console_message, established_connections, schema_of
@@ -98,17 +98,6 @@ def test_established_connections_counts_only_the_port(tmp_path):
 
 
 # -- the whole loop ------------------------------------------------------------------------------
-def _connect(url: str, timeout: float = 30.0, **kw) -> FoxgloveClient:
-    deadline = time.monotonic() + timeout
-    while True:
-        try:
-            return FoxgloveClient(url, **kw)
-        except OSError:
-            if time.monotonic() > deadline:
-                raise
-            time.sleep(0.2)
-
-
 class _Observer:
     """Every key on the bus, and the setpoints' arrival times, seen by a plain Zenoh subscriber."""
 
@@ -159,7 +148,7 @@ def test_up_sim_serves_every_key_and_survives_a_killed_server(overrides):
         log.wait_for("all processes alive")
         with Node("observer", load_config(overrides=overrides, environ={})) as node:
             seen = _Observer(node)
-            with _connect(url) as client:
+            with connect_when_listening(url) as client:
                 assert wait_for(lambda: len(seen.setpoints) > 2000, 30), "the loop does not walk"
                 client.pump(2.0)
                 assert client.server_info is not None and "clientPublish" in client.server_info["capabilities"]
@@ -194,7 +183,7 @@ def test_up_sim_serves_every_key_and_survives_a_killed_server(overrides):
             killed = time.monotonic_ns()
             os.kill(pid, signal.SIGKILL)
             log.wait_for("process=live pid=", count=2, timeout_s=30)
-            with _connect(url) as again:  # a reconnecting client sees the channels again
+            with connect_when_listening(url) as again:  # a reconnecting client sees the channels again
                 assert again.pump_until(lambda: SETPOINT in again.topics(), 15), sorted(again.topics())
             time.sleep(1.0)
             window = [(stamp, k, m) for _t, k, m, stamp in seen.setpoints[before:] if stamp > killed]
@@ -264,7 +253,7 @@ def test_a_stalled_client_neither_slows_the_loop_nor_grows_the_server(overrides)
             time.sleep(5.0)
             before = latency.median_since(t_base)
             # Subscribes to everything, then never reads again: its socket and its queue fill up.
-            stalled = _connect(url, max_queue=1)
+            stalled = connect_when_listening(url, max_queue=1)
             stalled.pump(1.0)
             stalled.subscribe(list(stalled.channels))
             t_stall = time.monotonic_ns() + int(2e9)  # once the bridge's window holds only stalled time
@@ -320,7 +309,7 @@ def test_console_commands_are_gated_validated_and_recorded(overrides, tmp_path):
             live, live_log = _start(argv, "--set", "live.allow_commands=false", "live")
             procs.append(live)
             live_log.wait_for("live server listening")
-            with _connect(f"ws://127.0.0.1:{overrides['live.port']}") as client:
+            with connect_when_listening(f"ws://127.0.0.1:{overrides['live.port']}") as client:
                 client.advertise(7, keys.PILOT_COMMAND)
                 assert client.pump_until(lambda: any("allow_commands" in s["message"] for s in client.statuses), 5)
                 client.publish(7, {"mode": "stand"})
@@ -335,7 +324,7 @@ def test_console_commands_are_gated_validated_and_recorded(overrides, tmp_path):
             live, live_log = _start(argv, "--set", "live.allow_commands=true", "live")
             procs.append(live)
             live_log.wait_for("live server listening")
-            with _connect(f"ws://127.0.0.1:{overrides['live.port']}") as client:
+            with connect_when_listening(f"ws://127.0.0.1:{overrides['live.port']}") as client:
                 client.advertise(3, keys.PILOT_COMMAND)
                 client.pump(0.3)
                 client.publish(3, {"mode": "stand"})

@@ -19,6 +19,7 @@ import pytest
 import zenoh
 from conftest import PROJECT_ROOT, exo_cmd, free_port, run_exo, set_args, wait_for
 from helpers.can_rig import free_udp_port
+from helpers.foxglove_client import connect_when_listening
 from helpers.stderr_log import StderrLog
 
 from shared import keys
@@ -193,7 +194,7 @@ def test_secure_loop_walks_refuses_an_intruder_and_obeys_the_pilot(certs, overri
         assert wait_for(walking, 90), {k: last.get(k) for k in ("command", "missing", "in_fault", "alive")}
         live = subprocess.Popen(exo_cmd("live", "--duration", "60"), stderr=subprocess.PIPE, text=True, env=env)
         live_log = StderrLog(live)
-        with _foxglove(f"ws://127.0.0.1:{secure['live.port']}") as client:
+        with connect_when_listening(f"ws://127.0.0.1:{secure['live.port']}") as client:
             setpoint = keys.joint_setpoint("left", "knee_flexion")
             assert client.pump_until(lambda: setpoint in client.topics(), 30), (sorted(client.topics()),
                                                                                 live_log.text[-2000:])
@@ -239,19 +240,6 @@ def test_secure_loop_walks_refuses_an_intruder_and_obeys_the_pilot(certs, overri
                    if m.key == keys.CAN_TX and a <= m.log_time_ns < b) / ((b - a) / 1e9)
     during, before = tx_rate(t0, t1), tx_rate(t0 - (t1 - t0), t0)
     assert during > 0.8 * before > 0, (during, before)
-
-
-def _foxglove(url: str, timeout: float = 30.0):
-    from helpers.foxglove_client import FoxgloveClient
-
-    deadline = time.monotonic() + timeout
-    while True:
-        try:
-            return FoxgloveClient(url)
-        except OSError:
-            if time.monotonic() > deadline:
-                raise
-            time.sleep(0.2)
 
 
 def test_a_plain_tool_at_a_secure_router_is_told_so_and_its_hint_turns_security_on(certs, overrides, tmp_path):

@@ -19,6 +19,18 @@ SUBPROTOCOLS = [Subprotocol("foxglove.sdk.v1"), Subprotocol("foxglove.websocket.
 MESSAGE_DATA = 0x01  # binary opcode of server → client message data and client → server message data
 
 
+def connect_when_listening(url: str, timeout: float = 30.0, **kw: Any) -> FoxgloveClient:
+    """A client of a server that may still be starting: retried until `timeout`."""
+    deadline = time.monotonic() + timeout
+    while True:
+        try:
+            return FoxgloveClient(url, **kw)
+        except OSError:
+            if time.monotonic() > deadline:
+                raise
+            time.sleep(0.2)
+
+
 class FoxgloveClient:
     def __init__(self, url: str, max_queue: int | None = 1024, timeout: float = 10.0) -> None:
         self.ws: ClientConnection = connect(url, subprotocols=SUBPROTOCOLS, max_size=None, max_queue=max_queue,
