@@ -23,7 +23,7 @@ import can
 
 from bridge_can import protocol
 from bridge_can.protocol import FrameError, FrameKind, UnsafeSetpointError
-from bridge_can.safety import CLAMPED, NONFINITE, STALE, STEP_LIMITED, STEP_WINDOW_S, check_setpoint, hold_position
+from bridge_can.safety import CLAMPED, NONFINITE, STALE, STEP_LIMITED, check_setpoint, hold_position, step_window_s
 from shared import keys
 from shared.config import Config, JointLimits
 from shared.estop import EstopLatch
@@ -58,6 +58,7 @@ class Send:
     joint: tuple[Leg, JointName] | None = None
     position_rad: float = 0.0
     input_stamp_ns: int | None = None  # the joint sample behind a tracked setpoint (end-to-end latency)
+    stamp_ns: int | None = None  # the time the trajectory computed a tracked setpoint for
 
 
 @dataclass(slots=True)
@@ -98,6 +99,7 @@ class JointChannel:
     rx_counter: int | None = None
     last_commanded_rad: float | None = None
     last_commanded_ns: int = 0  # when the last setpoint frame went out
+    last_commanded_stamp_ns: int | None = None  # its setpoint's own stamp (None: a hold frame)
     last_setpoint_ns: int = 0  # arrival of the last valid setpoint
     last_setpoint_mode: str = "track"  # a stream that ends on "hold" ended on purpose (clean stop)
     holding: bool = True
@@ -134,6 +136,7 @@ class BridgeCore:
         hz = cfg.bridge.state_publish_hz
         self._publish_interval_ns = int(1e9 / hz) if hz > 0 else 0
         self.e2e = LatencyStats()  # CAN state frame arrival → the setpoint computed from it sent
+        self.step_window_s = step_window_s(cfg.rates.control_hz)
 
     # -- CAN → Zenoh -------------------------------------------------------------------------------
     def on_frame(self, msg: can.Message, t_ns: int) -> tuple[list[Action], str | None, bool]:
@@ -233,10 +236,10 @@ class BridgeCore:
         commanded = ch.last_commanded_rad is not None
         reference = ch.last_commanded_rad if commanded else ch.measured_rad
         # From the measured position (nothing sent yet), the joint may have moved since its state.
-        since_last_s = (t - ch.last_commanded_ns) / 1e9 if commanded else STEP_WINDOW_S
+        since_last_s = self._since_last_s(ch, sp, t) if commanded else self.step_window_s
         # Into the encoders' frame first: every check below is against the mechanism's limits.
         verdict = check_setpoint(sp.position_rad + ch.offset_rad, sp.velocity_rad_s, sp.stamp_ns, t, reference,
-                                 ch.limits, self.cfg.bridge, since_last_s)
+                                 ch.limits, self.cfg.bridge, since_last_s, self.step_window_s)
         out = self._setpoint_faults(ch, verdict.reasons, sp)
         if not verdict.send:
             return out
@@ -254,8 +257,20 @@ class BridgeCore:
                 out.append(Report(SETPOINT_TIMEOUT, f"{ch.leg} {ch.joint}: setpoints resumed", "hold", active=False,
                                   leg=ch.leg, joint=ch.joint))
         send = self._setpoint_frame(ch, verdict.position_rad, verdict.velocity_rad_s, sp.mode, "setpoint",
-                                    sp.input_stamp_ns)
+                                    sp.input_stamp_ns, sp.stamp_ns)
         return out + ([send] if send is not None else [])
+
+    @staticmethod
+    def _since_last_s(ch: JointChannel, sp: JointSetpoint, t: int) -> float:
+        """The time a step spans: since the last frame went out, or between the two setpoints' own
+        stamps when that is longer. A frame that arrives late and the next one on time reach the bus a
+        few ms apart, yet their steps are a full period of the trajectory's; measured by arrival alone,
+        a fast knee's on-time frame was refused (issue 38). A stamp's age is bounded by
+        setpoint_max_age_ms and the licence by the step window, so no stamp buys more than the window."""
+        since_sent = t - ch.last_commanded_ns
+        if ch.last_commanded_stamp_ns is not None:
+            since_sent = max(since_sent, sp.stamp_ns - ch.last_commanded_stamp_ns)
+        return since_sent / 1e9
 
     def _setpoint_faults(self, ch: JointChannel, reasons: list[str], sp: JointSetpoint) -> list[Action]:
         out: list[Action] = []
@@ -298,14 +313,14 @@ class BridgeCore:
 
     # -- frames ------------------------------------------------------------------------------------
     def _setpoint_frame(self, ch: JointChannel, position: float, velocity: float, mode: str, kind: str,
-                        input_stamp_ns: int | None = None) -> Send | None:
+                        input_stamp_ns: int | None = None, stamp_ns: int | None = None) -> Send | None:
         try:
             frame = protocol.encode_setpoint(ch.node, position, velocity, mode, ch.tx_counter, ch.limits)
         except UnsafeSetpointError as exc:
             self.counters["blocked_unsafe"] += 1
             self.log.error("unsafe setpoint blocked", error=str(exc))
             return None
-        return Send(frame, kind, (ch.leg, ch.joint), position, input_stamp_ns)
+        return Send(frame, kind, (ch.leg, ch.joint), position, input_stamp_ns, stamp_ns)
 
     def _stop_frame(self, command: str, t: int) -> Send:
         frame = protocol.encode_stop(command, self._stop_counter)
@@ -321,6 +336,7 @@ class BridgeCore:
         ch = self.channels[send.joint]
         ch.tx_counter = (ch.tx_counter + 1) % protocol.COUNTER_MODULO
         ch.last_commanded_rad, ch.last_commanded_ns = send.position_rad, t
+        ch.last_commanded_stamp_ns = send.stamp_ns
         self.counters["setpoints_sent" if send.kind == "setpoint" else "hold_frames"] += 1
         if send.input_stamp_ns is not None:
             self.e2e.add((t - send.input_stamp_ns) / 1e3)

@@ -30,16 +30,24 @@ def clamp(value: float, low: float, high: float) -> float:
 
 
 # A frame may move a joint by max_step_deg, or as far as its velocity limit allows since the last
-# frame when that is more (a frame 7-10 ms after the previous one at walking speed), counting at most
-# this long: after a pause the bound is the per-frame one again, never a licence for a jump.
-STEP_WINDOW_S = 0.010
+# frame when that is more (a late frame at walking speed), counting at most two setpoint periods (one
+# late or lost frame), never less than MIN_STEP_WINDOW_S: after a longer pause the bound is the
+# per-frame one again, never a licence for a jump. At 100 Hz a knee extending at 6.8 rad/s moves 3.9 deg
+# a frame; a 10 ms window would refuse every frame that came a little late.
+MIN_STEP_WINDOW_S = 0.010
 
 
-def step_bound_rad(limits: JointLimits, bridge: BridgeConfig, since_last_s: float | None) -> float:
+def step_window_s(setpoint_hz: float) -> float:
+    """How long a joint's velocity limit licenses a step, for setpoints arriving at `setpoint_hz`."""
+    return max(MIN_STEP_WINDOW_S, 2.0 / setpoint_hz) if setpoint_hz > 0 else MIN_STEP_WINDOW_S
+
+
+def step_bound_rad(limits: JointLimits, bridge: BridgeConfig, since_last_s: float | None,
+                   window_s: float = MIN_STEP_WINDOW_S) -> float:
     per_frame = math.radians(bridge.max_step_deg)
     if since_last_s is None:
         return per_frame
-    return max(per_frame, limits.velocity_max * min(max(since_last_s, 0.0), STEP_WINDOW_S))
+    return max(per_frame, limits.velocity_max * min(max(since_last_s, 0.0), window_s))
 
 
 def check_setpoint(
@@ -51,6 +59,7 @@ def check_setpoint(
     limits: JointLimits,
     bridge: BridgeConfig,
     since_last_s: float | None = None,
+    window_s: float = MIN_STEP_WINDOW_S,
 ) -> Verdict:
     if not (math.isfinite(position_rad) and math.isfinite(velocity_rad_s)):
         return Verdict(False, math.nan, math.nan, [NONFINITE])
@@ -64,7 +73,7 @@ def check_setpoint(
     if position != position_rad or velocity != velocity_rad_s:
         reasons.append(CLAMPED)
     if last_commanded_rad is not None:
-        step = step_bound_rad(limits, bridge, since_last_s)
+        step = step_bound_rad(limits, bridge, since_last_s, window_s)
         bounded = clamp(position, last_commanded_rad - step, last_commanded_rad + step)
         if bounded != position:
             position = clamp(bounded, limits.position_min, limits.position_max)

@@ -17,7 +17,7 @@ from helpers.can_rig import INTERFACES, Rig, leg_nodes, node_of, wait_for
 
 from bridge_can import protocol
 from bridge_can.protocol import FrameKind
-from bridge_can.safety import CLAMPED, NONFINITE, STALE, STEP_LIMITED, STEP_WINDOW_S, check_setpoint
+from bridge_can.safety import CLAMPED, NONFINITE, STALE, STEP_LIMITED, check_setpoint, step_window_s
 from shared import keys
 from shared.config import load_config
 from shared.estop_line import EstopLine, send_estop, socket_path
@@ -103,11 +103,13 @@ def test_setpoint_checks_and_timeout_hold(make_rig):
         return [s for s in rig.observer.of(FrameKind.SETPOINT, {node}) if modes([s]) == ["track"]]
 
     deadline = time.monotonic() + 10
+    stamps: list[int] = []
     # Until a frame sits at the limit (within what is asserted below): a bounded step can also land
     # within 1e-3 of it on the way (a full run once stopped there, at 1.919 of 1.9199 rad).
     while time.monotonic() < deadline and not any(
             s.frame.signals["position"] > lim.position_max - 2e-4 for s in tracked()[-3:]):
-        rig.setpoint(leg, joint, 3.0, velocity=100.0)
+        stamps.append(now_ns())
+        rig.setpoint(leg, joint, 3.0, velocity=100.0, stamp_ns=stamps[-1])
         time.sleep(0.01)
     assert wait_for(lambda: rig.faults("setpoint_clamped", leg=leg) and rig.faults("setpoint_step_limited", leg=leg))
     track = tracked()
@@ -115,10 +117,13 @@ def test_setpoint_checks_and_timeout_hold(make_rig):
     pos = [s.frame.signals["position"] for s in track]
     assert max(pos) == pytest.approx(lim.position_max, abs=2e-4)
     every = rig.observer.of(FrameKind.SETPOINT, {node})  # a hold (at the measured position) may come between
-    # Each step within max_step_deg, or the velocity limit over the time since the previous frame
-    # (at most STEP_WINDOW_S of it); 2 ms of slack for the observer's own receive stamps.
+    # Each step within max_step_deg, or the velocity limit over the time it spans (the frames'
+    # spacing, or their setpoints' stamps' when longer: at most the longest gap this test left between
+    # two), never more than the step window; 2 ms of slack for the observer's own receive stamps.
+    window = step_window_s(cfg.rates.control_hz)
+    stamp_gap_s = max(b - a for a, b in itertools.pairwise(stamps)) / 1e9
     assert all(abs(b.frame.signals["position"] - a.frame.signals["position"])
-               <= max(step, lim.velocity_max * min(b.t - a.t + 0.002, STEP_WINDOW_S)) + 2e-4
+               <= max(step, lim.velocity_max * min(max(b.t - a.t + 0.002, stamp_gap_s), window)) + 2e-4
                for a, b in itertools.pairwise(every) if modes([a, b]) == ["track", "track"])
     assert all(abs(s.frame.signals["velocity"]) <= lim.velocity_max for s in track)
     assert wait_for(lambda: rig.states[(leg, joint)].position_rad > lim.position_max - 0.2, 3)  # the PCB follows
@@ -325,7 +330,16 @@ def test_check_setpoint_paths():
     assert late.reasons == [] and late.position_rad == pytest.approx(math.radians(3.5))
     after_pause = check_setpoint(1.0, 0.0, t, t, 0.0, lim, b, since_last_s=5.0)
     assert after_pause.reasons == [STEP_LIMITED]
-    assert after_pause.position_rad == pytest.approx(lim.velocity_max * STEP_WINDOW_S)
+    assert after_pause.position_rad == pytest.approx(lim.velocity_max * step_window_s(500.0))
+    # At 100 Hz setpoints a frame 12 ms late (a fast knee: 6.8 rad/s, 4.7 deg) is within the bound;
+    # a pause of 5 s is not (two periods: 20 ms at most).
+    knee = cfg.limits("knee_flexion")
+    window = step_window_s(100.0)
+    assert window == pytest.approx(0.020)
+    fast = check_setpoint(6.8 * 0.012, 0.0, t, t, 0.0, knee, b, since_last_s=0.012, window_s=window)
+    assert fast.reasons == [] and fast.position_rad == pytest.approx(6.8 * 0.012)
+    paused = check_setpoint(1.0, 0.0, t, t, 0.0, knee, b, since_last_s=5.0, window_s=window)
+    assert paused.reasons == [STEP_LIMITED] and paused.position_rad == pytest.approx(knee.velocity_max * window)
 
 
 def test_virtual_nan_setpoint_and_bus_failure_reconnect(router, cfg, overrides):

@@ -60,9 +60,9 @@ class Pcbs:
         self.frames(**frames)
         self.run(self.core.tick(self.t))
 
-    def setpoint(self, position: float, mode: str = "track", leg=LEG, joint=JOINT):
-        sp = JointSetpoint(stamp_ns=self.t, source="test", seq=0, leg=leg, joint=joint, position_rad=position,
-                           velocity_rad_s=0.0, mode=mode)
+    def setpoint(self, position: float, mode: str = "track", leg=LEG, joint=JOINT, stamp_ns: int | None = None):
+        sp = JointSetpoint(stamp_ns=self.t if stamp_ns is None else stamp_ns, source="test", seq=0, leg=leg,
+                           joint=joint, position_rad=position, velocity_rad_s=0.0, mode=mode)
         return self.run(self.core.on_setpoint(sp, keys.joint_setpoint(leg, joint), self.t))
 
     def command(self, mode: str):
@@ -109,6 +109,31 @@ def test_a_setpoint_goes_out_encoder_frame_and_step_limited_from_the_last_comman
     (_mode, pos), = rig.frames_to((LEG, JOINT), n + 1)
     lim = cfg.limits(JOINT)
     assert 0.3 + offset < pos <= 0.3 + offset + lim.velocity_max * 0.010 + 2e-4
+    assert "setpoint_step_limited" in rig.codes()
+
+
+def test_a_late_setpoint_and_the_next_on_time_one_are_both_sent_whole_at_100_hz():
+    """Setpoints computed 10 ms apart for a knee extending at 6.8 rad/s (3.9 deg a frame, more than
+    max_step_deg): the first reaches the bridge 8 ms late, the next on time, 2 ms after it. Both steps
+    are the trajectory's own; neither is limited. A pause longer than the step window still is."""
+    cfg = load_config(overrides={"rates.control_hz": 100.0}, environ={})
+    rig = healthy(cfg)
+    step = 6.8 * 0.010
+    rig.setpoint(0.3)
+    n = len(rig.sent)
+    computed = rig.t
+    rig.t += 18 * MS  # computed 10 ms after the last, arrives 8 ms late
+    rig.setpoint(0.3 - step, stamp_ns=computed + 10 * MS)
+    rig.t += 2 * MS  # computed 10 ms after that, on time
+    rig.setpoint(0.3 - 2 * step, stamp_ns=computed + 20 * MS)
+    assert [p for _m, p in rig.frames_to((LEG, JOINT), n)] == [pytest.approx(0.3 - step, abs=2e-4),
+                                                              pytest.approx(0.3 - 2 * step, abs=2e-4)]
+    assert "setpoint_step_limited" not in rig.codes()
+    rig.t += 500 * MS  # a pause: the next step is bounded by the window (two periods), not the pause
+    rig.setpoint(1.5, stamp_ns=rig.t)
+    (_mode, pos), = rig.frames_to((LEG, JOINT), n + 2)
+    lim = cfg.limits(JOINT)
+    assert pos == pytest.approx(0.3 - 2 * step + lim.velocity_max * 0.020, abs=2e-4)
     assert "setpoint_step_limited" in rig.codes()
 
 

@@ -96,7 +96,7 @@ def test_walk_from_standing_and_back_in_the_closed_loop(overrides, tmp_path):
     # The trajectory never jumps; the bridge limits a step only where the control process stalled.
     found = jumps(messages, cfg)
     assert not found, found[:5]
-    assert bridge.get("step_limited", 0) == 0 or stalls(messages) > 0, bridge
+    assert bridge.get("step_limited", 0) == 0 or stalls(messages, cfg) > 0, bridge
     assert bridge.get("clamped", 0) == 0, bridge
     trajectory = [json.loads(m.data) for m in messages if m.key == keys.health("trajectory")][-1]["counters"]
     assert trajectory.get("fallbacks", 0) == 0 and trajectory.get("hold:unlocked", 0) == 0, trajectory

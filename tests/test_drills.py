@@ -582,7 +582,7 @@ def test_the_trajectory_never_jumps_through_any_drill(walk):
     assert not found, [f"{walk.drill_at(j.stamp_ns)}: {j}" for j in found[:8]]
     bridge = [json.loads(m.data) for m in messages if m.key == keys.health("bridge")]
     print(json.dumps({"step_limited": bridge[-1]["counters"].get("step_limited", 0) if bridge else None,
-                      "stalls": stalls(messages)}))
+                      "stalls": stalls(messages, walk.cfg)}))
 
 
 def test_recording_is_intact(walk):

@@ -201,10 +201,10 @@ def test_up_sim_serves_every_key_and_survives_a_killed_server(overrides):
             gap_ms = max(b - a for (a, _), (b, _) in itertools.pairwise(mine)) / 1e6
             assert gap_ms < 150, f"{leg} {joint}: {gap_ms:.0f} ms between setpoints after the kill"
         # Nor did the bridge: no fault, but for one told apart by the setpoints themselves — a step
-        # the bridge limited after a stall of the stream (> its 10 ms step window: the machine busy
-        # with the restarted server), never a jump of the trajectory (tests/helpers/continuity.py).
-        assert not jumps(seen.raw_setpoints, load_config(overrides=overrides, environ={}))
-        excused = {"setpoint_step_limited"} if stalls(seen.raw_setpoints) else set()
+        # the bridge limited after a stall of the stream (> its step window: the machine busy with
+        # the restarted server), never a jump of the trajectory (tests/helpers/continuity.py).
+        assert not jumps(seen.raw_setpoints, cfg)
+        excused = {"setpoint_step_limited"} if stalls(seen.raw_setpoints, cfg) else set()
         assert not [f for f in seen.faults if f["source"] == "bridge" and f["stamp_ns"] > killed
                     and f["code"] not in excused], seen.faults
     finally:

@@ -126,7 +126,7 @@ def test_commands_stick_estop_latches_and_nothing_walks_without_a_walk_command(o
     # bridge limits a step only where the control process stalled (a loaded machine), no cycle fell
     # back to the population mean, and the joints really stood still.
     assert not jumps(messages, cfg), jumps(messages, cfg)[:5]
-    assert final.get("step_limited", 0) == 0 or stalls(messages) > 0, final
+    assert final.get("step_limited", 0) == 0 or stalls(messages, cfg) > 0, final
     assert final.get("clamped", 0) == 0, final
     cycles = [json.loads(m.data) for m in messages if m.key.startswith("exo/trajectory/")]
     assert cycles and not [c for c in cycles if c["fallback"]], "a cycle fell back to the population mean"

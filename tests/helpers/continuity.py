@@ -17,7 +17,7 @@ from dataclasses import dataclass
 from itertools import pairwise
 from typing import Any
 
-from bridge_can.safety import STEP_WINDOW_S
+from bridge_can.safety import step_window_s
 from shared.config import Config
 
 TOLERANCE_RAD = math.radians(0.05)  # float noise and the hold latch's rounding
@@ -88,13 +88,15 @@ def jumps(messages: Iterable[Any], cfg: Config) -> list[Jump]:
 STREAM_END_S = 0.1  # a longer gap is the stream ending (e-stop, a restart), not a stall
 
 
-def stalls(messages: Iterable[Any]) -> int:
-    """Gaps in a joint's running stream longer than the bridge's step window (and not its end)."""
+def stalls(messages: Iterable[Any], cfg: Config) -> int:
+    """Gaps in a joint's running stream longer than the bridge's step window at the configured
+    setpoint rate (and not its end)."""
+    window_ns = step_window_s(cfg.rates.control_hz) * 1e9
     count = 0
     for stream in setpoint_streams(messages).values():
         stamps = [s["stamp_ns"] for s in stream]
         count += sum(1 for a, b in pairwise(stamps)
-                     if STEP_WINDOW_S * 1e9 < b - a <= STREAM_END_S * 1e9)
+                     if window_ns < b - a <= STREAM_END_S * 1e9)
     return count
 
 
