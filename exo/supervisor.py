@@ -21,10 +21,11 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from exo.run_logs import ProcessLog, RunLogs
 from exo.supervised import PROCESS_NAME_ENV, SUPERVISED_ENV
 from shared import keys, processes
 from shared.config import Config
-from shared.log import get_logger
+from shared.log import get_logger, log_to_file
 from shared.node import Node
 
 BACKOFF_S = (0.5, 1.0, 2.0, 4.0, 8.0)
@@ -52,7 +53,7 @@ class Managed:
     restarts: int = 0
     failures_in_row: int = 0
     next_start_at: float = 0.0
-    log_lines: list[str] = field(default_factory=list)
+    log: ProcessLog | None = None  # its stderr's file
     exits: list[float] = field(default_factory=list)  # when it exited unasked, within RESTART_WINDOW_S
     given_up: bool = False
 
@@ -78,13 +79,20 @@ class Supervisor:
         self._alive_lock = threading.Lock()
         self._all_started = False
         self.exit_code = 0
+        self.logs: RunLogs | None = None
 
     # -- processes -----------------------------------------------------------------------------
     def _spawn(self, m: Managed) -> None:
         cmd = [sys.executable, "-m", "exo", *self.global_argv, *m.spec.argv]
         env = dict(os.environ, PYTHONUNBUFFERED="1", **{SUPERVISED_ENV: str(os.getpid()),
                                                         PROCESS_NAME_ENV: m.spec.name})
-        m.proc = subprocess.Popen(cmd, env=env, start_new_session=True)
+        if self.logs is None:
+            m.proc = subprocess.Popen(cmd, env=env, start_new_session=True)
+        else:
+            m.log = self.logs.of(m.spec.name)
+            m.log.last_error = None
+            with m.log.for_child() as stderr:
+                m.proc = subprocess.Popen(cmd, env=env, start_new_session=True, stderr=stderr)
         m.started_at = time.monotonic()
         self.log.info("process started", process=m.spec.name, pid=m.proc.pid, argv=" ".join(m.spec.argv))
 
@@ -138,7 +146,7 @@ class Supervisor:
                 self._open_observer()
             if not self._wait_alive(m, START_TIMEOUT_S):
                 code = m.proc.poll() if m.proc else None
-                self.log.error("process failed to start", process=m.spec.name, exit_code=code)
+                self.log.error("process failed to start", process=m.spec.name, exit_code=code, **self._last_words(m))
                 return False
             self.log.info("process alive", process=m.spec.name)
         if self.node is None:
@@ -163,25 +171,40 @@ class Supervisor:
             return
         m.proc = None
         m.exits = [t for t in m.exits if now - t < RESTART_WINDOW_S] + [now]
+        words = self._last_words(m)
         if len(m.exits) > RESTART_BUDGET:
-            self._give_up(m, code)
+            self._give_up(m, code, words)
             return
         delay = BACKOFF_S[min(m.failures_in_row, len(BACKOFF_S) - 1)]
         m.failures_in_row += 1
         m.next_start_at = now + delay
-        self.log.warning("process exited, restarting", process=m.spec.name, exit_code=code, backoff_s=delay)
+        self.log.warning("process exited, restarting", process=m.spec.name, exit_code=code, backoff_s=delay, **words)
         if self.node:
             self.node.fault(
                 "process_restart", f"{m.spec.name} exited with {code}; restart in {delay:.1f} s", severity="warning"
             )
 
-    def _give_up(self, m: Managed, code: int) -> None:
+    def _last_words(self, m: Managed) -> dict[str, str]:
+        """What a process that ended left in its log: its last traceback's error line, and the file."""
+        if self.logs is None or m.log is None:
+            return {}
+        self.logs.relay(m.spec.name, ended=True)
+        words = {"log": str(m.log.path)}
+        return {"error": m.log.last_error, **words} if m.log.last_error else words
+
+    def _on_traceback(self, name: str, error: str, path: Path) -> None:
+        """A process's traceback, the first time its error is seen: one line; the traceback is in `path`."""
+        self.log.error("process raised", process=name, error=error, log=str(path))
+
+    def _give_up(self, m: Managed, code: int, words: dict[str, str]) -> None:
         """Past its restart budget the process stays down: one error line, a `stop` fault, exit 1."""
         m.given_up = True
         self.exit_code = 1
-        why = (f"{m.spec.name} exited {len(m.exits)} times within {RESTART_WINDOW_S:g} s (last with {code}):"
-               f" not restarted again; see its log above, fix the cause, then restart exo up")
-        self.log.error("process given up", process=m.spec.name, exit_code=code, exits=len(m.exits))
+        last = f": {words['error']}" if "error" in words else ""
+        where = words.get("log", "the log above")
+        why = (f"{m.spec.name} exited {len(m.exits)} times within {RESTART_WINDOW_S:g} s (last with {code}{last}):"
+               f" not restarted again; see {where}, fix the cause, then restart exo up")
+        self.log.error("process given up", process=m.spec.name, exit_code=code, exits=len(m.exits), **words)
         if self.node:
             self.node.count(f"given_up:{m.spec.name}")
             self.node.fault("process_given_up", why, severity="stop")
@@ -231,7 +254,10 @@ class Supervisor:
         signal.signal(signal.SIGINT, self.request_stop)
         signal.signal(signal.SIGTERM, self.request_stop)
         names = ", ".join(m.spec.name for m in self.managed)
-        self.log.info("starting", processes=names)
+        self.logs = RunLogs(Path(self.cfg.resolve(self.cfg.log.dir)), self._on_traceback)
+        log_to_file(self.logs.dir / "supervisor.log")
+        self.logs.start()
+        self.log.info("starting", processes=names, logs=str(self.logs.dir))
         try:
             if not self.start_all():
                 self.exit_code = 1
@@ -240,6 +266,7 @@ class Supervisor:
                 self.monitor(duration_s)
         finally:
             self.stop_all()
+            self.logs.close()
         self.log.info("stopped", exit_code=self.exit_code)
         return self.exit_code
 

@@ -271,6 +271,7 @@ realtime_priority = {v(cfg.scheduling.realtime_priority)}
 
 [log]
 level = {v(cfg.log.level)}
+dir = {v(str(layout.state / "logs"))}  # `exo up`'s run logs, should it be run by hand here
 """
 
 

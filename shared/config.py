@@ -185,6 +185,7 @@ class SecurityConfig(_Section):
 
 class LogConfig(_Section):
     level: Literal["DEBUG", "INFO", "WARNING", "ERROR"]
+    dir: str = "logs"  # exo up's run folders (exo/run_logs.py); relative paths resolve against the project root
 
 
 class SchedulingConfig(_Section):

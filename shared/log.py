@@ -8,6 +8,7 @@ from __future__ import annotations
 import logging
 import sys
 import time
+from pathlib import Path
 from typing import Any
 
 _configured = False
@@ -45,6 +46,13 @@ def configure(level: str = "INFO") -> None:
         root.handlers[:] = [handler]
         _configured = True
     root.setLevel(level)
+
+
+def log_to_file(path: Path) -> None:
+    """Also write every line to `path` (appended), as on stderr."""
+    handler = logging.FileHandler(path, encoding="utf-8")
+    handler.setFormatter(_LogfmtFormatter())
+    logging.getLogger().addHandler(handler)
 
 
 class ServiceLogger:

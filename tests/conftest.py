@@ -74,7 +74,7 @@ TEST_RATES: dict[str, object] = {"rates.sim_joint_hz": 100.0, "bridge.state_publ
 
 @pytest.fixture
 def overrides(port: int, tmp_path: Path) -> dict[str, object]:
-    return {**overrides_for_port(port), "record.dir": str(tmp_path / "rec"),
+    return {**overrides_for_port(port), "record.dir": str(tmp_path / "rec"), "log.dir": str(tmp_path / "logs"),
             "pilot.state_file": str(tmp_path / "pilot.toml"), **TEST_RATES}
 
 

@@ -119,7 +119,8 @@ class Walk:
     def __init__(self, tmp: Path) -> None:
         udp_channel = load_config(environ={}).sim.udp_channel
         self.overrides = {**overrides_for_port(free_port()), "record.dir": str(tmp / "rec"),
-                          "pilot.state_file": str(tmp / "pilot.toml"), "can.interface": "udp_multicast",
+                          "log.dir": str(tmp / "logs"), "pilot.state_file": str(tmp / "pilot.toml"),
+                          "can.interface": "udp_multicast",
                           "can.channel": udp_channel, "can.options.port": free_udp_port(), **TEST_RATES}
         self.cfg = load_config(overrides=self.overrides, environ={})
         self.record = tmp / "walk.mcap"

@@ -6,6 +6,7 @@ import re
 import signal
 import subprocess
 import time
+from pathlib import Path
 
 import pytest
 from conftest import exo_cmd, set_args, wait_for
@@ -14,6 +15,7 @@ from helpers.recording import series
 from helpers.sched import thread_policies
 from helpers.stderr_log import StderrLog
 
+from exo.supervised import PROCESS_NAME_ENV
 from recorder.reader import read_all
 from shared import processes
 from shared.config import load_config
@@ -102,32 +104,84 @@ def test_killed_process_is_restarted(overrides):
     assert [p for _n, p in started_pids(log) if pid_alive(p)] == []
 
 
+FAILING_IMPORT = """\
+import os, sys
+
+class _FailPeriod:  # a test's fault: the period service raises while it starts, while TRIGGER exists
+    def find_spec(self, name, path=None, target=None):
+        if (name == "services.period.core" and os.environ.get({process_env!r}) == "period"
+                and os.path.exists({trigger!r})):
+            raise RuntimeError("injected: the period service cannot import its core")
+        return None
+
+sys.meta_path.insert(0, _FailPeriod())
+"""
+
+
+@pytest.fixture
+def failing_period(tmp_path):
+    """An environment in which `exo service period` raises at start-up (a traceback) while the
+    returned trigger file exists: a sitecustomize on PYTHONPATH adds an import hook (test-only code)."""
+    inject, trigger = tmp_path / "inject", tmp_path / "period-fails"
+    inject.mkdir()
+    (inject / "sitecustomize.py").write_text(FAILING_IMPORT.format(trigger=str(trigger), process_env=PROCESS_NAME_ENV))
+    return dict(os.environ, PYTHONPATH=str(inject)), trigger
+
+
+def run_logs(overrides) -> Path:
+    (run,) = Path(overrides["log.dir"]).glob("exo-up-*")
+    return run
+
+
 @pytest.mark.slow
-def test_a_crash_looping_process_stays_down_past_its_budget_and_exo_up_exits_1(overrides):
+def test_a_crash_looping_process_stays_down_past_its_budget_and_exo_up_exits_1(overrides, failing_period):
     """Issue 35: a process that keeps failing was restarted forever (every 8 s, a traceback each
     time). Past RESTART_BUDGET exits within RESTART_WINDOW_S it stays down: one error line, a `stop`
-    fault, `exo status` not ok (it is missing), and `exo up` exits 1 when it ends."""
+    fault, `exo status` not ok (it is missing), and `exo up` exits 1 when it ends. Its traceback goes to
+    its log file; the terminal gets one line naming the error, not a traceback per restart."""
     from exo.supervisor import RESTART_BUDGET
 
+    env, trigger = failing_period
     proc = subprocess.Popen(exo_cmd(*set_args(overrides), "up", "--sim", "--no-record"), stderr=subprocess.PIPE,
-                            text=True)
+                            text=True, env=env)
     reader = StderrLog(proc)
     try:
         reader.wait_for("all processes alive", timeout_s=120)
-        for n in range(RESTART_BUDGET + 1):  # the period service dies at once after every start
-            pid = [p for name, p in started_pids(reader.text) if name == "period"][-1]
-            os.kill(pid, signal.SIGKILL)
-            if n < RESTART_BUDGET:
-                reader.wait_for('event="process started" process=period ', count=n + 2, timeout_s=60)
-        reader.wait_for('event="process given up" process=period', timeout_s=30)
+        trigger.touch()  # from now on the period service fails at every start
+        pid = [p for name, p in started_pids(reader.text) if name == "period"][-1]
+        os.kill(pid, signal.SIGKILL)
+        reader.wait_for('event="process given up" process=period', timeout_s=90)
         time.sleep(2.0)
         assert reader.text.count('event="process started" process=period ') == RESTART_BUDGET + 1
         status = subprocess.run(exo_cmd(*set_args(overrides), "status", "--window", "0.5", "--json"),
                                 capture_output=True, text=True, timeout=60)
         got = json.loads(status.stdout)
         assert status.returncode == 1 and "period" in got["missing"], got["missing"]
-        assert [f for f in got["faults"] if f["code"] == "process_given_up" and f["severity"] == "stop"]
+        given_up = [f for f in got["faults"] if f["code"] == "process_given_up" and f["severity"] == "stop"]
+        assert given_up and "injected: the period service cannot import its core" in given_up[0]["message"]
     finally:
         proc.send_signal(signal.SIGINT)
         proc.wait(timeout=60)
-    assert proc.returncode == 1, reader.text[-2000:]
+    text = reader.finish()
+    assert proc.returncode == 1, text[-2000:]
+    error = "RuntimeError: injected: the period service cannot import its core"
+    assert "Traceback" not in text, text[-3000:]
+    assert text.count('event="process raised" process=period') == 1, text[-3000:]
+    period_log = run_logs(overrides) / "period.log"
+    assert f"log={period_log}" in text and f'error="{error}"' in text
+    assert period_log.read_text().count(error) == RESTART_BUDGET, "a traceback per failed start, in the file"
+    assert 'event="process given up"' in (run_logs(overrides) / "supervisor.log").read_text()
+
+
+@pytest.mark.slow
+def test_a_process_that_fails_at_the_first_start_ends_exo_up_with_its_error_in_one_line(overrides, failing_period):
+    env, trigger = failing_period
+    trigger.touch()
+    done = subprocess.run(exo_cmd(*set_args({**overrides, "live.enabled": False}), "up", "--sim", "--no-record"),
+                          capture_output=True, text=True, timeout=180, env=env)
+    assert done.returncode == 1, done.stderr[-3000:]
+    assert "Traceback" not in done.stderr, done.stderr[-3000:]
+    failed = [line for line in done.stderr.splitlines() if 'event="process failed to start" process=period' in line]
+    assert len(failed) == 1 and "error=\"RuntimeError: injected" in failed[0], done.stderr[-3000:]
+    assert "Traceback (most recent call last):" in (run_logs(overrides) / "period.log").read_text()
+    assert not [p for _n, p in started_pids(done.stderr) if pid_alive(p)]

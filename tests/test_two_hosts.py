@@ -110,6 +110,7 @@ def test_remote_station_commands_records_and_survives_a_cut_link(hosts, tmp_path
     done = run_exo("certs", "init", str(certs), "--host", hosts.main_ip, timeout=60)
     assert done.returncode == 0, done.stderr
     common = {"security.dir": str(certs), "pilot.state_file": str(tmp_path / "pilot.toml"), "live.enabled": False,
+              "log.dir": str(tmp_path / "logs"),
               "rates.health_hz": 4.0, **TEST_RATES}
     main = set_args({**common, "zenoh.router_listen": [f"tcp/127.0.0.1:{port}", f"tcp/{hosts.main_ip}:{port}"],
                      "zenoh.connect": [f"tcp/127.0.0.1:{port}"]})
