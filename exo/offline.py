@@ -51,7 +51,8 @@ from recorder.recorder import model_versions
 from recorder.writer import RecordingWriter
 from shared import keys, processes
 from shared.config import Config
-from shared.messages import GaitPhase, Health, JointState, Message, PayloadError, decode, encode, matches, message_type
+from shared.keys import matches
+from shared.messages import GaitPhase, Health, JointState, Message, PayloadError, decode, encode, message_type
 from shared.pilot_state import PilotStateError, validate_profile
 from shared.service import Output, ServiceCore
 
@@ -316,10 +317,18 @@ def _pairs(rec: list[tuple[int, Message]], new: list[tuple[int, Message]]) -> np
     return match
 
 
+def _valid(samples: list[tuple[int, Message]], how: processes.Comparison) -> np.ndarray:
+    if how.valid is None:
+        return np.ones(len(samples), bool)
+    name, value = how.valid
+    return np.array([getattr(m, name) == value for _, m in samples])
+
+
 def compare(recorded: dict[str, list[tuple[int, Message]]], rerun: dict[str, list[tuple[int, Message]]],
             ) -> list[KeyComparison]:
     """Per output key of the re-run cores: counts, valid shares, and how far the re-run is from what
-    was recorded, scored only where both sides are valid (phase) or tracking (setpoints)."""
+    was recorded, as its row of the process table declares (`Output.compared`), scored only where
+    both sides are valid (phase) or tracking (setpoints)."""
     out = []
     for key in sorted(rerun):
         rec, new = recorded.get(key, []), rerun[key]
@@ -327,32 +336,24 @@ def compare(recorded: dict[str, list[tuple[int, Message]]], rerun: dict[str, lis
         out.append(item)
         if not rec:
             continue
-        match = _pairs(rec, new)
-        if matches(keys.ALL_GAIT_PHASES, key):
-            ok_rec = np.array([m.valid for _, m in rec])
-            ok_new = np.array([m.valid for _, m in new])
-            value, metric = "phase", "circular MAE (cycles)"
-        elif matches(keys.ALL_JOINT_SETPOINTS, key):
-            ok_rec = np.array([m.mode == "track" for _, m in rec])
-            ok_new = np.array([m.mode == "track" for _, m in new])
-            value, metric = "position_rad", "RMS position (rad)"
-        elif key == keys.GAIT_PERIOD:
-            ok_rec, ok_new = np.ones(len(rec), bool), np.ones(len(new), bool)
-            value, metric = "period_s", "MAE period (s)"
-        else:
+        output = processes.output_of(key)
+        how = output.compared if output is not None else None
+        if how is None:
             continue
+        match = _pairs(rec, new)
+        ok_rec, ok_new = _valid(rec, how), _valid(new, how)
         item.valid_recorded, item.valid_rerun = float(ok_rec.mean()), float(ok_new.mean())
         item.agreement = float(np.mean(ok_new == ok_rec[match]))
         both = ok_new & ok_rec[match]
         item.scored = int(both.sum())
         if not both.any():
             continue
-        a = np.array([getattr(m, value) for _, m in new])[both]
-        b = np.array([getattr(rec[i][1], value) for i in match[both]])
-        item.metric = metric
-        if value == "phase":
+        a = np.array([getattr(m, how.field) for _, m in new])[both]
+        b = np.array([getattr(rec[i][1], how.field) for i in match[both]])
+        item.metric = how.label
+        if how.metric == "circular_mae":
             item.difference = float(np.mean(_circular_abs_diff(a, b)))
-        elif value == "position_rad":
+        elif how.metric == "rms":
             item.difference = float(np.sqrt(np.mean((a - b) ** 2)))
         else:
             item.difference = float(np.mean(np.abs(a - b)))

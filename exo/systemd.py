@@ -378,7 +378,7 @@ def install_venv(layout: Layout, manifest: Manifest, reuse_env: bool, log=print)
 
 def install_models(cfg: Config, layout: Layout, manifest: Manifest) -> None:
     source = cfg.resolve(cfg.models.dir)
-    names = [getattr(cfg.models, p.name) for p in processes.model_services()]
+    names = [getattr(cfg.models, p.name) for p in processes.trained_services()]
     missing = [n for n in names if not (source / n).exists()]
     if missing:
         raise InstallError(f"models {missing} missing in {source} (models.dir)")

@@ -96,7 +96,7 @@ def check_can(cfg: Config) -> list[Finding]:
 def check_models(cfg: Config) -> list[Finding]:
     """Each model service's model, loaded the way the service loads it."""
     out = []
-    for service in processes.model_services():
+    for service in processes.trained_services():
         name = service.name
         path = cfg.model_path(name)  # type: ignore[arg-type]
         try:

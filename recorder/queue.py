@@ -7,9 +7,9 @@ queued `zenoh.Sample` pinned a whole receive batch (~25 kB each over a loaded ru
 for a backlog of 100 000) and let payload bytes change after the callback returned (issue #23).
 
 Policy when the writer falls behind (docs/recording.md, "Bounded memory"):
-- keys that record what was commanded and why (`KEEP_PREFIXES`: faults, pilot commands and
-  profile, setpoints, trajectories, gait phase and period, joint states) are admitted up to the
-  full bounds;
+- keys that record what was commanded and why (the outputs the process table declares `kept`:
+  faults, pilot commands and profile, setpoints, trajectories, gait phase and period, joint states)
+  are admitted up to the full bounds;
 - everything else (raw CAN frames, which repeat the states and setpoints, health, simulator
   truth, keys outside the contract) is *thinned*: admitted only while the queue is below
   `thin_fraction` of either bound. The room above it is kept for the keys that matter.
@@ -22,21 +22,19 @@ one thread only, so no lock is needed (deque append / popleft are atomic).
 from __future__ import annotations
 
 import collections
+import functools
 
-KEEP_PREFIXES: tuple[str, ...] = (
-    "exo/fault",
-    "exo/pilot/",
-    "exo/trajectory/",
-    "exo/gait/",
-    "exo/joint/",  # states and setpoints
-)
+from shared import processes
 
 Entry = tuple[int, str, bytes]
 
 
+@functools.cache  # one lookup per key the recorder ever sees: a few dozen
 def is_kept(key: str) -> bool:
-    """Whether `key` is never thinned (only the hard bounds can refuse it)."""
-    return key.startswith(KEEP_PREFIXES)
+    """Whether `key` is never thinned (only the hard bounds can refuse it): a declared output kept
+    under load (`Output.kept`, shared/processes.py); keys outside the contract are thinned."""
+    output = processes.output_of(key)
+    return output is not None and output.kept
 
 
 class RecordQueue:

@@ -21,7 +21,8 @@ from tqdm import tqdm
 
 from recorder.reader import RecordedMessage, read_series
 from shared import keys
-from shared.messages import matches, now_ns
+from shared.keys import matches
+from shared.messages import now_ns
 
 
 def select(messages: Iterable[RecordedMessage], pattern: str | None) -> list[RecordedMessage]:

@@ -279,7 +279,7 @@ def loop_latency_ms(rec: Recording, key_pattern: str) -> tuple[np.ndarray, np.nd
 
 
 def keys_match(pattern: str, key: str) -> bool:
-    from shared.messages import matches
+    from shared.keys import matches
 
     return matches(pattern, key)
 

@@ -105,3 +105,9 @@ def recovered_keys() -> tuple[str, ...]:
 
 
 RECOVERED = frozenset(recovered_keys())
+
+
+def matches(pattern: str, key: str) -> bool:
+    """Whether `key` matches a pattern of single-chunk wildcards (`*`)."""
+    p, k = pattern.split("/"), key.split("/")
+    return len(p) == len(k) and all(a == "*" or a == b for a, b in zip(p, k, strict=True))

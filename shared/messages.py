@@ -8,13 +8,13 @@ the wire as a number.
 
 from __future__ import annotations
 
+import functools
 import time
 from typing import Annotated, Any, ClassVar, Literal
 
 import msgspec
 
-from shared import keys
-from shared.keys import JointName, Leg
+from shared.keys import JointName, Leg, matches
 
 Finite = Annotated[float, msgspec.Meta(description="finite float")]
 NonNegative = Annotated[float, msgspec.Meta(ge=0.0)]
@@ -195,39 +195,30 @@ class CanFrames(Message):
     dropped: Annotated[int, msgspec.Meta(ge=0, description="frames left out since the last batch")] = 0
 
 
-# (key pattern, type). Order matters only for documentation; patterns do not overlap.
-_KEY_TYPES: tuple[tuple[str, type[Message]], ...] = (
-    (keys.ALL_JOINT_STATES, JointState),
-    (keys.ALL_JOINT_SETPOINTS, JointSetpoint),
-    (keys.ALL_GAIT_PHASES, GaitPhase),
-    (keys.ALL_SIM_PHASES, GaitPhase),
-    (keys.GAIT_PERIOD, GaitPeriod),
-    (keys.ALL_TRAJECTORIES, Trajectory),
-    (keys.PILOT_PROFILE, PilotProfile),
-    (keys.PILOT_COMMAND, WalkCommand),
-    (keys.CAN_RX, CanFrames),
-    (keys.CAN_TX, CanFrames),
-    (keys.ALL_HEALTH, Health),
-    (keys.FAULT, Fault),
-)
+@functools.cache  # at first use: the table's rows may name types of modules that import this one
+def key_patterns() -> tuple[tuple[str, type[Message]], ...]:
+    """(key pattern, type) of every typed output the process table declares (shared/processes.py);
+    patterns do not overlap. This module's own types are named `shared.messages:Class`; a service's
+    own message type is imported from its module."""
+    import importlib
 
+    from shared.processes import outputs
 
-def matches(pattern: str, key: str) -> bool:
-    """Whether `key` matches a pattern of single-chunk wildcards (`*`)."""
-    p, k = pattern.split("/"), key.split("/")
-    return len(p) == len(k) and all(a == "*" or a == b for a, b in zip(p, k, strict=True))
+    found = []
+    for o in outputs():
+        if o.message is not None:
+            module, cls = o.message.split(":")
+            found.append((o.key, globals()[cls] if module == __name__ else
+                          getattr(importlib.import_module(module), cls)))
+    return tuple(found)
 
 
 def message_type(key: str) -> type[Message] | None:
     """The message type carried on `key`, or None for keys outside the contract."""
-    for pattern, cls in _KEY_TYPES:
+    for pattern, cls in key_patterns():
         if matches(pattern, key):
             return cls
     return None
-
-
-def key_patterns() -> tuple[tuple[str, type[Message]], ...]:
-    return _KEY_TYPES
 
 
 def now_ns() -> int:

@@ -22,8 +22,9 @@ import numpy as np
 from shared import keys
 from shared.artifact import ModelLoadError
 from shared.config import Config
+from shared.keys import matches
 from shared.log import get_logger
-from shared.messages import Message, matches, now_ns
+from shared.messages import Message, now_ns
 from shared.node import Inbox, InboxClosedError, Node
 
 Output = tuple[str, dict[str, Any]]  # (key, message fields without the header)

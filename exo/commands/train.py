@@ -13,9 +13,9 @@ import importlib
 import json
 from pathlib import Path
 
-from shared.processes import entry, model_services
+from shared.processes import entry, trained_services
 
-MODELS = tuple(p.name for p in model_services())
+MODELS = tuple(p.name for p in trained_services())
 
 
 def register(sub: argparse._SubParsersAction) -> None:
