@@ -292,3 +292,26 @@ def test_centred_model_locks_after_one_period_then_after_a_stop_at_once() -> Non
         stamp = int((10.0 + k * 0.005) * 1e9)
         assert not est.update(stamp, {"knee_flexion": (math.radians(12.0), 0.0, stamp)}).valid or k < 100
     assert first_valid(11.0) < 0.6 * stride
+
+
+def _cycle(truth: np.ndarray, error: np.ndarray) -> dict[str, np.ndarray]:
+    phase = np.mod(truth + error, 1.0)
+    return {"truth": truth, "phase": phase, "valid": np.ones(len(truth), bool), "latency_ns": np.zeros(len(truth)),
+            "error": circular_error(phase, truth)}
+
+
+def test_a_lead_is_told_apart_from_the_rest_of_the_error():
+    """Issue 37: a cycle estimated 2 % ahead throughout is a bias of +2 % and no other error; cycles
+    1 % and 3 % ahead are a bias of 2 % that spreads 1 %; noise on top is what remains debiased."""
+    from services.phase.evaluate import summarize
+
+    truth = np.linspace(0.0, 1.0, 110, endpoint=False)
+    ahead = summarize([_cycle(truth, np.full(len(truth), 0.02))])
+    assert ahead["bias_pct"] == pytest.approx(2.0) and ahead["rmse_debiased_pct"] == pytest.approx(0.0, abs=1e-9)
+    assert ahead["rmse_pct"] == pytest.approx(2.0) and ahead["bias_sd_pct"] == pytest.approx(0.0, abs=1e-9)
+    behind_the_wrap = summarize([_cycle(np.mod(truth + 0.99, 1.0), np.full(len(truth), -0.02))])  # 0.97 vs 0.01
+    assert behind_the_wrap["bias_pct"] == pytest.approx(-2.0)
+    noise = np.random.default_rng(0).normal(0.0, 0.005, len(truth))
+    spread = summarize([_cycle(truth, 0.01 + noise - noise.mean()), _cycle(truth, 0.03 + noise - noise.mean())])
+    assert spread["bias_pct"] == pytest.approx(2.0) and spread["bias_sd_pct"] == pytest.approx(1.0)
+    assert spread["rmse_debiased_pct"] == pytest.approx(100 * np.std(noise), rel=1e-6)

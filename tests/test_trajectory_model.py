@@ -297,3 +297,18 @@ def test_search_keeps_the_speed_prior_unless_a_network_beats_it_clearly(monkeypa
 class _NoBar:
     def update(self, n: int) -> None:
         pass
+
+
+def test_a_late_prediction_is_a_timing_error_not_a_shape_error():
+    """Issue 37: a curve predicted 3 % of the cycle late has the real shape: aligned error 0 at a
+    shift of +3; a shift beyond the ±5 % window is not aligned away."""
+    from services.trajectory.evaluate import aligned_errors
+
+    phase = np.linspace(0.0, 1.0, 101)
+    real = np.stack([30 * np.sin(2 * np.pi * phase), 10 + 20 * np.cos(4 * np.pi * phase)])
+    late = np.stack([30 * np.sin(2 * np.pi * (phase - 0.03)), 10 + 20 * np.cos(4 * np.pi * (phase - 0.03))])
+    errors, shifts = aligned_errors(late, real)
+    assert shifts.tolist() == [3, 3] and np.allclose(errors, 0.0, atol=1e-9)
+    far = np.stack([30 * np.sin(2 * np.pi * (phase + 0.08))])
+    errors, shifts = aligned_errors(far, real[:1])
+    assert shifts.tolist() == [-5] and errors[0] > 0.02

@@ -31,6 +31,7 @@ from shared.config import Config
 from shared.gaitdata import joint_present
 from shared.gaitdata.seen import seen_mask, seen_summary, split, trained_persons
 from shared.gaitdata.shift import DomainShift
+from shared.gaitdata.table import person_groups
 from shared.keys import JointName
 
 RATE_HZ = 100.0
@@ -81,6 +82,31 @@ def stream_rows(models: PhaseModelSet, cfg: Config, df: pd.DataFrame, joints: tu
     return out
 
 
+SPEED_BANDS = (0.0, 0.5, 0.8, 1.1, 1.4, 3.0)
+BIAS = ("bias_pct", "bias_sd_pct", "rmse_debiased_pct")
+# Every figure a subset of the cycles reports (the robustness shifts, seen / unseen).
+HEADLINE = ("n", "cycles", "rmse_pct", "max_abs_pct", "valid_share", *BIAS)
+
+
+def cycle_means(results: list[dict[str, np.ndarray]]) -> np.ndarray:
+    """Each cycle's mean signed error (cycles; + = the estimate ahead), NaN where nothing was valid."""
+    return np.array([np.nanmean(r["error"]) if np.isfinite(r["error"]).any() else np.nan for r in results])
+
+
+def bias_figures(results: list[dict[str, np.ndarray]]) -> dict[str, float | None]:
+    """The error told apart (issue 37): a lead or lag (`bias_pct`: the mean signed error; `bias_sd_pct`:
+    the spread of the per-cycle means) and what remains once each cycle's own mean is removed
+    (`rmse_debiased_pct`), all in % of the cycle."""
+    means = cycle_means(results)
+    ok = np.isfinite(means)
+    if not ok.any():
+        return {"bias_pct": None, "bias_sd_pct": None, "rmse_debiased_pct": None}
+    errors = np.concatenate([r["error"] for r in results])
+    rest = np.concatenate([r["error"] - m for r, m in zip(results, means, strict=True) if np.isfinite(m)])
+    return {"bias_pct": float(100 * np.nanmean(errors)), "bias_sd_pct": float(100 * np.std(means[ok])),
+            "rmse_debiased_pct": float(100 * np.sqrt(np.nanmean(rest**2)))}
+
+
 def summarize(results: list[dict[str, np.ndarray]], df: pd.DataFrame | None = None,
               rows: np.ndarray | None = None) -> dict[str, Any]:
     errors = np.concatenate([r["error"] for r in results])
@@ -93,19 +119,30 @@ def summarize(results: list[dict[str, np.ndarray]], df: pd.DataFrame | None = No
         "max_abs_pct": float(100 * np.max(np.abs(errors[valid]))) if valid.any() else None,
         "p95_abs_pct": float(100 * np.percentile(np.abs(errors[valid]), 95)) if valid.any() else None,
         "valid_share": float(valid.mean()),
+        **bias_figures(results),
         "latency_us_p50": float(np.percentile(latency_us, 50)),
         "latency_us_p99": float(np.percentile(latency_us, 99)),
     }
     if df is not None and rows is not None:
+        sub = df.iloc[rows]
         per_cycle = np.array([np.sqrt(np.nanmean(r["error"] ** 2)) if np.isfinite(r["error"]).any() else np.nan
                               for r in results])
-        speeds = df["speed_m_s"].to_numpy(dtype=float)[rows]
-        bins = [0.0, 0.5, 0.8, 1.1, 1.4, 3.0]
-        summary["rmse_pct_by_speed"] = {
-            f"{lo:.1f}-{hi:.1f}": float(100 * np.sqrt(np.nanmean(per_cycle[(speeds >= lo) & (speeds < hi)] ** 2)))
-            for lo, hi in itertools.pairwise(bins) if ((speeds >= lo) & (speeds < hi)).any()
-        }
+        speeds = sub["speed_m_s"].to_numpy(dtype=float)
+        bands = {f"{lo:.1f}-{hi:.1f}": (speeds >= lo) & (speeds < hi) for lo, hi in itertools.pairwise(SPEED_BANDS)}
+        bands = {band: mask for band, mask in bands.items() if mask.any()}
+        summary["rmse_pct_by_speed"] = {band: float(100 * np.sqrt(np.nanmean(per_cycle[mask] ** 2)))
+                                        for band, mask in bands.items()}
+        summary["bias_by_speed"] = {band: bias_figures([r for r, m in zip(results, mask, strict=True) if m])
+                                    for band, mask in bands.items()}
+        summary["bias_pct_by_person"] = per_person_bias(results, person_groups(sub))
     return summary
+
+
+def per_person_bias(results: list[dict[str, np.ndarray]], persons: np.ndarray) -> dict[str, float]:
+    """Each person's mean signed error (% of the cycle) over their cycles."""
+    means = cycle_means(results)
+    return {person: float(100 * np.nanmean(means[persons == person]))
+            for person in sorted(set(persons)) if np.isfinite(means[persons == person]).any()}
 
 
 def baseline_errors(baseline: Any, results: list[dict[str, np.ndarray]],
@@ -133,7 +170,7 @@ def seen_parts(results: list[dict[str, np.ndarray]], seen: np.ndarray | None) ->
     out = {}
     for part, mask in split(seen).items():
         s = summarize([r for r, m in zip(results, mask, strict=True) if m])
-        out[part] = {k: s[k] for k in ("n", "cycles", "rmse_pct", "max_abs_pct", "valid_share")}
+        out[part] = {k: s[k] for k in HEADLINE}
     return out
 
 
@@ -149,8 +186,7 @@ def robustness(df: pd.DataFrame, model_dir: Path, cfg: Config, shifts: list[Doma
                 continue
             s = summarize(stream_rows(models, cfg, shifted, joints, rows, shift.period_scale, shift.name,
                                       shift.noise_deg))
-            entry["+".join(joints)] = {k: s[k] for k in ("cycles", "rmse_pct", "max_abs_pct", "valid_share",
-                                                         "latency_us_p99")}
+            entry["+".join(joints)] = {k: s[k] for k in (*HEADLINE[1:], "latency_us_p99")}
         out[shift.name] = entry
     return out
 
@@ -190,6 +226,7 @@ def evaluate(df: pd.DataFrame, model_dir: Path, cfg: Config, plots_dir: Path | N
     head_name = next(iter(out["by_inputs"]))
     head = out["by_inputs"][head_name]
     out.update({"n": head["n"], "rmse_pct": head["rmse_pct"], "max_abs_pct": head["max_abs_pct"],
+                **{k: head[k] for k in ("bias_pct", "bias_sd_pct", "rmse_debiased_pct")},
                 "inputs": head_name.split("+"), "latency_us_p99": head["latency_us_p99"],
                 "baseline_gpr": head.get("baseline_gpr"),
                 "leave_subjects_out": header.get("meta", {}).get("cross_validation")})

@@ -18,6 +18,7 @@ def plot_streams(streams: Streams, out_dir: Path, title: str = "") -> list[Path]
     out_dir.mkdir(parents=True, exist_ok=True)
     return [_examples(streams, out_dir / "phase_vs_truth.png", title),
             _by_phase(streams, out_dir / "phase_error_by_phase.png", title),
+            _signed_by_phase(streams, out_dir / "phase_signed_error_by_phase.png", title),
             _by_speed(streams, out_dir / "phase_error_by_speed.png", title)]
 
 
@@ -55,6 +56,34 @@ def _by_phase(streams: Streams, path: Path, title: str) -> Path:
     ax.set(xlabel="true phase (%)", ylabel="circular RMSE (% of cycle)", title=f"error by phase {title}")
     ax.legend()
     ax.grid(alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+def _signed_by_phase(streams: Streams, path: Path, title: str) -> Path:
+    """Mean signed error over the true phase, per joint set and dataset: a lead (+) or lag (-) shows as
+    a level, a timing error of one part of the cycle as a bump (issue 37)."""
+    fig, axes = plt.subplots(1, len(streams), figsize=(6 * len(streams), 4), squeeze=False, sharey=True)
+    edges = np.linspace(0, 1, 21)
+    centres = 100 * (edges[:-1] + edges[1:]) / 2
+    for ax, (name, (results, sub)) in zip(axes[0], streams.items(), strict=True):
+        datasets = sub["dataset"].astype(str).to_numpy()
+        for dataset in sorted(set(datasets)):
+            mine = [r for r, d in zip(results, datasets, strict=True) if d == dataset]
+            truth = np.concatenate([r["truth"] for r in mine])
+            err = np.concatenate([r["error"] for r in mine])
+            idx = np.clip(np.digitize(truth, edges) - 1, 0, len(edges) - 2)
+            mean = [100 * np.nanmean(err[idx == b]) if np.isfinite(err[idx == b]).any() else np.nan
+                    for b in range(len(edges) - 1)]
+            ax.plot(centres, mean, "o-", ms=3, label=f"{dataset} ({len(mine)} cycles)")
+        ax.axhline(0.0, color="k", lw=0.8)
+        ax.set(xlabel="true phase (%)", title=name)
+        ax.legend(fontsize=7)
+        ax.grid(alpha=0.3)
+    axes[0, 0].set_ylabel("mean signed error (% of cycle, + = ahead)")
+    fig.suptitle(f"signed phase error by phase {title}")
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)

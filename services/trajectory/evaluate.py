@@ -47,6 +47,26 @@ def summary(errors: np.ndarray) -> dict[str, Any]:
             "rel_rmse_p95": float(np.percentile(errors, 95)), "rel_rmse_max": float(errors.max())}
 
 
+MAX_ALIGN_PCT = 5  # the largest circular time shift `rel_rmse_mean_aligned` tries, in % of the cycle
+
+
+def aligned_errors(predicted: np.ndarray, real: np.ndarray, max_shift: int = MAX_ALIGN_PCT,
+                   ) -> tuple[np.ndarray, np.ndarray]:
+    """Per row, the relative RMSE after the best circular time shift of the prediction within
+    ±`max_shift` samples (1 sample = 1 % of the cycle; + = the prediction was late), and that shift:
+    timing told apart from shape (issue 37). Curves have 101 samples, the last = the first."""
+    if len(real) == 0:
+        return np.empty(0), np.empty(0, dtype=int)
+    shifts = np.arange(-max_shift, max_shift + 1)
+    errors = np.stack([relative_rmse_rows(_closed(np.roll(predicted[:, :-1], -k, axis=1)), real) for k in shifts])
+    best = np.argmin(errors, axis=0)
+    return errors[best, np.arange(len(real))], shifts[best]
+
+
+def _closed(curves: np.ndarray) -> np.ndarray:
+    return np.hstack([curves, curves[:, :1]])
+
+
 def _curves(keypoints: np.ndarray) -> np.ndarray:
     return reconstruct(keypoints) if len(keypoints) else np.empty((0, 101))
 
@@ -88,6 +108,7 @@ def score_joint(model: TrajectoryModel, joint: JointName, c: Cycles, period_scal
         filtered.append(res.keypoints)
     predicted = _curves(np.asarray(filtered))
     err = relative_rmse_rows(predicted, real) if len(idx) else np.empty(0)
+    aligned, shift = aligned_errors(predicted, real)
     lim = model.safety.limits[joint]
     reachable = np.clip(real, lim.position_min + MARGIN, lim.position_max - MARGIN)  # what the limits allow
     try:
@@ -96,7 +117,7 @@ def score_joint(model: TrajectoryModel, joint: JointName, c: Cycles, period_scal
         raw_err = np.full(len(idx), np.nan)
     pop = np.stack([model.joints[joint].population.curve(v) for v in speed]) if len(idx) else np.empty((0, 101))
     return {
-        "errors": err, "raw_errors": raw_err,
+        "errors": err, "raw_errors": raw_err, "aligned_errors": aligned, "aligned_shift": shift,
         "within_limits_errors": relative_rmse_rows(predicted, reachable) if len(idx) else np.empty(0),
         "population_errors": relative_rmse_rows(pop, real) if len(idx) else np.empty(0),
         "linear_errors": relative_rmse_rows(_linear_curves(model, joint, X), real) if len(idx) else np.empty(0),
@@ -107,9 +128,24 @@ def score_joint(model: TrajectoryModel, joint: JointName, c: Cycles, period_scal
     }
 
 
+def timing_figures(scores: dict[str, Any]) -> dict[str, Any]:
+    """Shape without timing (`rel_rmse_mean_aligned`, the shift's distribution) and the safety
+    filter's share of repairs and fallbacks."""
+    n = len(scores["errors"])
+    if n == 0:
+        return {}
+    shift = scores["aligned_shift"]
+    return {"rel_rmse_mean_aligned": float(np.mean(scores["aligned_errors"])),
+            "aligned_shift_pct": {"mean": float(np.mean(shift)), "sd": float(np.std(shift)),
+                                  "p5": float(np.percentile(shift, 5)), "p95": float(np.percentile(shift, 95)),
+                                  "at_bound": float(np.mean(np.abs(shift) == MAX_ALIGN_PCT))},
+            "repaired_share": scores["repaired"] / n, "fallbacks_share": scores["fallbacks"] / n}
+
+
 def joint_report(scores: dict[str, Any]) -> dict[str, Any]:
     out = summary(scores["errors"])
     out.update(unsafe=int(scores["unsafe"]), fallbacks=int(scores["fallbacks"]), repaired=int(scores["repaired"]))
+    out.update(timing_figures(scores))
     if out["n"]:
         out["rel_rmse_mean_within_limits"] = float(np.mean(scores["within_limits_errors"]))
     out["raw_network"] = summary(scores["raw_errors"][np.isfinite(scores["raw_errors"])])
@@ -140,6 +176,7 @@ def robustness(df: pd.DataFrame, model_dir: Path, cfg: Config, shifts: list[Doma
             n = len(scores["errors"])
             entry[joint] = {"n": n, "rel_rmse_mean": float(np.mean(scores["errors"])),
                             "rel_rmse_mean_within_limits": float(np.mean(scores["within_limits_errors"])),
+                            "rel_rmse_mean_aligned": float(np.mean(scores["aligned_errors"])),
                             "fallbacks_share": scores["fallbacks"] / n, "repaired_share": scores["repaired"] / n,
                             "unsafe": int(scores["unsafe"]), "dropped_keypoints": c.counts["dropped_keypoints"],
                             "first_cycle": {"rel_rmse_mean": float(np.mean(first["errors"])),
