@@ -315,3 +315,30 @@ def test_a_lead_is_told_apart_from_the_rest_of_the_error():
     spread = summarize([_cycle(truth, 0.01 + noise - noise.mean()), _cycle(truth, 0.03 + noise - noise.mean())])
     assert spread["bias_pct"] == pytest.approx(2.0) and spread["bias_sd_pct"] == pytest.approx(1.0)
     assert spread["rmse_debiased_pct"] == pytest.approx(100 * np.std(noise), rel=1e-6)
+
+
+def test_the_online_ema_is_the_continuous_one_the_networks_were_trained_on():
+    """Issue 37: the history features are trained as continuous EMAs of the cycle; the online update
+    must match them, not lead by half a sample (the usual `y += a (x - y)` does: 0.45 % of a 1.1 s
+    cycle at 100 Hz)."""
+    from services.phase.estimator import ema_step
+    from services.phase.playback import ema_of_cycle
+
+    period, tau_cycles, rate = 1.1, 0.08, 100.0
+    n = round(period * rate)
+    t = np.arange(5 * n) / rate
+    x = 20 * np.sin(2 * np.pi * t / period) + 5 * np.sin(4 * np.pi * t / period)
+    decay, gain, slope = ema_step(1.0 / (rate * tau_cycles * period))
+    y = np.empty_like(x)
+    y[0] = x[0]
+    for i in range(1, len(x)):
+        y[i] = decay * y[i - 1] + gain * x[i] - slope * (x[i] - x[i - 1])
+    grid = np.linspace(0.0, 1.0, 101)
+    curve = 20 * np.sin(2 * np.pi * grid) + 5 * np.sin(4 * np.pi * grid)
+    exact = np.interp(np.mod(t[-n:] / period, 1.0), grid, ema_of_cycle(curve, tau_cycles))
+    assert np.max(np.abs(y[-n:] - exact)) < 0.05  # degrees, of a 25 deg signal (the grid's interpolation)
+    held = np.empty_like(x)  # the sample-and-hold update: half a sample ahead
+    held[0] = x[0]
+    for i in range(1, len(x)):
+        held[i] = held[i - 1] + (1 - decay) * (x[i] - held[i - 1])
+    assert np.max(np.abs(held[-n:] - exact)) > 0.4

@@ -98,6 +98,19 @@ class RunningMean:
         return self._sum / self._span if self._span >= FULL_WINDOW * window_s else None
 
 
+def ema_step(h: float) -> tuple[float, float, float]:
+    """One step of an exponential moving average (time constant tau) over a step of h = dt / tau, exact
+    for an input that moves linearly between its samples: y = decay·y + gain·x − slope·(x − x_prev).
+    The networks were trained on the continuous EMA of the cycle (`playback.ema_of_cycle`); the usual
+    update `y += (1 − e^−h)(x − y)` holds each sample over the step before it, which leads that by
+    half a sample (0.45 % of a 1.1 s cycle at 100 Hz) and made the estimate lead (issue 37)."""
+    if h <= 0.0:
+        return 1.0, 0.0, 0.0
+    decay = math.exp(-h)
+    gain = 1.0 - decay
+    return decay, gain, gain / h - decay
+
+
 class StreamingPhaseEstimator:
     def __init__(self, models: PhaseModelSet, cfg: Config, params: FilterParams | None = None) -> None:
         self.models = models
@@ -255,15 +268,16 @@ class StreamingPhaseEstimator:
 
     def _update_history(self, fresh: dict[str, tuple[float, float]], dt: float, period: float,
                         taus: tuple[float, ...]) -> None:
-        alphas = [1.0 - math.exp(-dt / (tau * period)) for tau in taus]
+        steps = [ema_step(dt / (tau * period)) for tau in taus]
         for joint, (pos, _vel) in fresh.items():
             self._means.setdefault(joint, RunningMean()).add(pos, dt, period)
-            ema = self._ema.get(joint)
-            if ema is None or len(ema) != len(taus):
+            ema, previous = self._ema.get(joint), self._previous.get(joint)
+            self._previous[joint] = pos
+            if ema is None or len(ema) != len(taus) or previous is None:
                 self._ema[joint] = [pos] * len(taus)
                 continue
-            for k, a in enumerate(alphas):
-                ema[k] += a * (pos - ema[k])
+            for k, (decay, gain, slope) in enumerate(steps):
+                ema[k] = decay * ema[k] + gain * pos - slope * (pos - previous)
 
     def _heel_strikes(self, old: float, new: float, t0_s: float, dt: float) -> None:
         if math.floor(new) <= math.floor(old):
@@ -291,6 +305,7 @@ class StreamingPhaseEstimator:
         self._last_wrap_s: float | None = None
         self._moving_since_s: float | None = None  # start of the current spell of motion
         self._ema: dict[str, list[float]] = {}
+        self._previous: dict[str, float] = {}  # each joint's angle at the step before
         self._means: dict[str, RunningMean] = {}
         self._warm_s = 0.0
 
