@@ -50,6 +50,12 @@ BATCH = 512  # messages the writer takes from the queue at once
 HISTORY_TIMEOUT_S = 2.0  # per key, for the publishers' caches to answer
 HISTORY_PAGE = 500  # samples per query to one cache (fits Zenoh's queue: docs/recording.md)
 MAX_RECOVERIES = 1000  # gaps waiting to be fetched again; more are left as gaps (reported)
+# Once told to stop, the longest the recorder waits for the last words still in transit: well inside
+# the supervisor's STOP_TIMEOUT_S (5 s), which also covers finishing the file.
+DRAIN_MAX_S = 2.0
+DRAIN_POLL_S = 0.05
+HEALTH_PREFIX = keys.health("")
+STOPPING = b'"state":"stopping"'  # a Node's final health (shared/node.py: close)
 TRIM_BACKLOG_BYTES = 4 * 1024 * 1024  # a drained backlog above this hands its freed memory back (see _run)
 
 
@@ -162,6 +168,9 @@ class Recorder:
         self._next_report = 0.0
         self._next_retry = 0.0
         self._last_flush = time.monotonic()
+        self._heard: set[str] = set()  # processes whose health reached the recorder
+        self._finished: set[str] = set()  # those whose final health (state "stopping") did
+        self.unheard_last_words: list[str] = []
 
     # -- Zenoh thread: keep it tiny ------------------------------------------------------------
     def on_sample(self, sample: Any) -> None:
@@ -170,6 +179,11 @@ class Recorder:
         # Copied here, before the callback returns: the recorder owns what it writes, and holds
         # none of Zenoh's receive buffers while the writer is behind.
         key, payload = str(sample.key_expr), sample.payload.to_bytes()
+        if key.startswith(HEALTH_PREFIX):
+            name = key[len(HEALTH_PREFIX):]
+            self._heard.add(name)
+            if STOPPING in payload:
+                self._finished.add(name)
         with self._hold_lock:  # also taken by the threads that fetch from the caches
             if key in self._holding:  # start-up: this key's history is still being fetched
                 self._held[key].append((time.time_ns(), key, payload))
@@ -248,6 +262,29 @@ class Recorder:
         if not self._queue.offer(log_time_ns, key, payload):
             self.node.count("drops")
 
+    def drain(self) -> None:
+        """Before the file is finished: what the processes that stopped before the recorder said last
+        (their final health, each Node's last words) may still be in transit on a loaded machine. A
+        recorder 1.3 s behind lost the last second of a loop that way: the trajectory's holds and every
+        final counter (issue 38). Wait, at most DRAIN_MAX_S, until every process heard from that has
+        left the bus (liveliness) has said them; the processes still running (the router, the
+        supervisor) are not waited for. Those never heard are named in the recording."""
+        deadline = time.monotonic() + DRAIN_MAX_S
+        pending: set[str] = set()
+        while time.monotonic() < deadline:
+            try:
+                alive = self.node.alive(timeout_s=DRAIN_POLL_S * 10)
+            except zenoh.ZError:
+                break  # the router is gone: nothing more will arrive
+            pending = self._heard - self._finished - alive - {self.node.name}
+            if not pending:
+                return
+            time.sleep(DRAIN_POLL_S)
+        self.unheard_last_words = sorted(pending)
+        if pending:
+            self.node.log.warning("stopped without the last words of", processes=",".join(sorted(pending)),
+                                  waited_s=DRAIN_MAX_S)
+
     def stop(self) -> None:
         """Stop accepting, write what is queued, finish the file (summary + footer)."""
         self._accepting = False
@@ -255,6 +292,9 @@ class Recorder:
         self._thread.join()
         try:
             self._note_losses()
+            if self.unheard_last_words and self.writer.is_open:
+                self.writer.add_metadata("record_unheard", {"processes": ",".join(self.unheard_last_words),
+                                                            "waited_s": str(DRAIN_MAX_S)})
             self.writer.flush()
             self.writer.close()
         except OSError as exc:
@@ -496,6 +536,7 @@ def run(cfg: Config, out_path: str | Path, duration_s: float | None = None) -> i
         node.install_signal_handlers()
         recorder.start()
         node.run_until_stopped(duration_s)
+        recorder.drain()
         recorder.stop()
         incomplete = node.counters["drops"] or recorder.lost
     return 1 if incomplete else 0

@@ -325,6 +325,11 @@ class Node:
         self.count(f"rx:{key}")
         return msg
 
+    def alive(self, timeout_s: float = 1.0) -> set[str]:
+        """The names of the processes whose liveliness token the router holds now."""
+        return {str(r.ok.key_expr).rsplit("/", 1)[-1]
+                for r in self.session.liveliness().get(keys.ALL_ALIVE, timeout=timeout_s) if r.ok}
+
     def latest(self, key: str, cls: type[Message] | None = None, timeout_s: float = 1.0) -> list[tuple[str, Message]]:
         """The router's newest message of each latched key matching `key` (keys.LATCHED), for a
         process that starts after it was published; [] when there is none or no answer in time."""

@@ -109,6 +109,39 @@ def test_recorded_run_matches_publisher_counters_and_every_message_its_schema(ro
     assert final["malformed"] == counts[keys.PILOT_COMMAND] > 0
 
 
+def test_a_recorder_behind_when_told_to_stop_still_records_the_last_words(router, overrides, tmp_path):
+    """Issue 38: a recorder 1.3 s behind on a loaded machine, stopped by `exo up` after the other
+    processes, finished its file before their last messages (the holds, every final health) reached
+    it. Here it is frozen (SIGSTOP) while a publisher sends its last second and stops, then resumed
+    and told to stop at once: it waits for the publisher's final health, and every message is there."""
+    out = tmp_path / "late.mcap"
+    alive = Alive(router)
+    rec = start_recorder(overrides, out)
+    try:
+        assert alive.wait("recorder")
+        pub = start_publisher(overrides["zenoh.connect"][0], "pubL", 1.5)
+        assert wait_for(lambda: "pubL" in alive.names, 20)
+        time.sleep(0.5)
+        rec.send_signal(signal.SIGSTOP)  # behind from here on
+        assert pub.wait(30) == 0
+        assert wait_for(lambda: "pubL" not in alive.names, 20)
+        rec.send_signal(signal.SIGCONT)
+        rec.send_signal(signal.SIGTERM)
+        _, err = rec.communicate(timeout=60)
+    finally:
+        if rec.poll() is None:
+            rec.send_signal(signal.SIGCONT)
+            rec.kill()
+            rec.communicate()
+    assert rec.returncode == 0, err[-3000:]
+    final = last_health([out], "pubL")
+    assert final.get("state") == "stopping", "the publisher's last words were not recorded"
+    sent = expected_counts(final)
+    counts = counts_by_key([out])
+    assert {k: counts[k] for k in sent} == sent
+    assert "without the last words" not in err
+
+
 def test_sigkill_leaves_a_readable_file_and_recover_salvages_it(router, overrides, tmp_path):
     out = tmp_path / "crash.mcap"
     alive = Alive(router)

@@ -84,8 +84,7 @@ def run(args: argparse.Namespace) -> int:
         if not args.live:
             prefix = keys.REPLAY_PREFIX + "/"
         else:
-            alive = {str(r.ok.key_expr).rsplit("/", 1)[-1]
-                     for r in node.session.liveliness().get(keys.ALL_ALIVE, timeout=1.0) if r.ok}
+            alive = node.alive()
             if "bridge" in alive and not (args.allow_control and "sim" in alive):
                 if args.allow_control:
                     print("exo replay: --allow-control refused: a bridge is alive and no simulated PCBs run"

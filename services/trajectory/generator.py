@@ -14,10 +14,11 @@ from typing import Any
 
 import numpy as np
 
+from services.trajectory import spline
 from services.trajectory.anchor import condition, condition_on_mean
 from services.trajectory.net import FEATURES, KeypointNet
 from services.trajectory.population import PopulationMean
-from services.trajectory.safety import FilterResult, SafetyFilter
+from services.trajectory.safety import CONNECT_MAX, CONTINUITY_TOL, FilterResult, SafetyFilter
 from shared.artifact import ModelLoadError, load_artifact, save_artifact
 from shared.config import Config, JointLimits
 from shared.keys import JOINTS, JointName
@@ -98,8 +99,26 @@ def anchor_keypoints(keypoints: np.ndarray, X: np.ndarray, jm: JointModel,
     if offset is not None and jm.history_noise is not None and jm.anchor_cov is not None:
         expected = jm.population.mean_angle(X[:, SPEED]) + offset
         keypoints, cov = condition_on_mean(keypoints, expected, cov, jm.history_noise, jm.domain_offset_var)
-    phase, angle = X[:, ANCHOR_PHASE], X[:, ANCHOR_ANGLE]
-    return condition(keypoints, np.mod(phase, 1.0), angle, cov, jm.anchor_gain, jm.anchor_noise)
+    phase, angle = np.mod(X[:, ANCHOR_PHASE], 1.0), X[:, ANCHOR_ANGLE]
+    return connect(condition(keypoints, phase, angle, cov, jm.anchor_gain, jm.anchor_noise), phase, angle, cov)
+
+
+def connect(keypoints: np.ndarray, phase: np.ndarray, angle: np.ndarray, cov: np.ndarray) -> np.ndarray:
+    """Continuity, the generator's own last step: a cycle still more than CONTINUITY_TOL from the
+    current position (`anchor_gain` < 1 conditions on it only in part: the knee's 0 leaves its curve's
+    shape alone) is moved onto it along Σ, as far as CONNECT_MAX (beyond it the safety filter falls
+    back to the population mean). Within the tolerance the service blends. Before issue 37 the safety
+    filter did this step and counted it a repair: 64-90 % of knee updates were "repaired" on the
+    tables it was trained on, for a curve no rule had found unsafe."""
+    if len(keypoints) == 0:
+        return keypoints
+    rows = spline.basis(keypoints[:, :, 0], keypoints[:, :, 1], phase[:, None])[:, 0]
+    residual = np.abs(angle - np.einsum("nk,nk->n", rows, keypoints[:, :, 1]))
+    off = np.isfinite(residual) & (residual > CONTINUITY_TOL) & (residual <= CONNECT_MAX)
+    if off.any():
+        keypoints = keypoints.copy()
+        keypoints[off] = condition(keypoints[off], phase[off], angle[off], cov[off] if cov.ndim == 3 else cov)
+    return keypoints
 
 
 class TrajectoryModel:
