@@ -73,7 +73,12 @@ def test_pilot_show_reports_what_the_running_loop_was_given_and_the_difference(r
 def test_while_the_estop_is_latched_only_the_release_is_sent(overrides, cfg):
     """Issue 33: the latch is the bridge's `estop` fault as the router remembers it; `exo pilot
     command` and the console refuse every command but the release (and a stop) in one line, exit 1."""
+    from exo.bus_memory import remembered_faults
+    from shared.estop import latched_fault
     from shared.node import Node
+
+    def remembered(session) -> bool:  # what the tools ask the router before a command
+        return latched_fault(remembered_faults(session)) is not None
 
     router = subprocess.Popen(exo_cmd(*set_args(overrides), "router", "--duration", "60"))
     try:
@@ -81,7 +86,7 @@ def test_while_the_estop_is_latched_only_the_release_is_sent(overrides, cfg):
             got = []
             observer.subscribe(keys.PILOT_COMMAND, lambda m, _k: got.append(m.mode))
             bridge.fault("estop", "e-stop (pilot): stop frame broadcast", severity="stop")
-            time.sleep(0.3)
+            assert wait_for(lambda: remembered(observer.session), 10)  # a loaded router took 0.3 s and more
             walk = run_exo(*set_args(overrides), "pilot", "command", "--mode", "walk", "--speed", "0.8", timeout=60)
             assert walk.returncode == 1, walk.stderr[-1000:]
             lines = walk.stderr.strip().splitlines()
@@ -93,7 +98,7 @@ def test_while_the_estop_is_latched_only_the_release_is_sent(overrides, cfg):
             release = run_exo(*set_args(overrides), "pilot", "command", "--mode", "stand", timeout=60)
             assert release.returncode == 0, release.stderr[-1000:]
             bridge.fault("estop", "e-stop released by a stand command", severity="stop", active=False)
-            time.sleep(0.3)
+            assert wait_for(lambda: not remembered(observer.session), 10)
             again = run_exo(*set_args(overrides), "pilot", "command", "--mode", "walk", "--speed", "0.8", timeout=60)
             assert again.returncode == 0, again.stderr[-1000:]
             assert wait_for(lambda: got == ["stand", "walk"], 5), got
