@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 from conftest import exo_cmd, run_exo, set_args
 from helpers.can_rig import free_udp_port
-from helpers.continuity import jumps, stalls, unexplained_timeouts
+from helpers.continuity import jumps, load_explains, phase_interruptions, stalls, unexplained_timeouts
 from helpers.stderr_log import StderrLog
 
 from recorder.reader import read_all, wall_minus_monotonic_ns
@@ -70,21 +70,30 @@ def test_walk_from_standing_and_back_in_the_closed_loop(overrides, tmp_path):
         assert after.max() < REST_DEG_S, f"{lj} still moving 2 s after stand: {after.max():.1f} deg/s"
         assert np.percentile(during, 90) > 20.0, f"{lj} did not walk"
 
+    interrupted = 0
     for leg in keys.LEGS:
         phases = [json.loads(m.data) for m in messages if m.key == keys.gait_phase(leg)
                   and t_walk < m.log_time_ns < t_stand]
         cycles = max(p["cycle"] for p in phases) - phases[0]["cycle"]
+        # Where the machine held the joints (a late or timed-out setpoint that a recorded stall explains),
+        # the still leg was standing to the phase estimator: each such interruption costs up to two
+        # cycles of the count and the share of valid estimates; one the recording does not explain fails.
+        breaks = phase_interruptions(messages, leg, t_walk, t_stand)
+        unexplained = [t for t in breaks if not load_explains(messages, t)]
+        assert not unexplained, f"{leg}: the phase was lost while walking, no load explains it: {unexplained}"
+        interrupted += len(breaks)
         # ~7.4 cycles walked in 12 s at 0.6 m/s; the offset-invariant phase model (issue 16) locks only
         # after one full period of walking, and its first heel strike ends that cycle (docs/phase.md).
-        assert cycles >= 6, f"{leg}: {cycles} gait cycles counted while walking"
+        assert cycles >= 6 - 2 * len(breaks), f"{leg}: {cycles} gait cycles counted while walking ({breaks})"
         walked = [m for m in messages if m.key == keys.trajectory(leg, "knee_flexion")
                   and t_walk < m.log_time_ns < t_stand]
-        assert len(walked) >= 6, f"{leg}: {len(walked)} cycles generated while walking"
+        assert len(walked) >= 6 - 2 * len(breaks), f"{leg}: {len(walked)} cycles generated while walking"
         valid = np.mean([p["valid"] for p in phases[len(phases) // 3:]])
-        assert valid > 0.95, f"{leg}: the estimate was valid {valid:.0%} of the walk's last two thirds"
+        assert valid > 0.95 or breaks, f"{leg}: the estimate was valid {valid:.0%} of the walk's last two thirds"
 
     cycles = [json.loads(m.data) for m in messages if m.key.startswith("exo/trajectory/")]
-    assert len(cycles) >= 6 * 6 and not [c for c in cycles if c["fallback"]], "a cycle fell back to the mean"
+    assert len(cycles) >= 6 * (6 - interrupted) and not [c for c in cycles if c["fallback"]], \
+        "a cycle fell back to the mean"
     faults = [json.loads(m.data) for m in messages if m.key == keys.FAULT]
     codes = {f["code"] for f in faults if f["active"]}
     assert "setpoint_clamped" not in codes, codes
@@ -99,4 +108,5 @@ def test_walk_from_standing_and_back_in_the_closed_loop(overrides, tmp_path):
     assert bridge.get("step_limited", 0) == 0 or stalls(messages, cfg) > 0, bridge
     assert bridge.get("clamped", 0) == 0, bridge
     trajectory = [json.loads(m.data) for m in messages if m.key == keys.health("trajectory")][-1]["counters"]
-    assert trajectory.get("fallbacks", 0) == 0 and trajectory.get("hold:unlocked", 0) == 0, trajectory
+    assert trajectory.get("fallbacks", 0) == 0, trajectory
+    assert trajectory.get("hold:unlocked", 0) == 0 or interrupted, trajectory

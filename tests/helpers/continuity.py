@@ -168,3 +168,34 @@ def unexplained_load_faults(messages: list[Any], before_s: float = 0.25, after_s
         if not any(a < end and b > start for a, b in windows):
             found.append(f)
     return found
+
+
+def phase_interruptions(messages: list[Any], leg: str, t_from_ns: int, t_to_ns: int) -> list[int]:
+    """When (stamp, ns) the leg's phase estimate became invalid again after its first lock, between
+    two times of the recording (log times). A held joint stops; a still leg is standing to the phase
+    estimator, which then locks again only after a period of walking: on a loaded machine one
+    50 ms hold costs a cycle or two of the count."""
+    phases = [json.loads(m.data) for m in messages
+              if m.key == f"exo/gait/{leg}/phase" and t_from_ns < m.log_time_ns < t_to_ns]
+    out, locked, was_valid = [], False, False
+    for p in phases:
+        if p["valid"]:
+            locked = True
+        elif locked and was_valid:
+            out.append(p["stamp_ns"])
+        was_valid = p["valid"]
+    return out
+
+
+def load_explains(messages: list[Any], stamp_ns: int, before_s: float = 1.0) -> bool:
+    """Whether the machine's load explains what happened at `stamp_ns`: within `before_s` before it
+    the bridge raised a LOAD_FAULT (a held or late setpoint) that a process's recorded stall explains."""
+    windows = stall_windows(messages)
+    for m in messages:
+        if m.key != "exo/fault":
+            continue
+        f = json.loads(m.data)
+        near = f["code"] in LOAD_FAULTS and f["active"] and stamp_ns - before_s * 1e9 <= f["stamp_ns"] <= stamp_ns
+        if near and any(a < f["stamp_ns"] + 0.05e9 and b > f["stamp_ns"] - 0.25e9 for a, b in windows):
+            return True
+    return False
