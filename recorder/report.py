@@ -39,7 +39,7 @@ from matplotlib.lines import Line2D
 
 from recorder.reader import ScanResult, SeqCheck, SeqGap, lost_in_recorder, metadata_dict, scan, wall_minus_monotonic_ns
 from shared import keys
-from shared.messages import STATUS_HOLDING
+from shared.messages import SEVERITY_RANK, STATUS_HOLDING
 
 SEVERITY_COLORS = {"info": "tab:blue", "warning": "tab:orange", "hold": "tab:red", "stop": "black"}
 LEG_COLORS = {"left": "tab:blue", "right": "tab:orange"}
@@ -47,7 +47,6 @@ WINDOW_S = 4.0  # zoomed windows: every sample of a few gait cycles
 MAX_FAULT_WINDOWS = 4
 FULL_DETAIL_S = 60.0  # up to this duration the overview draws every sample; longer runs get envelopes
 MAX_GAPS_LISTED = 200
-SEVERITY_RANK = {"info": 0, "warning": 1, "hold": 2, "stop": 3}
 
 EXPLAIN = {
     "drops": "received by the recorder but not queued (its queue was full): lost in the recorder",

@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import functools
 import time
-from typing import Annotated, Any, ClassVar, Literal
+from typing import Annotated, Any, ClassVar, Literal, get_args
 
 import msgspec
 
@@ -157,6 +157,7 @@ class Health(Message):
 
 
 Severity = Literal["info", "warning", "hold", "stop"]
+SEVERITY_RANK: dict[str, int] = {name: rank for rank, name in enumerate(get_args(Severity))}  # stop the highest
 
 
 class Fault(Message):

@@ -15,9 +15,6 @@ import json
 import threading
 import time
 
-SEVERITY_RANK = {"stop": 0, "hold": 1, "warning": 2, "info": 3}
-
-
 # Beyond the exit statuses every command shares (exo/cli.py: EXIT_STATUS); README agrees (a test checks).
 EXIT_STATUS = {1: "a process is missing or in fault, a leg is held against the pilot's mode, or no router is reachable"}
 
@@ -33,7 +30,7 @@ def collect(cfg, window_s: float, asked_ns: int | None = None) -> dict:
     """`asked_ns`: when the operator asked (CLOCK_MONOTONIC), every age is against it; default now."""
     from exo.bus_memory import remembered_faults
     from shared import keys
-    from shared.messages import Health, PayloadError, WalkCommand, decode
+    from shared.messages import SEVERITY_RANK, Health, PayloadError, WalkCommand, decode
     from shared.zenoh_session import TOOL_CONNECT_TIMEOUT_MS, open_session
 
     counts: collections.Counter[str] = collections.Counter()
@@ -78,7 +75,7 @@ def collect(cfg, window_s: float, asked_ns: int | None = None) -> dict:
         session.close()
     rates = {k: round(n / window_s, 1) for k, n in sorted(counts.items())}
     status = {"alive": alive, "rates_hz": rates, "health": health, "command": command,
-              "faults": sorted(faults, key=lambda f: (SEVERITY_RANK.get(f["severity"], 9), f["age_s"])),
+              "faults": sorted(faults, key=lambda f: (-SEVERITY_RANK.get(f["severity"], -1), f["age_s"])),
               "last_fault": faults[-1] if faults else None}
     bridge = health.get("bridge", {}).get("counters", {})
     status["estop_latched"] = bool(bridge.get("estop_latched")) if "bridge" in health else None

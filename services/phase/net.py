@@ -93,6 +93,7 @@ class PhaseModelSet:
         # The thesis GPR per joint set, for evaluation only: stored pickled and unpickled on first use,
         # so the phase service never imports scikit-learn (it would add ~1 s to every (re)start).
         self._baselines = dict(baselines or {})
+        self.combine = True  # sum the (cos, sin) of every sub-model the leg can feed (estimator.py)
 
     def baseline(self, name: str) -> Any | None:
         """The baseline GPR of the joint set `name` ("hip_flexion+..."), or None."""
@@ -110,8 +111,10 @@ class PhaseModelSet:
         return list(self.nets)
 
     def covering(self, available: Collection[str]) -> list[PhaseNet]:
-        """Every sub-model the leg can feed, richest first (their outputs are combined)."""
-        return [net for joints, net in self.nets.items() if all(j in available for j in joints)]
+        """Every sub-model the leg can feed, richest first (their outputs are combined); with
+        `combine` off, only the richest."""
+        found = [net for joints, net in self.nets.items() if all(j in available for j in joints)]
+        return found if self.combine else found[:1]
 
     def select(self, available: Collection[str]) -> PhaseNet | None:
         for joints, net in self.nets.items():

@@ -25,7 +25,7 @@ from sklearn.model_selection import GroupKFold
 from tqdm import tqdm
 
 from services.phase.baseline_gpr import BaselinePhaseGPR
-from services.phase.evaluate import baseline_errors, rows_with, stream_rows, summarize
+from services.phase.evaluate import HEADLINE, baseline_errors, rows_with, stream_rows, summarize
 from services.phase.model import PhaseRegressor, save_model_set
 from services.phase.net import EMA_TAUS, HIP_KNEE, KNEE_ONLY, PhaseModelSet, PhaseNet
 from services.phase.playback import cycle_splines
@@ -78,8 +78,12 @@ def cross_validate(df: pd.DataFrame, cfg: Config, seed: int) -> tuple[dict[str, 
                 continue
             results = stream_rows(model_set, cfg, df, joints, rows)
             name = "+".join(joints)
-            acc = collected.setdefault(name, {"results": [], "rows": [], "baseline": []})
+            acc = collected.setdefault(name, {"results": [], "rows": [], "baseline": [], "richest": []})
             acc["results"] += results
+            if len(model_set.covering(joints)) > 1:  # the estimator combines sub-models: also without
+                model_set.combine = False
+                acc["richest"] += stream_rows(model_set, cfg, df, joints, rows, desc=f"{name} alone")
+                model_set.combine = True
             acc["rows"].append(rows)
             splines = cycle_splines(df.iloc[rows].reset_index(drop=True), joints)
             acc["baseline"].append(baseline_errors(baselines[joints], results, splines))
@@ -96,6 +100,9 @@ def cross_validate(df: pd.DataFrame, cfg: Config, seed: int) -> tuple[dict[str, 
             "max_abs_pct": float(max(x["max_abs_pct"] for x in b)),
             "latency_us_p99": float(np.median([x["latency_us_p99"] for x in b])),
         }
+        if acc["richest"]:
+            alone = summarize(acc["richest"])
+            section["richest_sub_model_only"] = {k: alone[k] for k in HEADLINE}
         summary[name] = section
         streams[name] = (acc["results"], df.iloc[rows].reset_index(drop=True))
     return summary, streams
