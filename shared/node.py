@@ -366,9 +366,12 @@ class Node:
         with self._publishers_lock:
             publishers = list(self._publishers.items())
         rates = {k: p.rate.rate(t) for k, p in publishers if k != keys.health(self.name)}
+        state = extra.pop("state", self.state)
         return {
             "service": self.name,
-            "state": extra.pop("state", self.state),
+            # The final health is always "stopping", whatever the core last said: the recorder waits
+            # for it as the process's last words (recorder.Recorder.drain).
+            "state": "stopping" if self.state == "stopping" else state,
             "uptime_s": (t - self.started_ns) / 1e9,
             "rate_hz": rates,
             "latency_us": dict(self.latency_us),

@@ -65,6 +65,12 @@ def test_up_sim_duration_exits_zero_and_leaves_no_process(overrides, tmp_path):
     assert pids and pids[0][0] == "router"
     time.sleep(0.2)
     assert [p for p in pids if pid_alive(p[1])] == []
+    # The recording ends with every process's last words: each one stopped before the recorder sent
+    # a final health ("stopping") and it is in the file (recorder.Recorder.drain).
+    finals = {json.loads(m.data)["service"] for m in messages
+              if m.key.startswith("exo/health/") and json.loads(m.data)["state"] == "stopping"}
+    stopped_first = {name for name, _pid in pids} - {"router", "recorder"}
+    assert stopped_first <= finals, stopped_first - finals
 
 
 def test_killed_process_is_restarted(overrides):
