@@ -30,18 +30,17 @@ class TracebackFilter:
     its error line (the last exception's `Type: message`)."""
 
     def __init__(self) -> None:
-        self._block: list[str] | None = None  # the traceback being read
-        self._error: str | None = None  # its error line, once seen
+        self._in_traceback = False
+        self._error: str | None = None  # the error line of the traceback being read, once seen
 
     def feed(self, line: str) -> tuple[str | None, str | None]:
         """(a line for the terminal, the error of a traceback that ended before this line)."""
-        if self._block is None:
+        if not self._in_traceback:
             if line.startswith(TRACEBACK_START):
-                self._block, self._error = [line], None
+                self._in_traceback, self._error = True, None
                 return None, None
             return line, None
         if self._continues(line):
-            self._block.append(line)
             return None, None
         error = self.flush()
         passed, _ = self.feed(line)
@@ -61,10 +60,10 @@ class TracebackFilter:
 
     def flush(self) -> str | None:
         """The error of the traceback being read, ending it (no more of it will come)."""
-        if self._block is None:
+        if not self._in_traceback:
             return None
         error = self._error or "a traceback without an error line"
-        self._block, self._error = None, None
+        self._in_traceback, self._error = False, None
         return error
 
 

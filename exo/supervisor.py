@@ -79,20 +79,17 @@ class Supervisor:
         self._alive_lock = threading.Lock()
         self._all_started = False
         self.exit_code = 0
-        self.logs: RunLogs | None = None
+        self.logs = RunLogs(Path(cfg.resolve(cfg.log.dir)), self._on_traceback)
 
     # -- processes -----------------------------------------------------------------------------
     def _spawn(self, m: Managed) -> None:
         cmd = [sys.executable, "-m", "exo", *self.global_argv, *m.spec.argv]
         env = dict(os.environ, PYTHONUNBUFFERED="1", **{SUPERVISED_ENV: str(os.getpid()),
                                                         PROCESS_NAME_ENV: m.spec.name})
-        if self.logs is None:
-            m.proc = subprocess.Popen(cmd, env=env, start_new_session=True)
-        else:
-            m.log = self.logs.of(m.spec.name)
-            m.log.last_error = None
-            with m.log.for_child() as stderr:
-                m.proc = subprocess.Popen(cmd, env=env, start_new_session=True, stderr=stderr)
+        m.log = self.logs.of(m.spec.name)
+        m.log.last_error = None
+        with m.log.for_child() as stderr:
+            m.proc = subprocess.Popen(cmd, env=env, start_new_session=True, stderr=stderr)
         m.started_at = time.monotonic()
         self.log.info("process started", process=m.spec.name, pid=m.proc.pid, argv=" ".join(m.spec.argv))
 
@@ -186,7 +183,7 @@ class Supervisor:
 
     def _last_words(self, m: Managed) -> dict[str, str]:
         """What a process that ended left in its log: its last traceback's error line, and the file."""
-        if self.logs is None or m.log is None:
+        if m.log is None:
             return {}
         self.logs.relay(m.spec.name, ended=True)
         words = {"log": str(m.log.path)}
@@ -254,7 +251,6 @@ class Supervisor:
         signal.signal(signal.SIGINT, self.request_stop)
         signal.signal(signal.SIGTERM, self.request_stop)
         names = ", ".join(m.spec.name for m in self.managed)
-        self.logs = RunLogs(Path(self.cfg.resolve(self.cfg.log.dir)), self._on_traceback)
         log_to_file(self.logs.dir / "supervisor.log")
         self.logs.start()
         self.log.info("starting", processes=names, logs=str(self.logs.dir))

@@ -231,6 +231,12 @@ def freeze_startup_objects() -> None:
     gc.freeze()
 
 
+
+def alive_names(session: Any, timeout_s: float = 1.0) -> set[str]:
+    """The names of the processes whose liveliness token the router of `session` holds now."""
+    return {str(r.ok.key_expr).rsplit("/", 1)[-1]
+            for r in session.liveliness().get(keys.ALL_ALIVE, timeout=timeout_s) if r.ok}
+
 class Node:
     """One exo process on the Zenoh network."""
 
@@ -327,8 +333,7 @@ class Node:
 
     def alive(self, timeout_s: float = 1.0) -> set[str]:
         """The names of the processes whose liveliness token the router holds now."""
-        return {str(r.ok.key_expr).rsplit("/", 1)[-1]
-                for r in self.session.liveliness().get(keys.ALL_ALIVE, timeout=timeout_s) if r.ok}
+        return alive_names(self.session, timeout_s)
 
     def latest(self, key: str, cls: type[Message] | None = None, timeout_s: float = 1.0) -> list[tuple[str, Message]]:
         """The router's newest message of each latched key matching `key` (keys.LATCHED), for a

@@ -31,6 +31,7 @@ def collect(cfg, window_s: float, asked_ns: int | None = None) -> dict:
     from exo.bus_memory import remembered_faults
     from shared import keys
     from shared.messages import SEVERITY_RANK, Health, PayloadError, WalkCommand, decode
+    from shared.node import alive_names
     from shared.zenoh_session import TOOL_CONNECT_TIMEOUT_MS, open_session
 
     counts: collections.Counter[str] = collections.Counter()
@@ -67,8 +68,7 @@ def collect(cfg, window_s: float, asked_ns: int | None = None) -> dict:
                 command = {"mode": c.mode, "speed_m_s": c.speed_m_s, "source": c.source,
                            "age_s": _age_s(c.stamp_ns, as_of_ns)}
         sub = session.declare_subscriber(keys.EVERYTHING, on_sample)
-        alive = sorted(str(r.ok.key_expr).rsplit("/", 1)[-1]
-                       for r in session.liveliness().get(keys.ALL_ALIVE, timeout=1.0) if r.ok)
+        alive = sorted(alive_names(session))
         time.sleep(window_s)
         sub.undeclare()
     finally:

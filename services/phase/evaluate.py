@@ -226,7 +226,7 @@ def evaluate(df: pd.DataFrame, model_dir: Path, cfg: Config, plots_dir: Path | N
     head_name = next(iter(out["by_inputs"]))
     head = out["by_inputs"][head_name]
     out.update({"n": head["n"], "rmse_pct": head["rmse_pct"], "max_abs_pct": head["max_abs_pct"],
-                **{k: head[k] for k in ("bias_pct", "bias_sd_pct", "rmse_debiased_pct")},
+                **{k: head[k] for k in BIAS},
                 "inputs": head_name.split("+"), "latency_us_p99": head["latency_us_p99"],
                 "baseline_gpr": head.get("baseline_gpr"),
                 "leave_subjects_out": header.get("meta", {}).get("cross_validation")})
