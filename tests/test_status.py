@@ -8,8 +8,19 @@ import time
 
 from conftest import exo_cmd, run_exo, set_args, wait_for
 
+from exo.bus_memory import remembered_faults
 from shared import keys
 from shared.node import Node
+
+
+def _memory_listens(node: Node) -> bool:
+    """The router's memory subscribes to faults a moment after the router accepts clients (on a loaded
+    machine, after a client's first put: that fault was never remembered)."""
+    return node.publisher(keys.FAULT).wait_matched(10)
+
+
+def _remembered_active(node: Node) -> list[bool]:
+    return [f.active for f in remembered_faults(node.session)]
 
 
 def test_status_ranks_faults_by_severity_names_the_mode_and_fails_while_processes_are_missing(overrides, cfg):
@@ -21,10 +32,11 @@ def test_status_ranks_faults_by_severity_names_the_mode_and_fails_while_processe
                                                          history=True)
             assert wait_for(lambda: keys.alive("router") in alive, 20)
             command = node.publisher(keys.PILOT_COMMAND)
-            assert command.wait_matched(10)
+            assert command.wait_matched(10) and _memory_listens(node)
             node.fault("estop", "e-stop latched", severity="stop")
             node.fault("test_fault", "injected by the test", severity="hold", leg="left")
             node.fault("setpoint_step_limited", "a later warning", severity="warning")
+            assert wait_for(lambda: len(remembered_faults(node.session)) == 3, 10)
             command.put(mode="walk", speed_m_s=0.4)
             time.sleep(0.3)
             proc = run_exo(*set_args(overrides), "status", "--window", "3", "--json", timeout=60)
@@ -58,15 +70,15 @@ def test_status_names_a_leg_held_against_the_pilots_walk_in_its_first_line(overr
     try:
         with Node("trajectory", cfg) as node:
             command = node.publisher(keys.PILOT_COMMAND)
-            assert command.wait_matched(10)
+            assert command.wait_matched(10) and _memory_listens(node)
             command.put(mode="walk", speed_m_s=0.8)
             node.fault("held_against_mode", "left leg held for 1.0 s while walking: phase estimates stale",
                        severity="hold", leg="left")
-            time.sleep(0.3)
+            assert wait_for(lambda: _remembered_active(node) == [True], 10)
             held = run_exo(*set_args(overrides), "status", "--window", "0.5", timeout=60)
             node.fault("held_against_mode", "left leg no longer held against walk (tracking again)",
                        severity="hold", leg="left", active=False)
-            time.sleep(0.3)
+            assert wait_for(lambda: _remembered_active(node) == [False], 10)
             cleared = run_exo(*set_args(overrides), "status", "--window", "0.5", "--json", timeout=60)
         first = held.stdout.splitlines()[0]
         assert held.returncode == 1 and "left leg held for 1.0 s while walking: phase estimates stale" in first, first
