@@ -14,7 +14,7 @@ import time
 import pytest
 from conftest import SCHREIBER, exo_cmd, needs_data, run_exo, set_args, wait_for
 from helpers.can_rig import free_udp_port
-from helpers.continuity import jumps, stalls
+from helpers.continuity import jumps, load_explains, stalls
 from helpers.stderr_log import StderrLog
 
 from recorder.reader import read_all
@@ -124,12 +124,15 @@ def test_commands_stick_estop_latches_and_nothing_walks_without_a_walk_command(o
     assert final.get("setpoint_streams_ended", 0) >= 6
     # The closed loop (the default) through every hold and release: the trajectory never jumps, the
     # bridge limits a step only where the control process stalled (a loaded machine), no cycle fell
-    # back to the population mean, and the joints really stood still.
+    # back to the population mean but where a stall had held a joint off its gait just before (a CI
+    # run: the bridge held the left knee on stale setpoints, then a cycle anchored 15 deg off the gait
+    # fell back), and the joints really stood still.
     assert not jumps(messages, cfg), jumps(messages, cfg)[:5]
     assert final.get("step_limited", 0) == 0 or stalls(messages, cfg) > 0, final
     assert final.get("clamped", 0) == 0, final
     cycles = [json.loads(m.data) for m in messages if m.key.startswith("exo/trajectory/")]
-    assert cycles and not [c for c in cycles if c["fallback"]], "a cycle fell back to the population mean"
+    fell_back = [c for c in cycles if c["fallback"] and not load_explains(messages, c["stamp_ns"])]
+    assert cycles and not fell_back, ("a cycle fell back to the population mean", fell_back[:2])
     resting = [abs(json.loads(m.data)["velocity_rad_s"]) for m in messages if m.key.endswith("/state")
                and t_walk - 1e9 < m.log_time_ns < t_walk]  # standing by then: the path takes at most 6 s
     assert resting and max(resting) < 0.05, f"joints moved while standing: {max(resting):.3f} rad/s"

@@ -77,6 +77,36 @@ def test_core_steps_on_knee_samples_and_tracks_both_legs(cfg: Config) -> None:
 
 
 @needs_data(SCHREIBER)
+def test_a_stall_of_the_service_keeps_the_lock_a_silent_knee_breaks_it(cfg: Config) -> None:
+    """A full run: the phase service stalled 31 ms, its tick then ran before the waiting samples and
+    broke the track; the leg was held for the relock. The samples' own stamps decide: a backlog with
+    continuous stamps keeps the lock, a knee silent for longer than `stale_after_ms` breaks it."""
+    stall_ns = int(2 * cfg.phase.stale_after_ms * 1e6)
+
+    def run(silent_knee: bool) -> tuple[list[dict], list[dict]]:
+        core = PhaseCore(cfg)
+        msgs, _ = cycle_messages("left", ("knee_flexion",), reps=4)
+        half = len(msgs) * 3 // 4
+        for t_ns, msg, _truth in msgs[:half]:
+            core.handle("k", msg, t_ns)
+        woke_ns = msgs[half - 1][0] + stall_ns
+        ticked = [f for _k, f in core.tick(woke_ns)]
+        after = msgs[half:] if not silent_knee else [m for m in msgs[half:] if m[0] > woke_ns]
+        fields = []
+        for t_ns, msg, _truth in after:  # the backlog first (processed late), then on time
+            [(_, f)] = core.handle("k", msg, max(t_ns, woke_ns))
+            fields.append(f)
+        return ticked, fields
+
+    ticked, backlog = run(silent_knee=False)
+    assert ticked and not ticked[0]["valid"], "the stall is reported: no knee sample for stale_after_ms"
+    on_time = backlog[len(backlog) // 4:]
+    assert all(f["valid"] for f in on_time), "the backlog kept the lock: valid again once caught up"
+    _ticked, resumed = run(silent_knee=True)
+    assert not any(f["valid"] for f in resumed[:len(resumed) // 4]), "a real gap breaks the track: relock"
+
+
+@needs_data(SCHREIBER)
 def test_core_ignores_faulted_and_late_samples(cfg: Config) -> None:
     core = PhaseCore(cfg)
     msgs, _ = cycle_messages("left", ("knee_flexion",), reps=2)

@@ -8,7 +8,8 @@ with the knee sample's `stamp_ns` as `input_stamp_ns` (the causal chain CAN fram
 estimator's clock is the samples' own stamps (jitter of the input thread's wake-up does not
 enter the cadence); a knee sample that reached us later than `stale_after_ms` still steps the filter but is
 published invalid. A joint whose status reports a fault is ignored. `tick` (20 Hz) publishes an
-invalid estimate for a leg whose knee has gone silent, so consumers see the loss, not just silence.
+invalid estimate for a leg whose knee has gone silent, so consumers see the loss, not just silence;
+the samples' own stamps decide whether the track broke (`StreamingPhaseEstimator.silent`).
 """
 
 from __future__ import annotations
@@ -81,7 +82,7 @@ class PhaseCore:
                 if not self.silent[leg]:
                     self._count(f"silent:{leg}")
                 self.silent[leg] = True
-                est = self.estimators[leg].update(t_ns, {})  # no usable input: invalid, track broken
+                est = self.estimators[leg].silent()
                 out.append((self.out_keys[leg], {"leg": leg, "phase": est.phase, "uncertainty": est.uncertainty,
                                                  "valid": False, "cycle": est.cycle,
                                                  "last_cycle_s": est.last_cycle_s}))

@@ -309,6 +309,14 @@ class StreamingPhaseEstimator:
         self._means: dict[str, RunningMean] = {}
         self._warm_s = 0.0
 
+    def silent(self) -> PhaseEstimate:
+        """The current estimate, invalid: no knee sample has come for `stale_after_ms`. The track is
+        not broken here: when this process itself stalled, the samples of the stall wait in its inbox
+        with their own, continuous stamps, and they go on stepping the filter. A real gap breaks it at
+        the next sample (`_step`: more than `stale_after_ms` since the last). Breaking it here lost the
+        lock at every 50 ms stall of the service, and the leg was held for the relock (1-2 cycles)."""
+        return self._publish(False, "stale", self._last.inputs)
+
     def _invalid(self, t_ns: int, reason: str) -> PhaseEstimate:
         if self._t_ns is None or t_ns - self._t_ns > self.stale_ns:
             self._unlock()  # too long without a usable sample: the track is broken
