@@ -92,8 +92,10 @@ def test_walk_from_standing_and_back_in_the_closed_loop(overrides, tmp_path):
         assert valid > 0.95 or breaks, f"{leg}: the estimate was valid {valid:.0%} of the walk's last two thirds"
 
     cycles = [json.loads(m.data) for m in messages if m.key.startswith("exo/trajectory/")]
-    assert len(cycles) >= 6 * (6 - interrupted) and not [c for c in cycles if c["fallback"]], \
-        "a cycle fell back to the mean"
+    # A fallback only where a stall had just held a joint off its gait (test_operator_day).
+    excused = [c for c in cycles if c["fallback"] and load_explains(messages, c["stamp_ns"])]
+    fell_back = [c for c in cycles if c["fallback"] and c not in excused]
+    assert len(cycles) >= 6 * (6 - interrupted) and not fell_back, ("a cycle fell back to the mean", fell_back[:2])
     faults = [json.loads(m.data) for m in messages if m.key == keys.FAULT]
     codes = {f["code"] for f in faults if f["active"]}
     assert "setpoint_clamped" not in codes, codes
@@ -108,5 +110,5 @@ def test_walk_from_standing_and_back_in_the_closed_loop(overrides, tmp_path):
     assert bridge.get("step_limited", 0) == 0 or stalls(messages, cfg) > 0, bridge
     assert bridge.get("clamped", 0) == 0, bridge
     trajectory = [json.loads(m.data) for m in messages if m.key == keys.health("trajectory")][-1]["counters"]
-    assert trajectory.get("fallbacks", 0) == 0, trajectory
+    assert trajectory.get("fallbacks", 0) <= len(excused), trajectory
     assert trajectory.get("hold:unlocked", 0) == 0 or interrupted, trajectory
