@@ -23,6 +23,7 @@ import numpy as np
 from bridge_can import protocol
 from bridge_can.protocol import FrameError, FrameKind
 from shared.config import Config
+from shared.errors import ExoError
 from shared.keys import ALL_JOINTS
 from shared.messages import RawCanFrame
 from shared.pilot_state import CALIBRATION_JOINTS
@@ -34,7 +35,7 @@ MIN_SAMPLES = 50  # ... holding at least this many samples of every joint
 MAX_SPREAD_DEG = 2.0  # a joint that drifts more than this within the span is not standing still
 
 
-class CalibrationError(ValueError):
+class CalibrationError(ExoError, ValueError):
     """A refused calibration: one line, what and why."""
 
 

@@ -18,6 +18,7 @@ import can
 import cantools
 
 from shared.config import JointLimits
+from shared.errors import ExoError
 from shared.messages import RawCanFrame
 
 DBC_FILE = "exo_joints.dbc"
@@ -46,7 +47,7 @@ _ENUM_SIGNALS = {
 }
 
 
-class FrameError(ValueError):
+class FrameError(ExoError, ValueError):
     """A frame that is not a valid frame of this protocol; `reason` names the check that failed."""
 
     def __init__(self, reason: str, detail: str = "") -> None:
@@ -54,7 +55,7 @@ class FrameError(ValueError):
         self.reason = reason
 
 
-class UnsafeSetpointError(ValueError):
+class UnsafeSetpointError(ExoError, ValueError):
     """Raised by the last line of defence: a setpoint outside the joint's limits is never encoded."""
 
 

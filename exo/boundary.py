@@ -17,6 +17,8 @@ from collections.abc import Iterable, Sequence
 from pathlib import Path
 from typing import Literal
 
+from shared.errors import ExoError
+
 Kind = Literal["parquet", "mcap", "artifact", "any"]
 PARQUET_MAGIC = b"PAR1"
 MCAP_MAGIC = b"\x89MCAP0\r\n"
@@ -24,7 +26,7 @@ ARTIFACT_MAGIC = b"EXO-HLC-ARTIFACT\n"
 KIND_NAMES = {"parquet": "a Parquet table", "mcap": "an MCAP recording", "artifact": "an exo-hlc model artifact"}
 
 
-class UserError(Exception):
+class UserError(ExoError):
     """A bad path, file or value given by the user: one line `<what> (<where>)`, exit 2."""
 
     def __init__(self, what: str, where: str | os.PathLike[str] | None = None) -> None:

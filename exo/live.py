@@ -30,6 +30,7 @@ from typing import Any
 from exo.commands.pilot import estop_refusal
 from shared import keys
 from shared.config import Config
+from shared.errors import ExoError
 from shared.messages import PilotProfile, WalkCommand, json_schema, message_type
 from shared.node import Node
 
@@ -40,7 +41,7 @@ UNTYPED_SCHEMA = {"$schema": "https://json-schema.org/draft/2020-12/schema", "ty
                   "description": "payload outside the message contract, stored verbatim"}
 
 
-class ConsoleInputError(ValueError):
+class ConsoleInputError(ExoError, ValueError):
     """A console message that must not reach the bus; the text goes back to the client."""
 
 

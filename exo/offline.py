@@ -51,6 +51,7 @@ from recorder.recorder import model_versions
 from recorder.writer import RecordingWriter
 from shared import keys, processes
 from shared.config import Config
+from shared.errors import ExoError
 from shared.keys import matches
 from shared.messages import GaitPhase, Health, JointState, Message, PayloadError, decode, encode, message_type
 from shared.pilot_state import PilotStateError, validate_profile
@@ -63,7 +64,7 @@ _DEFERRED, _TICK, _INPUT = 0, 1, 2
 NO_PILOT_STATE = "/nonexistent/exo-offline/pilot.toml"
 
 
-class OfflineError(RuntimeError):
+class OfflineError(ExoError, RuntimeError):
     pass
 
 

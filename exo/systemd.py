@@ -32,6 +32,7 @@ from pathlib import Path
 
 from shared import processes, scheduling
 from shared.config import PROJECT_ROOT, Config, dump_toml_value, load_config
+from shared.errors import ExoError
 from shared.processes import ProcessEntry
 
 TEMPLATES = PROJECT_ROOT / "deploy" / "systemd"
@@ -41,7 +42,7 @@ TORCH = "torch==2.13.0"
 MANIFEST_VERSION = 1
 
 
-class InstallError(RuntimeError):
+class InstallError(ExoError, RuntimeError):
     pass
 
 

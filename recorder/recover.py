@@ -10,6 +10,7 @@ from pathlib import Path
 from mcap.writer import CompressionType, Writer
 
 from recorder.reader import ScanResult, scan
+from shared.errors import ExoError
 
 
 @dataclass
@@ -29,7 +30,7 @@ class RecoverSummary:
                 f"{self.metadata} metadata, {self.attachments} attachments -> {self.output}")
 
 
-class NothingToRecoverError(ValueError):
+class NothingToRecoverError(ExoError, ValueError):
     """The source holds no complete message: there is nothing to salvage."""
 
 

@@ -17,10 +17,12 @@ import time
 from pathlib import Path
 from typing import Any
 
+from shared.errors import ExoError
+
 MAGIC = b"EXO-HLC-ARTIFACT\n"
 
 
-class ModelLoadError(RuntimeError):
+class ModelLoadError(ExoError, RuntimeError):
     pass
 
 

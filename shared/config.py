@@ -18,6 +18,7 @@ from typing import Annotated, Any, Literal
 
 import msgspec
 
+from shared.errors import ExoError
 from shared.keys import ALL_JOINTS, JOINTS, JointName, Leg
 from shared.messages import Sex, WalkMode
 
@@ -26,7 +27,7 @@ ENV_CONFIG = "EXO_CONFIG"
 ENV_PREFIX = "EXO__"
 
 
-class ConfigError(ValueError):
+class ConfigError(ExoError, ValueError):
     pass
 
 

@@ -21,11 +21,12 @@ import tempfile
 from pathlib import Path
 
 from shared.config import ZenohConfig
+from shared.errors import ExoError
 
 SYSTEM_RUN_DIR = Path("/run/exo-hlc")
 
 
-class LoopBusyError(RuntimeError):
+class LoopBusyError(ExoError, RuntimeError):
     """Another loop (or another copy of this process) holds the lock."""
 
 

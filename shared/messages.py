@@ -14,6 +14,7 @@ from typing import Annotated, Any, ClassVar, Literal, get_args
 
 import msgspec
 
+from shared.errors import ExoError
 from shared.keys import JointName, Leg, matches
 
 Finite = Annotated[float, msgspec.Meta(description="finite float")]
@@ -234,7 +235,7 @@ def encode(msg: Message) -> bytes:
     return _encoder.encode(msg)
 
 
-class PayloadError(ValueError):
+class PayloadError(ExoError, ValueError):
     """A payload that is not valid JSON or violates its message schema."""
 
 

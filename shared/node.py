@@ -23,6 +23,7 @@ import zenoh.ext
 
 from shared import keys, scheduling, sdnotify
 from shared.config import Config
+from shared.errors import ExoError
 from shared.log import get_logger
 from shared.messages import (
     Health,
@@ -165,7 +166,7 @@ def subscribed_type(key: str, cls: type[Message] | None) -> type[Message]:
     return found
 
 
-class InboxClosedError(Exception):
+class InboxClosedError(ExoError):
     """The session of an inbox was closed: its reader should return."""
 
 

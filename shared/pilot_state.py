@@ -18,6 +18,7 @@ from typing import Any
 import msgspec
 
 from shared.config import Config, dump_toml_value
+from shared.errors import ExoError
 from shared.keys import ALL_JOINTS
 from shared.messages import PilotProfile
 
@@ -27,7 +28,7 @@ CALIBRATION_JOINTS = tuple(f"{leg}_{joint}" for leg, joint in ALL_JOINTS)
 CALIBRATION_META = ("source", "calibrated_at")
 
 
-class PilotStateError(ValueError):
+class PilotStateError(ExoError, ValueError):
     pass
 
 

@@ -18,6 +18,8 @@ import time
 
 import msgspec
 
+from shared.errors import ExoError
+
 MATCH_TIMEOUT_S = 3.0
 FLUSH_S = 0.2
 
@@ -49,7 +51,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     k.set_defaults(func=run_console)
 
 
-class PilotInputError(ValueError):
+class PilotInputError(ExoError, ValueError):
     pass
 
 
@@ -65,7 +67,7 @@ def _validated(cls: type, fields: dict) -> dict:
     return fields
 
 
-class NoRouterError(ConnectionError):
+class NoRouterError(ExoError, ConnectionError):
     pass
 
 
@@ -79,7 +81,7 @@ def connect(cfg, name: str):
         raise NoRouterError(unreachable(cfg.zenoh, cfg.security, name)) from exc
 
 
-class EstopLatchedError(RuntimeError):
+class EstopLatchedError(ExoError, RuntimeError):
     """A command other than the release while the e-stop is latched (shared/estop.py)."""
 
 

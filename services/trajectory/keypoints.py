@@ -22,6 +22,7 @@ from typing import TYPE_CHECKING, Literal
 
 import numpy as np
 
+from shared.errors import ExoError
 from shared.keys import JointName
 
 if TYPE_CHECKING:
@@ -42,7 +43,7 @@ DEFAULT_METHOD = "periodic_hermite"  # lowest measured error on ../shared/data, 
 Kind = Literal["max", "min"]
 
 
-class KeypointError(ValueError):
+class KeypointError(ExoError, ValueError):
     """A cycle that cannot be reduced to key points (a required extremum is missing, bad input...)."""
 
 

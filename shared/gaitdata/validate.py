@@ -13,6 +13,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import pandas as pd
 
+from shared.errors import ExoError
 from shared.gaitdata.table import JOINT_COLUMN, N_SAMPLES, REQUIRED_COLUMNS
 
 # degrees; wide enough for pathological but real walking (e.g. a -15 deg knee in schreiber2019), narrow
@@ -79,7 +80,7 @@ class ValidationReport:
             raise TableValidationError(self)
 
 
-class TableValidationError(ValueError):
+class TableValidationError(ExoError, ValueError):
     def __init__(self, report: ValidationReport) -> None:
         super().__init__(str(report))
         self.report = report
