@@ -257,6 +257,17 @@ def read_series(paths: list[str | Path]) -> tuple[list[RecordedMessage], SeqChec
     return messages, check
 
 
+def unheard_in_recorder(results: list[ScanResult]) -> list[str]:
+    """The processes whose final health the recorder did not hear before it finished a file (its
+    `record_unheard` metadata, all files): their last second may be missing (docs/recording.md)."""
+    names: set[str] = set()
+    for result in results:
+        for record in result.metadata:
+            if record.name == "record_unheard":
+                names.update(n for n in record.metadata.get("processes", "").split(",") if n)
+    return sorted(names)
+
+
 def lost_in_recorder(results: list[ScanResult]) -> dict[str, int]:
     """Per key, what the recorder could not record (its `record_lost` metadata records, all files)."""
     out: collections.Counter[str] = collections.Counter()

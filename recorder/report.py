@@ -37,7 +37,16 @@ import msgspec
 import numpy as np
 from matplotlib.lines import Line2D
 
-from recorder.reader import ScanResult, SeqCheck, SeqGap, lost_in_recorder, metadata_dict, scan, wall_minus_monotonic_ns
+from recorder.reader import (
+    ScanResult,
+    SeqCheck,
+    SeqGap,
+    lost_in_recorder,
+    metadata_dict,
+    scan,
+    unheard_in_recorder,
+    wall_minus_monotonic_ns,
+)
 from shared import keys
 from shared.messages import SEVERITY_RANK, STATUS_HOLDING
 
@@ -88,6 +97,7 @@ class Recording:
     files: list[str]
     gaps: list[SeqGap] = field(default_factory=list)  # what the files lack, per publisher (from seq)
     lost: dict[str, int] = field(default_factory=dict)  # per key, what the recorder could not record
+    unheard: list[str] = field(default_factory=list)  # processes whose last words the recorder missed
 
     def get(self, key: str) -> Series | None:
         return self.series.get(key)
@@ -219,7 +229,7 @@ def load_recording(paths: Iterable[str | Path]) -> Recording:
     for key, n in check.copies.items():
         series[key].copies = n
     return Recording(dict(series), start, first_offset, (end - start) / 1e9, meta, complete, files,
-                     check.gaps, lost_in_recorder(results))
+                     check.gaps, lost_in_recorder(results), unheard_in_recorder(results))
 
 
 # -- derived --------------------------------------------------------------------------------------
@@ -805,6 +815,7 @@ def summarize(rec: Recording) -> dict[str, Any]:
         "seq_gaps_listed_of": len(rec.gaps),
         "copies": sum(v["copies"] for v in per_key.values()),
         "record_lost": rec.lost,
+        "record_unheard": rec.unheard,
         "malformed_seen": sum(v["malformed"] for v in per_key.values()),
         "faults": dict(fault_counts),
         "loop_latency": loop,
@@ -892,6 +903,10 @@ def _gaps_html(summary: dict[str, Any]) -> list[str]:
            "again from the publishers' caches) are counted once.</p>"]
     if lost:
         out.append(_table(["key", "lost in the recorder (record_lost metadata)"], [[k, n] for k, n in lost.items()]))
+    if summary["record_unheard"]:
+        out.append("<p class='note'><b>The recorder finished without the last words of "
+                   f"{html.escape(', '.join(summary['record_unheard']))}</b> (record_unheard metadata): their final "
+                   "health, and what they sent just before it, may be missing.</p>")
     if not summary["seq_gaps"]:
         out.append("<p><b>No gap in any publisher's seq</b> from its first recorded message to its last: nothing "
                    "is missing in between.</p>")

@@ -107,8 +107,9 @@ def test_report_writes_html_with_every_plot(router, cfg, tmp_path):
     assert [p["sex"] for p in summary["profiles"]] == ["F"]
 
 
-def _write_series(path, cfg, start_s: float, files: int = 1) -> str:
-    """A recording as the recorder writes it (without processes): `files` files of one series."""
+def _write_series(path, cfg, start_s: float, files: int = 1, unheard: str = "") -> str:
+    """A recording as the recorder writes it (without processes): `files` files of one series; `unheard`:
+    the processes whose last words it did not hear (its `record_unheard` metadata)."""
     from recorder.writer import RecordingWriter
     from shared.messages import JointState, encode
 
@@ -123,6 +124,8 @@ def _write_series(path, cfg, start_s: float, files: int = 1) -> str:
             msg = JointState(stamp_ns=stamp, source="bridge", seq=f * 50 + i, leg="left", joint="knee_flexion",
                              position_rad=0.1, velocity_rad_s=0.0)
             writer.write(stamp + offset, keys.joint_state("left", "knee_flexion"), encode(msg))
+    if unheard:
+        writer.add_metadata("record_unheard", {"processes": unheard, "waited_s": "2.0"})
     writer.close()
     return writer.run_id
 
@@ -144,6 +147,21 @@ def test_report_gives_one_report_per_run_never_a_merged_timeline(cfg, tmp_path):
     index = (out / "index.html").read_text()
     assert "exo-a/index.html" in index and "exo-b/index.html" in index
     assert (out / "exo-a" / "index.html").exists() and (out / "exo-b" / "joints.png").exists()
+
+
+def test_report_names_the_processes_whose_last_words_the_recorder_missed(cfg, tmp_path):
+    """The recorder's `record_unheard` metadata (docs/recording.md, the end of a run) reaches the
+    reader: in the JSON, as a note in the HTML, and one line on stderr; still exit 0."""
+    _write_series(tmp_path / "exo-u.mcap", cfg, 100.0, unheard="phase,bridge")
+    out = tmp_path / "report"
+    done = run_exo("report", str(tmp_path / "exo-u.mcap"), "--out", str(out), "--json")
+    assert done.returncode == 0, done.stderr[-3000:]
+    assert json.loads(done.stdout)["record_unheard"] == ["bridge", "phase"]
+    assert "without the last words of bridge, phase" in done.stderr.strip().splitlines()[-1], done.stderr
+    assert "without the last words of" in (out / "index.html").read_text()
+    _write_series(tmp_path / "exo-h.mcap", cfg, 100.0)
+    heard = run_exo("report", str(tmp_path / "exo-h.mcap"), "--out", str(tmp_path / "r2"), "--json")
+    assert json.loads(heard.stdout)["record_unheard"] == [] and "last words" not in heard.stderr
 
 
 def test_a_restarted_recorder_continues_the_run_of_its_series(cfg, tmp_path):

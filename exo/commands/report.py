@@ -40,6 +40,10 @@ def run(args: argparse.Namespace) -> int:
         if "runs" in summary:
             print(f"{summary['index']}: index of {len(summary['runs'])} runs"
                   " (files of different runs are never merged)")
+    for run in runs:
+        if run.get("record_unheard"):  # a warning, not an error: what was recorded is reported
+            print(f"exo report: the recorder finished without the last words of {', '.join(run['record_unheard'])}"
+                  f" ({run['index']}): their last second may be missing", file=sys.stderr)
     truncated = [f for run in runs if not run["complete"] for f in run["files"]]
     if truncated:  # reported on what could be read; a truncated file is a user error, exit 2 (README)
         cut = ", ".join(map(str, truncated))
