@@ -526,7 +526,10 @@ def phase_error(rec: Recording, leg: str) -> tuple[np.ndarray, np.ndarray] | Non
     t_at = rec.mono_to_s(stamps)  # the estimate describes its input sample's instant
     unwrapped = np.unwrap(truth.column("phase") * 2 * np.pi) / (2 * np.pi)
     truth_at = np.interp(t_at, truth.times(), unwrapped) % 1.0
-    d = (est.column("phase")[valid] - truth_at + 0.5) % 1.0 - 0.5
+    # The simulator's truth is its tables' convention, the models' own: a re-referenced estimate's
+    # offset (GaitPhase.phase_offset) is a convention, not an error.
+    offset = np.array([float(b.get("phase_offset") or 0.0) for b, ok in zip(est.bodies, valid, strict=True) if ok])
+    d = (est.column("phase")[valid] - offset - truth_at + 0.5) % 1.0 - 0.5
     inside = (t_at >= truth.t_s[0]) & (t_at <= truth.t_s[-1])
     return t[inside], 100 * np.abs(d[inside])
 

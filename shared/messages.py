@@ -106,6 +106,10 @@ class GaitPhase(Message):
     # `stamp_ns` of the joint sample this estimate came from (its arrival at the bridge): end-to-end
     # latency is measured along this causal chain, CAN frame → phase → setpoint.
     input_stamp_ns: int | None = None
+    # Where this phase's 0 % lies after the models' own (their training tables' heel strike), as a
+    # fraction of a cycle: a phase model re-referenced to a site's gait events (docs/phase.md, the
+    # phase convention). A consumer in the models' convention (the trajectory) subtracts it.
+    phase_offset: Annotated[float, msgspec.Meta(ge=-0.5, le=0.5)] = 0.0
 
 
 class GaitPeriod(Message):

@@ -57,6 +57,7 @@ class Rig:
         self.cycle = {leg: 0 for leg in LEGS}
         self.valid = True  # what the phase messages say (False: a standing pilot, the estimator not locked)
         self.velocity = 0.0  # what the joint states say, rad/s
+        self.phase_offset = 0.0  # a phase model re-referenced to a site's events (GaitPhase.phase_offset)
         self.offset_deg: dict[str, float] = {}  # a constant offset of the encoders, per joint
         self.outputs: list[tuple[int, str, dict]] = []
 
@@ -95,8 +96,9 @@ class Rig:
                         **header(self.t), leg=leg, joint=joint, position_rad=self.measured(leg, joint),
                         velocity_rad_s=self.velocity))
             if phases:
-                self.send(keys.gait_phase(leg), GaitPhase(**header(self.t), leg=leg, phase=self.phase[leg],
-                                                          uncertainty=0.01, valid=self.valid, cycle=self.cycle[leg]))
+                self.send(keys.gait_phase(leg), GaitPhase(
+                    **header(self.t), leg=leg, phase=(self.phase[leg] + self.phase_offset) % 1.0, uncertainty=0.01,
+                    valid=self.valid, cycle=self.cycle[leg], phase_offset=self.phase_offset))
 
     def step(self, dt_ms: float = 5.0, **feed) -> list[tuple[str, dict]]:
         self.t += int(dt_ms * MS)
@@ -278,6 +280,24 @@ def test_setpoints_go_out_on_fresh_phase_samples_at_the_control_rate(model_dir, 
     sent = np.array([t for t, k, _f in rig.outputs[first:] if k == keys.joint_setpoint("left", "knee_flexion")])
     assert np.diff(sent[40:]).min() >= 2 * MS, "two sends back to back"  # once locked on
     assert len(sent) / ((samples[-1] - t0) / 1e9) == pytest.approx(EXPECTED_RATE_HZ[spacing], abs=1.0)
+
+
+def test_a_re_referenced_phase_drives_the_joints_as_the_models_own(model_dir):
+    """Issue 37 item 3: a phase model whose 0 % is a site's event publishes every phase `phase_offset`
+    later and says so; the trajectory subtracts it: the same setpoints, to rounding."""
+    runs = []
+    for offset in (0.0, 0.37, -0.21):
+        core = TrajectoryCore(load_config(environ={}), model_dir)
+        rig = Rig(core)
+        rig.phase_offset = offset
+        rig.start()
+        rig.feed()
+        runs.append([setpoints(rig.step()) for _ in range(600)])  # 3 s: two cycles and a half
+    sent = [[(k, f["mode"], f["position_rad"]) for step in run for k, f in sorted(step.items())] for run in runs]
+    assert len(sent[0]) > 1000 and {m for _k, m, _p in sent[0]} == {"track"}
+    for other in sent[1:]:
+        assert [(k, m) for k, m, _p in other] == [(k, m) for k, m, _p in sent[0]]
+        assert np.allclose([p for *_km, p in other], [p for *_km, p in sent[0]], atol=1e-9)
 
 
 def test_speed_change_blends_without_a_jump(model_dir):

@@ -73,7 +73,8 @@ class PhaseCore:
             self._count(f"invalid:{est.reason}")
         return [(self.out_keys[msg.leg], {
             "leg": msg.leg, "phase": est.phase, "uncertainty": est.uncertainty, "valid": est.valid and not late,
-            "cycle": est.cycle, "last_cycle_s": est.last_cycle_s, "input_stamp_ns": msg.stamp_ns})]
+            "cycle": est.cycle, "last_cycle_s": est.last_cycle_s, "input_stamp_ns": msg.stamp_ns,
+            "phase_offset": self.models.phase_offset})]
 
     def tick(self, t_ns: int) -> list[Output]:
         out = []
@@ -85,7 +86,8 @@ class PhaseCore:
                 est = self.estimators[leg].silent()
                 out.append((self.out_keys[leg], {"leg": leg, "phase": est.phase, "uncertainty": est.uncertainty,
                                                  "valid": False, "cycle": est.cycle,
-                                                 "last_cycle_s": est.last_cycle_s}))
+                                                 "last_cycle_s": est.last_cycle_s,
+                                                 "phase_offset": self.models.phase_offset}))
         return out
 
     def health(self) -> dict[str, Any]:

@@ -323,7 +323,7 @@ class StreamingPhaseEstimator:
         return self._publish(False, reason, self._last.inputs)
 
     def _publish(self, valid: bool, reason: str, joints: tuple[str, ...]) -> PhaseEstimate:
-        phase = self._phase % 1.0
+        phase = (self._phase + self.models.phase_offset) % 1.0  # in the site's convention (net.py)
         if phase >= 1.0:  # float rounding of a tiny negative
             phase = 0.0
         self._last = PhaseEstimate(phase, math.sqrt(self._innov2), valid and self._locked, self.cycle,

@@ -191,6 +191,30 @@ def robustness(df: pd.DataFrame, model_dir: Path, cfg: Config, shifts: list[Doma
     return out
 
 
+def fit_phase_offset(df: pd.DataFrame, models: PhaseModelSet, cfg: Config) -> dict[str, Any]:
+    """The `phase_offset` that puts the published 0 % on the table's own gait events (docs/phase.md,
+    the phase convention): the models' offset minus the mean signed error of the streaming protocol
+    over every cycle of the table, with the richest joint set it covers. A fit, not a score: the
+    caller never scores on these cycles (`exo eval --fit-offset`)."""
+    for joints in JOINT_SETS:
+        rows = rows_with(df, joints)
+        if len(rows) and models.select(joints) is not None and models.select(joints).joints == joints:
+            break
+    else:
+        raise ValueError("no cycle of the table has the joints of any phase sub-model")
+    results = stream_rows(models, cfg, df, joints, rows, desc="fit phase offset")
+    errors = np.concatenate([r["error"] for r in results])
+    errors = errors[np.isfinite(errors)]
+    if not len(errors):
+        raise ValueError("the estimate was never valid on the table's cycles: nothing to fit an offset on")
+    # The circular mean of the signed errors (each within ±0.5 cycle): a lead of +2 % gives -0.02.
+    lead = float(np.arctan2(np.mean(np.sin(2 * np.pi * errors)), np.mean(np.cos(2 * np.pi * errors))) / (2 * np.pi))
+    offset = (models.phase_offset - lead + 0.5) % 1.0 - 0.5
+    return {"phase_offset": float(offset), "joint_set": "+".join(joints), "cycles": len(rows),
+            "persons": len(np.unique(person_groups(df.iloc[rows]))), "bias_before_pct": 100 * lead,
+            "offset_before": models.phase_offset}
+
+
 def evaluate(df: pd.DataFrame, model_dir: Path, cfg: Config, plots_dir: Path | None,
              data_paths: tuple[Path, ...] = ()) -> dict[str, Any]:
     path = Path(model_dir) / cfg.models.phase

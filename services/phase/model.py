@@ -23,8 +23,8 @@ import numpy as np
 from sklearn.base import BaseEstimator, RegressorMixin
 from sklearn.utils.validation import check_is_fitted, check_X_y, validate_data
 
-from services.phase.net import EMA_TAUS, KIND, VERSION, circular_error
-from shared.artifact import save_artifact
+from services.phase.net import EMA_TAUS, KIND, READS_VERSIONS, VERSION, checked_phase_offset, circular_error
+from shared.artifact import load_artifact, read_header, save_artifact
 from shared.keys import JointName
 
 __all__ = ["PhaseRegressor", "save_model_set"]
@@ -114,6 +114,19 @@ class PhaseRegressor(RegressorMixin, BaseEstimator):
         if getattr(self, "centre_", None) is not None:  # trained on centred angles (samples.fit_centre)
             out["centre"] = np.asarray(self.centre_, dtype=float).copy()
         return out
+
+
+def save_with_phase_offset(source: str | Path, path: str | Path, phase_offset: float,
+                           fit: dict[str, Any]) -> Path:
+    """A copy of the phase artifact `source` re-referenced to a site's gait events: its
+    `phase_offset` set (net.py), the fit that gave it in the header's metadata; nothing else changes."""
+    header = read_header(source)
+    version = header.get("version") if header.get("version") in READS_VERSIONS else VERSION
+    payload, header = load_artifact(source, KIND, version)
+    phase_offset = checked_phase_offset(phase_offset)
+    meta = {**header.get("meta", {}), "phase_offset": phase_offset, "phase_offset_fit": fit,
+            "phase_offset_source_sha256": header.get("sha256")}
+    return save_artifact(path, KIND, version, {**payload, "phase_offset": phase_offset}, meta)
 
 
 def save_model_set(path: str | Path, models: Mapping[tuple[JointName, ...], PhaseRegressor],

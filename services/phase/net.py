@@ -24,6 +24,7 @@ KIND = "phase"
 # 3: sub-models may be centred (`PhaseNet.centre`); version-2 files still load (raw angles).
 VERSION = 3
 READS_VERSIONS = (2, 3)
+MAX_PHASE_OFFSET = 0.5  # a fraction of a cycle: beyond half a cycle an offset is the other sign
 KNEE_ONLY: tuple[JointName, ...] = ("knee_flexion",)
 HIP_KNEE: tuple[JointName, ...] = ("hip_flexion", "hip_abduction", "knee_flexion")
 JOINT_SETS: tuple[tuple[JointName, ...], ...] = (HIP_KNEE, KNEE_ONLY)  # richest first
@@ -82,14 +83,25 @@ class PhaseNet:
         return float(out[0]), float(out[1])
 
 
+def checked_phase_offset(value: float) -> float:
+    """`value` as a phase offset (a fraction of a cycle, |x| <= MAX_PHASE_OFFSET), else ModelLoadError."""
+    if not (math.isfinite(value) and abs(value) <= MAX_PHASE_OFFSET):
+        raise ModelLoadError(f"phase_offset {value!r} is not a fraction of a cycle within ±{MAX_PHASE_OFFSET}")
+    return float(value)
+
+
 class PhaseModelSet:
     """Sub-models by joint set; `select(available)` gives the richest one the leg can feed."""
 
     def __init__(self, nets: Mapping[tuple[JointName, ...], PhaseNet],
-                 baselines: Mapping[str, Any] | None = None) -> None:
+                 baselines: Mapping[str, Any] | None = None, phase_offset: float = 0.0) -> None:
         if not nets:
             raise ModelLoadError("phase model holds no sub-model")
         self.nets = dict(sorted(nets.items(), key=lambda kv: -len(kv[0])))
+        # Where the published 0 % lies after the training tables' heel strike, as a fraction of a
+        # cycle: a site whose data define the cycle by another event (docs/phase.md, the phase
+        # convention; fitted by `exo eval --fit-offset`). 0 for the models as trained.
+        self.phase_offset = checked_phase_offset(phase_offset)
         # The thesis GPR per joint set, for evaluation only: stored pickled and unpickled on first use,
         # so the phase service never imports scikit-learn (it would add ~1 s to every (re)start).
         self._baselines = dict(baselines or {})
@@ -131,6 +143,7 @@ def load_model_set(path: str | Path) -> tuple[PhaseModelSet, dict[str, Any]]:
         taus = tuple(float(x) for x in payload["ema_taus"])
         nets = {tuple(s["joints"]): PhaseNet(tuple(s["joints"]), s["weights"], s["biases"], taus, s.get("centre"))
                 for s in payload["sets"].values()}
+        offset = float(payload.get("phase_offset", 0.0))
+        return PhaseModelSet(nets, payload.get("baselines"), offset), header
     except (KeyError, TypeError, IndexError, AttributeError, ValueError) as exc:
         raise ModelLoadError(f"{path}: phase model payload malformed ({exc}) — retrain with `exo train phase`") from exc
-    return PhaseModelSet(nets, payload.get("baselines")), header

@@ -419,7 +419,8 @@ class TrajectoryCore:
         lp = self.legs[leg]
         if lp.msg is None or not lp.msg.valid or self.period is None or t_ns - lp.t_ns > self.stale_ns:
             return None
-        return (lp.msg.phase + (t_ns - lp.t_ns) / 1e9 / self.period.period_s) % 1.0
+        # In the models' convention: a re-referenced phase model says how far its 0 % is from theirs.
+        return (lp.msg.phase - lp.msg.phase_offset + (t_ns - lp.t_ns) / 1e9 / self.period.period_s) % 1.0
 
     def _phase_now(self, leg: Leg, t_ns: int) -> float | None:
         """The leg's clock at t_ns (stepped there), None where the leg must hold: not walking, no
