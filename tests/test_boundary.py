@@ -46,6 +46,7 @@ class Kit:
     hdf5: Path  # a valid HDF5 file (the container of the embry .mat), without the embry layout
     model: Path  # a valid trajectory artifact
     home: Path  # $HOME of the children: caches (matplotlib's) are made once, never in a case folder
+    site_table: Path  # another valid table (`exo eval --fit-offset` refuses one among --data)
 
 
 def _write_recording(path: Path, messages: int, chunk_size: int = 1 << 20) -> None:
@@ -75,8 +76,9 @@ def kit(tmp_path_factory) -> Kit:
     with h5py.File(root / "plain.mat", "w") as f:
         f.create_dataset("x", data=list(range(1000)))
     shutil.copyfile(MODELS / "trajectory.pt", root / "trajectory.pt")
+    site = write_table(synthesize(n_subjects=2, speeds=(1.0,), cycles_per_speed=2, seed=1), root / "site.parquet")
     return Kit(table, root / "rec.mcap", root / "empty.mcap", root / "plain.mat", root / "trajectory.pt",
-               _mkdir(root / "home"))
+               _mkdir(root / "home"), site)
 
 
 # -- bad kinds: each makes the bad path inside the case folder and returns it ------------------------------
@@ -210,6 +212,12 @@ ROWS = [
         lambda p, k, c: ["eval", "--data", str(k.table), "--json", _out(c), "--plots", str(p)]),
     Row("exo eval", "models", "model-dir",
         lambda p, k, c: ["eval", "--data", str(k.table), "--json", _out(c), "--models", str(p)]),
+    Row("exo eval", "fit_offset", "table",
+        lambda p, k, c: ["eval", "--data", str(k.table), "--json", _out(c), "--fit-offset", str(p),
+                         "--fit-offset-out", str(c / "result" / "phase.pt")]),
+    Row("exo eval", "fit_offset_out", "out-file",
+        lambda p, k, c: ["eval", "--data", str(k.table), "--json", _out(c), "--fit-offset", str(k.site_table),
+                         "--fit-offset-out", str(p)]),
     Row("exo keypoints report", "data", "table",
         lambda p, k, c: ["keypoints", "report", "--data", str(p), "--json", _out(c)]),
     Row("exo keypoints report", "json", "out-file",

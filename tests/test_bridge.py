@@ -270,12 +270,29 @@ def test_every_injected_fault_holds_its_leg_and_raises_a_fault(make_rig):
             assert set(modes(during)) <= {"hold"}, f"{spec}: tracking setpoints sent to a faulted leg"
         t_raise, t_clear = max(episodes, key=lambda e: e[1] - e[0]) if episodes else (w0, w0 + WINDOW_S)
         other = "right" if leg == "left" else "left"
-        other_faulted = any(f.leg == other and t_raise - 0.2 <= t <= t_clear for t, f in list(rig.faults_seen))
-        if not other_faulted:  # the healthy leg keeps tracking (unless the machine starved it too)
+        if not leg_faulted(rig, other, t_raise - 0.2, t_clear):  # the healthy leg keeps tracking (unless the
+            # machine starved it too: a fault of its own, raised in the episode or still active from before)
+            seen_other = [(round(t - t_raise, 3), f.code, f.joint, f.active) for t, f in list(rig.faults_seen)
+                          if f.leg == other and t_raise - 2.0 <= t <= t_clear + 0.5]
             assert "track" in modes(rig.observer.of(FrameKind.SETPOINT, leg_nodes(cfg, other), since=t_raise,
-                                                    until=t_clear)), f"{spec}: the healthy leg stopped tracking"
+                                                    until=t_clear)), (f"{spec}: the healthy leg stopped tracking",
+                                                                      seen_other)
     assert wait_for(lambda: rig.bridge_health("legs_held") == 0, 3)
     assert rig.assert_every_setpoint_frame_safe() > 100
+
+
+def leg_faulted(rig: Rig, leg: str, t0: float, t1: float) -> bool:
+    """Whether a fault of `leg` was active at some time in [t0, t1]: raised in it, or raised before t0
+    and not cleared by then (a starved start raises a leg's fault once; it stays up across episodes)."""
+    active: set[tuple[str, str | None]] = set()
+    for t, f in sorted(list(rig.faults_seen), key=lambda e: e[0]):
+        if f.leg != leg or t > t1:
+            continue
+        if t >= t0 and f.active:
+            return True
+        if t < t0:
+            (active.add if f.active else active.discard)((f.code, f.joint))
+    return bool(active)
 
 
 def fault_episodes(rig: Rig, code: str, leg: str, joint: str, after: float) -> list[tuple[float, float]]:

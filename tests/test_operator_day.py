@@ -14,7 +14,7 @@ import time
 import pytest
 from conftest import SCHREIBER, exo_cmd, needs_data, run_exo, set_args, wait_for
 from helpers.can_rig import free_udp_port
-from helpers.continuity import jumps, load_explains, stalls
+from helpers.continuity import jumps, stall_near, stalls
 from helpers.stderr_log import StderrLog
 
 from recorder.reader import read_all
@@ -131,7 +131,7 @@ def test_commands_stick_estop_latches_and_nothing_walks_without_a_walk_command(o
     assert final.get("step_limited", 0) == 0 or stalls(messages, cfg) > 0, final
     assert final.get("clamped", 0) == 0, final
     cycles = [json.loads(m.data) for m in messages if m.key.startswith("exo/trajectory/")]
-    fell_back = [c for c in cycles if c["fallback"] and not load_explains(messages, c["stamp_ns"])]
+    fell_back = [c for c in cycles if c["fallback"] and not stall_near(messages, c["stamp_ns"], before_s=1.0)]
     assert cycles and not fell_back, ("a cycle fell back to the population mean", fell_back[:2])
     resting = [abs(json.loads(m.data)["velocity_rad_s"]) for m in messages if m.key.endswith("/state")
                and t_walk - 1e9 < m.log_time_ns < t_walk]  # standing by then: the path takes at most 6 s

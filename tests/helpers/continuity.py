@@ -9,6 +9,7 @@ not the trajectory's). A test asserts the first always and reports the second.
 
 from __future__ import annotations
 
+import bisect
 import contextlib
 import json
 import math
@@ -70,19 +71,49 @@ def jumps(messages: Iterable[Any], cfg: Config) -> list[Jump]:
     was meanwhile, and the stream resumes from there, not from its last setpoint (by design:
     `TrajectoryCore._expire_command`, `resumed_after_timeout`; test_trajectory_core checks the
     resume against the held joint). A CAN delay drill once paused a hip 99 ms mid-swing: the resume
-    was 48 deg from the last setpoint and at the held position."""
+    was 48 deg from the last setpoint and at the held position. Within the watchdog tick after the
+    timeout the bridge may not have held yet: a resume there must be at the joint's measured position
+    (a drill: a 52 ms pause, the hip held by a CAN fault 28 deg from its last setpoint, the hold
+    re-latched on it to 0.02 deg)."""
+    messages = list(messages)
     found = []
-    resumed_s = cfg.bridge.setpoint_timeout_ms / 1e3 + WATCHDOG_S
+    timeout_s = cfg.bridge.setpoint_timeout_ms / 1e3
+    measured = state_streams(messages)
     for (leg, joint), stream in setpoint_streams(messages).items():
         vmax = cfg.limits(joint).velocity_max
+        states = measured.get((leg, joint), ([], []))
         for a, b in pairwise(stream):
             dt = (b["stamp_ns"] - a["stamp_ns"]) / 1e9
-            if dt > resumed_s:
+            if dt > timeout_s + WATCHDOG_S:
+                continue
+            if dt > timeout_s and _at_measured(states, b):
                 continue
             step = abs(b["position_rad"] - a["position_rad"])
             if step > vmax * (dt + JITTER_S) + TOLERANCE_RAD:
                 found.append(Jump(leg, joint, step, dt, b["stamp_ns"], (a["mode"], b["mode"]), (a["seq"], b["seq"])))
     return found
+
+
+def state_streams(messages: Iterable[Any]) -> dict[tuple[str, str], tuple[list[int], list[float]]]:
+    """Per joint, the bridge's states as (stamps, positions), in stamp order."""
+    pairs: dict[tuple[str, str], list[tuple[int, float]]] = {}
+    for m in messages:
+        if m.key.startswith("exo/joint/") and m.key.endswith("/state"):
+            with contextlib.suppress(ValueError, KeyError, TypeError):
+                s = json.loads(m.data)
+                if isinstance(s["position_rad"], float) and isinstance(s["stamp_ns"], int):
+                    pairs.setdefault((s["leg"], s["joint"]), []).append((s["stamp_ns"], s["position_rad"]))
+    return {k: ([t for t, _p in sorted(v)], [p for _t, p in sorted(v)]) for k, v in pairs.items()}
+
+
+HELD_AT_RAD = math.radians(0.5)  # a hold latched on the measured position (the bridge's rounding)
+
+
+def _at_measured(states: tuple[list[int], list[float]], setpoint: dict) -> bool:
+    """Whether `setpoint` is where the joint was last measured before it was computed."""
+    stamps, positions = states
+    i = bisect.bisect_right(stamps, setpoint["stamp_ns"]) - 1
+    return i >= 0 and abs(positions[i] - setpoint["position_rad"]) <= HELD_AT_RAD
 
 
 STREAM_END_S = 0.1  # a longer gap is the stream ending (e-stop, a restart), not a stall
@@ -185,6 +216,14 @@ def phase_interruptions(messages: list[Any], leg: str, t_from_ns: int, t_to_ns: 
             out.append(p["stamp_ns"])
         was_valid = p["valid"]
     return out
+
+
+def stall_near(messages: list[Any], stamp_ns: int, before_s: float = 0.25, after_s: float = 0.05) -> bool:
+    """Whether a process reported a stall (`Health.stalls_ns`) from `before_s` before `stamp_ns` to
+    `after_s` after it: e.g. the phase service's 20 Hz tick, run before the samples that waited out
+    the stall, says "no knee for 50 ms" once, and the next sample is valid again."""
+    start, end = stamp_ns - before_s * 1e9, stamp_ns + after_s * 1e9
+    return any(a < end and b > start for a, b in stall_windows(messages))
 
 
 def load_explains(messages: list[Any], stamp_ns: int, before_s: float = 1.0) -> bool:
