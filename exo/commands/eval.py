@@ -85,7 +85,6 @@ def fit_offset(args: argparse.Namespace, cfg, model_dir: Path) -> dict:
     from services.phase.evaluate import fit_phase_offset
     from services.phase.model import save_with_phase_offset
     from services.phase.net import load_model_set
-    from shared.gaitdata import load_tables
 
     if not (args.fit_offset and args.fit_offset_out):
         raise boundary.UserError("--fit-offset and --fit-offset-out go together", "--fit-offset")
@@ -95,8 +94,7 @@ def fit_offset(args: argparse.Namespace, cfg, model_dir: Path) -> dict:
                                  " also in --data", ", ".join(reused))
     boundary.stride_tables(args.fit_offset)
     boundary.output_file(args.fit_offset_out, "--fit-offset-out")
-    df = load_tables(args.fit_offset)
-    df = df[~df["is_group_mean"]].reset_index(drop=True)
+    df = scored_cycles(args.fit_offset)
     source = model_dir / cfg.models.phase
     models, _ = load_model_set(source)
     try:
@@ -107,6 +105,14 @@ def fit_offset(args: argparse.Namespace, cfg, model_dir: Path) -> dict:
     save_with_phase_offset(source, args.fit_offset_out, fit["phase_offset"], fit)
     fit["model"] = str(args.fit_offset_out)
     return fit
+
+
+def scored_cycles(paths):
+    """The tables' individual cycles: group means are never an accuracy test set, nor a fit."""
+    from shared.gaitdata import load_tables
+
+    df = load_tables(paths)
+    return df[~df["is_group_mean"]].reset_index(drop=True)
 
 
 def models_with(model_dir: Path, scoring: Path, name: str, artifact: Path) -> Path:
@@ -121,10 +127,8 @@ def models_with(model_dir: Path, scoring: Path, name: str, artifact: Path) -> Pa
 def evaluate(args: argparse.Namespace, cfg, model_dir: Path, sections) -> dict:
     from exo.boundary import UserError
     from shared.artifact import ModelLoadError
-    from shared.gaitdata import load_tables
 
-    df = load_tables(args.data)
-    df = df[~df["is_group_mean"]].reset_index(drop=True)  # group means are never an accuracy test set
+    df = scored_cycles(args.data)
     result: dict = {
         "data": {"files": [str(p) for p in args.data], "cycles": len(df),
                  "subjects": int(df["subject_key"].nunique()),

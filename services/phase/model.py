@@ -23,8 +23,8 @@ import numpy as np
 from sklearn.base import BaseEstimator, RegressorMixin
 from sklearn.utils.validation import check_is_fitted, check_X_y, validate_data
 
-from services.phase.net import EMA_TAUS, KIND, READS_VERSIONS, VERSION, checked_phase_offset, circular_error
-from shared.artifact import load_artifact, read_header, save_artifact
+from services.phase.net import EMA_TAUS, KIND, VERSION, checked_phase_offset, circular_error, stored_version
+from shared.artifact import load_artifact, save_artifact
 from shared.keys import JointName
 
 __all__ = ["PhaseRegressor", "save_model_set"]
@@ -120,8 +120,7 @@ def save_with_phase_offset(source: str | Path, path: str | Path, phase_offset: f
                            fit: dict[str, Any]) -> Path:
     """A copy of the phase artifact `source` re-referenced to a site's gait events: its
     `phase_offset` set (net.py), the fit that gave it in the header's metadata; nothing else changes."""
-    header = read_header(source)
-    version = header.get("version") if header.get("version") in READS_VERSIONS else VERSION
+    version = stored_version(source)
     payload, header = load_artifact(source, KIND, version)
     phase_offset = checked_phase_offset(phase_offset)
     meta = {**header.get("meta", {}), "phase_offset": phase_offset, "phase_offset_fit": fit,

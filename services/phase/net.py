@@ -135,10 +135,16 @@ class PhaseModelSet:
         return None
 
 
+def stored_version(path: str | Path) -> int:
+    """The format version to read `path` as: its own where this code reads it, else the current one
+    (whose check then names the mismatch)."""
+    version = read_header(path).get("version")
+    return version if version in READS_VERSIONS else VERSION
+
+
 def load_model_set(path: str | Path) -> tuple[PhaseModelSet, dict[str, Any]]:
     """The shipped model; raises `ModelLoadError` (missing, corrupt, wrong kind/version, bad shapes)."""
-    version = read_header(path).get("version")
-    payload, header = load_artifact(path, KIND, version if version in READS_VERSIONS else VERSION)
+    payload, header = load_artifact(path, KIND, stored_version(path))
     try:
         taus = tuple(float(x) for x in payload["ema_taus"])
         nets = {tuple(s["joints"]): PhaseNet(tuple(s["joints"]), s["weights"], s["biases"], taus, s.get("centre"))
