@@ -462,6 +462,10 @@ class Node:
     def close(self) -> None:
         self._stop.set()
         self.state = "stopping"
+        # The final health must be the last: a periodic one still in flight would go out after the
+        # final counters were read, and the recording would hold one more than they say.
+        if self._health_thread is not None and self._health_thread is not threading.current_thread():
+            self._health_thread.join(timeout=2.0)
         with contextlib.suppress(Exception):
             self.publish_health()  # final counters, so recordings can be checked against them
         for sub in self._subscribers:

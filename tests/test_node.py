@@ -9,6 +9,7 @@ from pathlib import Path
 from conftest import wait_for
 
 from shared import keys
+from shared.config import load_config
 from shared.messages import GaitPeriod, Health
 from shared.node import Node
 
@@ -129,3 +130,30 @@ def test_start_up_objects_are_frozen_out_of_the_collector_when_the_process_is_re
             assert not any(obj is models for obj in gc.get_objects())  # a full collection skips them
         finally:
             gc.unfreeze()
+
+
+def test_the_final_health_is_the_last_and_counts_every_health_before_it(router, overrides):
+    """A periodic health in flight when the node closes goes out before the final one, not after
+    it: the recorder checks a recording against the final counters (test_nothing_lost)."""
+    cfg = load_config(overrides={**overrides, "rates.health_hz": 50.0}, environ={})
+    received: list[Health] = []
+    in_flight, release = threading.Event(), threading.Event()
+    with Node("watcher", cfg) as watcher, Node("slowhealth", cfg) as node:
+        watcher.subscribe(keys.health("slowhealth"), lambda m, k: received.append(m))
+
+        def slow_extra() -> dict:
+            # Runs after the counters were read: this periodic health is now between read and put.
+            if node.state != "stopping" and not in_flight.is_set():
+                in_flight.set()
+                release.wait(0.3)
+            return {}
+
+        node.health_extra.append(slow_extra)
+        node.start_health()
+        assert in_flight.wait(5), "no periodic health started"
+        node.close()
+        release.set()
+        assert wait_for(lambda: received and received[-1].state == "stopping")
+    final = received[-1]
+    assert final.seq == max(m.seq for m in received)
+    assert final.counters.get(f"pub:{keys.health('slowhealth')}") == final.seq == len(received) - 1
