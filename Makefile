@@ -28,12 +28,20 @@ bytecode: $(STAMP)
 run: bytecode
 	$(VENV)/bin/exo up --sim
 
+# Ruff, the host suite, then the SocketCAN suite (tests/hil: natively on vcan0, else in a user-mode
+# Linux guest on virtual time, docs/hil.md). Both always run; the output ends with both summary lines
+# (or the HIL suite's SKIPPED line); the status fails if either failed. Where the guest's kernel is
+# not cached yet it is built beside the host suite under SCHED_IDLE (only the CPU the suite leaves).
+HIL_KERNEL_LOG := $(VENV)/hil-kernel.log
 test: bytecode
 	$(VENV)/bin/ruff check .
-	$(PY) -m pytest -q -rs --durations=20
+	@host=0; hil=0; \
+	chrt --idle 0 $(PY) tests/hil/kernel.py --if-needed > $(HIL_KERNEL_LOG) 2>&1 & kernel=$$!; \
+	$(PY) -m pytest -q -rs --durations=20 || host=$$?; \
+	wait $$kernel; grep -v "files compiled" $(HIL_KERNEL_LOG); \
+	$(PY) tests/hil/run.py || hil=$$?; \
+	[ $$host -eq 0 ] && [ $$hil -eq 0 ]
 
-# The SocketCAN suite (tests/hil) on vcan0 natively, else in a user-mode Linux guest (docs/hil.md).
-# Not part of `test` until it passes reliably in the one-CPU guest of this machine.
 test-hil: bytecode
 	$(PY) tests/hil/run.py
 

@@ -6,18 +6,18 @@ from __future__ import annotations
 import os
 import shutil
 import subprocess
+import time
 from pathlib import Path
 
+import can
 import pytest
 
 CHANNEL = "vcan0"
-IN_GUEST = os.environ.get("EXO_HIL_GUEST") == "1"
-# The user-mode Linux guest has one CPU for the whole loop, and every system call costs it a round
-# trip through ptrace: PCB state frames at 50 Hz instead of 500 Hz, the control loop at 50 Hz
-# instead of 200 Hz, no real-time scheduling (one SCHED_FIFO process would starve the rest of the
-# single CPU). Production defaults are unchanged; a native run uses them.
-GUEST_SETTINGS: dict[str, object] = {"rates.sim_joint_hz": 50.0, "bridge.state_publish_hz": 50.0,
-                                     "rates.control_hz": 50.0, "scheduling.realtime_priority": 0}
+# The user-mode Linux guest's clock mode ("inf-cpu" or "basic", tests/hil/run.py), "" natively. In the
+# guest every rate, watchdog and timeout is the production one: on virtual time the one guest CPU
+# never falls behind, and every duration a test measures is guest time.
+GUEST_TIME_TRAVEL = os.environ.get("EXO_HIL_GUEST", "")
+IN_GUEST = bool(GUEST_TIME_TRAVEL)
 
 
 # The whole loop first, on a guest nothing has loaded yet; the bench (production rates, which
@@ -48,6 +48,40 @@ def vcan0() -> str:
 
 @pytest.fixture
 def socketcan_overrides(overrides: dict[str, object]) -> dict[str, object]:
-    """The test's private Zenoh port and recording folder, vcan0, and rates the machine sustains."""
-    rates = GUEST_SETTINGS if IN_GUEST else {}
-    return {**overrides, "can.interface": "socketcan", "can.channel": CHANNEL, **rates}
+    """The test's private Zenoh port and recording folder, and vcan0; production rates."""
+    return {**overrides, "can.interface": "socketcan", "can.channel": CHANNEL}
+
+
+def _heard(bus: can.BusABC, seconds: float) -> set[int]:
+    ids, end = set(), time.monotonic() + seconds
+    while (left := end - time.monotonic()) > 0:
+        if (msg := bus.recv(left)) is not None:
+            ids.add(msg.arbitration_id)
+    return ids
+
+
+def _other_processes() -> list[str]:
+    found = []
+    for proc in Path("/proc").iterdir():
+        if proc.name.isdigit() and int(proc.name) not in (os.getpid(), 1):
+            try:
+                cmdline = (proc / "cmdline").read_bytes().replace(b"\0", b" ").decode(errors="replace").strip()
+            except OSError:
+                continue
+            if cmdline:
+                found.append(f"{proc.name}: {cmdline[:160]}")
+    return found
+
+
+@pytest.fixture(autouse=True)
+def quiet_bus(vcan0: str) -> None:
+    """Every case starts on a silent vcan0. A frame heard now was sent by a process an earlier case
+    left running (the 6.1 guest: test_socket read a node-1 state frame where it had sent node 3's,
+    through the bridge's filter, which passes every node's states): such a case fails here, naming
+    the ids and the processes, instead of in the next case's assertions."""
+    deadline = time.monotonic() + 5.0  # a process still in its clean stop gets that long
+    with can.Bus(interface="socketcan", channel=vcan0) as bus:
+        while heard := _heard(bus, 0.2):
+            if time.monotonic() > deadline:
+                pytest.fail(f"{vcan0} not quiet before the case: ids {', '.join(f'0x{i:x}' for i in sorted(heard))} "
+                            "still sent by a process an earlier case left running:\n" + "\n".join(_other_processes()))

@@ -1,9 +1,10 @@
 """PID 1 of the user-mode Linux guest that runs the HIL suite (started by tests/hil/run.py).
 
 The guest's root is the host's own file system (hostfs), so this is the project's own interpreter.
-It mounts what the suite needs, loads the CAN modules of the UML kernel (the guest has no kmod),
-creates vcan0, runs pytest with the console as its output, writes pytest's exit status to
-RESULT_DIR/rc and powers the guest off. Argument: RESULT_DIR (with run.json: timeout_s, pytest_args).
+It mounts what the suite needs, creates vcan0 (CAN and vcan are built into the kernel:
+tests/hil/uml.config), runs pytest with the console as its output, writes pytest's exit status to
+RESULT_DIR/rc and powers the guest off. Argument: RESULT_DIR (with run.json: pytest_args). The run's
+time bound is the host's (tests/hil/run.py): on virtual time a guest-side one would not be wall time.
 """
 
 from __future__ import annotations
@@ -11,15 +12,10 @@ from __future__ import annotations
 import ctypes
 import json
 import os
-import platform
 import subprocess
 import sys
 from pathlib import Path
 
-# Load order matters (each after what it depends on); sch_tbf lets a test fill the transmit queue.
-MODULES = ("drivers/net/can/dev/can-dev.ko", "drivers/net/can/vcan.ko", "net/can/can.ko", "net/can/can-raw.ko",
-           "net/sched/sch_tbf.ko")
-SYS_FINIT_MODULE = 313  # x86_64
 RB_POWER_OFF = 0x4321FEDC
 MOUNTS = (("proc", "/proc", "proc", ""), ("sysfs", "/sys", "sysfs", ""), ("devtmpfs", "/dev", "devtmpfs", ""),
           ("tmpfs", "/dev/shm", "tmpfs", "size=512m"), ("tmpfs", "/tmp", "tmpfs", "size=512m"),
@@ -39,14 +35,6 @@ def setup() -> None:
         if os.path.ismount(target):  # devtmpfs: mounted by the kernel
             continue
         sh("mount", "-t", fstype, *(("-o", options) if options else ()), source, target)
-    base = Path("/usr/lib/uml/modules") / platform.release() / "kernel"
-    for module in MODULES:
-        fd = os.open(base / module, os.O_RDONLY)
-        try:
-            if libc.syscall(SYS_FINIT_MODULE, fd, b"", 0) != 0 and ctypes.get_errno() != 17:  # EEXIST
-                raise OSError(ctypes.get_errno(), f"loading {module}")
-        finally:
-            os.close(fd)
     sh("ip", "link", "set", "lo", "up")
     sh("ip", "link", "add", "dev", "vcan0", "type", "vcan")
     sh("ip", "link", "set", "vcan0", "up")
@@ -55,19 +43,15 @@ def setup() -> None:
 def main() -> int:
     result_dir = Path(sys.argv[1])
     run = json.loads((result_dir / "run.json").read_text())
-    timeout_s, pytest_args = float(run["timeout_s"]), list(run["pytest_args"])
+    pytest_args = list(run["pytest_args"])
     rc = 3
     try:
         setup()
         env = {"PATH": f"{Path(sys.executable).parent}:/usr/sbin:/usr/bin:/sbin:/bin", "HOME": "/root",
-               "TMPDIR": "/tmp", "LANG": "C.UTF-8", "PYTHONUNBUFFERED": "1", "EXO_HIL_GUEST": "1",
+               "TMPDIR": "/tmp", "LANG": "C.UTF-8", "PYTHONUNBUFFERED": "1", "EXO_HIL_GUEST": run["time_travel"],
                "PY_COLORS": "1" if run.get("color") else "0"}
         env.update({k: v for k, v in os.environ.items() if k in SSE_ONLY_KEYS})  # from the kernel command line
-        rc = subprocess.run([sys.executable, "-m", "pytest", *pytest_args], cwd=ROOT, env=env,
-                            timeout=timeout_s).returncode
-    except subprocess.TimeoutExpired:
-        print(f"HIL guest: pytest ran past {timeout_s:g} s, stopped", flush=True)
-        rc = 124
+        rc = subprocess.run([sys.executable, "-m", "pytest", *pytest_args], cwd=ROOT, env=env).returncode
     except Exception as exc:  # anything: report it on the console, never leave the guest running
         print(f"HIL guest: set-up failed: {exc!r}", flush=True)
     finally:

@@ -1,11 +1,13 @@
 """Run the SocketCAN hardware-in-the-loop suite (tests/hil) where it can run, and say where it ran.
 
-    .venv/bin/python tests/hil/run.py [--timeout S] [--where auto|native|uml] [pytest args...]
+    .venv/bin/python tests/hil/run.py [--timeout S] [--where auto|native|uml]
+                                      [--time-travel inf-cpu|basic] [pytest args...]
 
 native: a `vcan0` exists here or can be made (`ip link add dev vcan0 type vcan`, root + the vcan
-module); one made here is deleted afterwards. uml: otherwise, inside a user-mode Linux guest
-(Debian's `user-mode-linux`: a 6.1 kernel with vcan, booted on the host's own root file system),
-one CPU, its console on this process's stdout. Neither: a skip line with the reason, exit 0.
+module); one made here is deleted afterwards. uml: otherwise, inside a user-mode Linux guest on
+virtual time (tests/hil/kernel.py builds its kernel once: 6.12 with time travel and vcan built in),
+booted on the host's own root file system, one CPU, its console on this process's stdout.
+Neither: one `HIL suite SKIPPED: <reason>` line, exit 0.
 The exit status is pytest's; a guest that runs past --timeout is killed with every host process
 it started (124).
 """
@@ -27,9 +29,15 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[2]
 HIL_DIR = Path(__file__).resolve().parent
-UML_MODULES = Path("/usr/lib/uml/modules")
-DEFAULT_TIMEOUT_S = 420.0
+sys.path.insert(0, str(HIL_DIR))
+from kernel import KernelUnavailableError, ensure_kernel  # noqa: E402
+
+DEFAULT_TIMEOUT_S = 600.0
 GUEST_MEM = "1536M"
+# inf-cpu: guest time advances only while the guest is idle (every program sees an infinitely fast
+# CPU: no starvation, reproducible); basic: real CPU speed, idle time skipped. Neither shows real
+# latencies (docs/hil.md).
+TIME_TRAVEL = {"inf-cpu": "time-travel=inf-cpu", "basic": "time-travel"}
 
 
 def have_vcan0() -> bool:
@@ -47,16 +55,6 @@ def make_vcan0() -> bool:
     return True
 
 
-def uml_kernel() -> tuple[str | None, str]:
-    """(linux.uml, '') where a UML kernel with vcan is installed, else (None, why not)."""
-    kernel = shutil.which("linux.uml")
-    if kernel is None:
-        return None, "no linux.uml (apt-get install user-mode-linux)"
-    if not list(UML_MODULES.glob("*/kernel/drivers/net/can/vcan.ko")):
-        return None, f"linux.uml has no vcan.ko under {UML_MODULES}"
-    return kernel, ""
-
-
 def run_native(pytest_args: list[str], made: bool) -> int:
     print(f"HIL: native run on vcan0{' (created for this run)' if made else ''}", flush=True)
     try:
@@ -68,7 +66,7 @@ def run_native(pytest_args: list[str], made: bool) -> int:
 
 # -- user-mode Linux ---------------------------------------------------------------------------------
 def _large_xstate() -> bool:
-    """UML 6.1 saves a guest's FPU state with PTRACE_SETREGSET in an 832-byte buffer; hosts whose
+    """UML saves a guest's FPU state with PTRACE_SETREGSET in an 832-byte buffer; hosts whose
     XSAVE area is larger (AVX-512, AMX) refuse it (EFAULT) and the guest's init dies at once."""
     try:
         flags = next(line for line in Path("/proc/cpuinfo").read_text().splitlines() if line.startswith("flags"))
@@ -102,7 +100,7 @@ def _no_xstate_regset() -> None:
     libc = ctypes.CDLL(None, use_errno=True)
     fprog = SockFprog(len(prog) // 8, prog)
     if libc.prctl(38, 1, 0, 0, 0) != 0 or libc.prctl(22, 2, ctypes.byref(fprog), 0, 0) != 0:  # NO_NEW_PRIVS, SECCOMP
-        raise OSError(ctypes.get_errno(), "seccomp filter for linux.uml")
+        raise OSError(ctypes.get_errno(), "seccomp filter for the UML kernel")
 
 
 # With the FPU state saved through FPREGS, the AVX registers of a guest process do not survive its
@@ -117,14 +115,14 @@ SSE_ONLY_ENV = {
 
 
 def _kill_tree(proc: subprocess.Popen) -> None:
-    """linux.uml runs every guest process as a host process in its session: end them all."""
+    """The UML kernel runs every guest process as a host process in its session: end them all."""
     with contextlib.suppress(ProcessLookupError):
         os.killpg(proc.pid, signal.SIGKILL)
     with contextlib.suppress(subprocess.TimeoutExpired):
         proc.wait(5)
 
 
-def run_uml(kernel: str, pytest_args: list[str], timeout_s: float) -> int:
+def run_uml(kernel: Path, pytest_args: list[str], timeout_s: float, time_travel: str) -> int:
     # Not under /tmp, which the guest replaces with its own tmpfs.
     result_dir = Path(tempfile.mkdtemp(prefix="exo-hil-", dir="/var/tmp"))
     uml_dir = result_dir / "uml"  # its mconsole socket: not in ~/.uml
@@ -133,15 +131,16 @@ def run_uml(kernel: str, pytest_args: list[str], timeout_s: float) -> int:
     mem_dir = shm if shm.is_dir() and os.access(shm, os.W_OK) else uml_dir  # guest memory on tmpfs: faster
     guest_py = Path(sys.executable).absolute()  # the venv's interpreter, seen through hostfs
     large = _large_xstate()
-    cmdline = [kernel, f"mem={GUEST_MEM}", "rootfstype=hostfs", "rootflags=/", "rw", "quiet",
-               f"umid=exo-hil-{os.getpid()}", f"uml_dir={uml_dir}", "con=null", "con0=fd:0,fd:1",
+    cmdline = [str(kernel), f"mem={GUEST_MEM}", "rootfstype=hostfs", "rootflags=/", "rw", "quiet",
+               TIME_TRAVEL[time_travel], f"umid=exo-hil-{os.getpid()}", f"uml_dir={uml_dir}",
+               "con=null", "ssl=null", "con0=fd:0,fd:1",
                *(f"{k}={v}" for k, v in (SSE_ONLY_ENV.items() if large else ())),
                f"init={guest_py}", "--", str(HIL_DIR / "guest_init.py"), str(result_dir)]
     # UML appends its own words to init's arguments: the run's settings travel in a file.
-    (result_dir / "run.json").write_text(json.dumps({"timeout_s": timeout_s - 30, "pytest_args": pytest_args,
+    (result_dir / "run.json").write_text(json.dumps({"pytest_args": pytest_args, "time_travel": time_travel,
                                                           "color": sys.stdout.isatty()}))
-    print(f"HIL: no vcan0 here; running the suite in user-mode Linux ({kernel}, one CPU"
-          f"{', FPU state via FPREGS' if large else ''})", flush=True)
+    print(f"HIL: no vcan0 here; running the suite in user-mode Linux ({kernel}, one CPU, "
+          f"{TIME_TRAVEL[time_travel]}{', FPU state via FPREGS' if large else ''})", flush=True)
     env = dict(os.environ, TMPDIR=str(mem_dir))
     proc = subprocess.Popen(cmdline, cwd=ROOT, stdin=subprocess.PIPE, stdout=subprocess.PIPE,
                             stderr=subprocess.STDOUT, start_new_session=True, env=env,
@@ -190,6 +189,8 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--timeout", type=float, default=DEFAULT_TIMEOUT_S, help="whole run, seconds")
     parser.add_argument("--where", choices=["auto", "native", "uml"], default="auto")
+    parser.add_argument("--time-travel", choices=sorted(TIME_TRAVEL), default="inf-cpu",
+                        help="the guest's clock (default inf-cpu)")
     args, pytest_args = parser.parse_known_args(argv)
     pytest_args = pytest_args or ["-q", "-rs"]
     if not any(Path(a.split("::")[0]).exists() for a in pytest_args if not a.startswith("-")):
@@ -199,12 +200,15 @@ def main(argv: list[str] | None = None) -> int:
             return run_native(pytest_args, made=False)
         if make_vcan0():
             return run_native(pytest_args, made=True)
-    kernel, why = uml_kernel()
-    if args.where == "native" or kernel is None:
-        print(f"HIL suite SKIPPED: no vcan0 here (not creatable) and {why or 'native run requested'}", flush=True)
-        return 0 if args.where == "auto" else 5
-    return run_uml(kernel, pytest_args, args.timeout)
-
+    if args.where == "native":
+        print("HIL suite SKIPPED: no vcan0 here (not creatable) and a native run was requested", flush=True)
+        return 5
+    try:
+        kernel = ensure_kernel(log=lambda line: print(line, flush=True))
+    except KernelUnavailableError as exc:
+        print(f"HIL suite SKIPPED: no vcan0 here (not creatable) and no guest kernel: {exc}", flush=True)
+        return 0
+    return run_uml(kernel, pytest_args, args.timeout, args.time_travel)
 
 if __name__ == "__main__":
     raise SystemExit(main())

@@ -6,17 +6,23 @@ from __future__ import annotations
 import json
 
 from bench.bench_bridge import bench_bridge
-from hil.conftest import IN_GUEST
+from hil.conftest import GUEST_TIME_TRAVEL
 
 
 def test_bench_bridge_on_socketcan_reports_throughput_loss_and_cpu(vcan0, capsys):
-    # Production rates (6 x 500 Hz state frames); in the one-CPU guest without real-time scheduling.
-    result = bench_bridge(5.0, f"socketcan:{vcan0}", {"scheduling.realtime_priority": 0} if IN_GUEST else None)
+    # Production rates (6 x 500 Hz state frames). In the guest the figures are virtual time's: CPU
+    # work costs no guest time there, so its frames/s and CPU share are not the machine's.
+    result = bench_bridge(5.0, f"socketcan:{vcan0}")
+    where = f"user-mode Linux, time-travel={GUEST_TIME_TRAVEL}: not real timing" if GUEST_TIME_TRAVEL else "native"
     with capsys.disabled():
-        print(f"\nbench_bridge on socketcan:{vcan0} ({'user-mode Linux guest' if IN_GUEST else 'native'}): "
+        print(f"\nbench_bridge on socketcan:{vcan0} ({where}): "
               f"{json.dumps(result)}")
     assert result["can"] == f"socketcan:{vcan0}"
     assert result["bridge_frames_in"] > 0 and result["frames_per_s"] > 0
-    assert result["setpoints_published"] > 0  # sent or stale: the one-CPU guest falls behind at these rates
-    assert 0.0 < result["cpu_share"] <= 1.5
-    assert result["lost"] >= 0
+    assert result["setpoints_published"] > 0
+    if GUEST_TIME_TRAVEL == "inf-cpu":
+        # CPU work costs no virtual time: no share to measure, and nothing can fall behind.
+        assert result["cpu_share"] == 0.0 and result["lost"] == 0 and result["stale"] == 0, result
+    else:
+        assert 0.0 < result["cpu_share"] <= 1.5
+        assert result["lost"] >= 0

@@ -61,7 +61,10 @@ def test_cangen_flood_of_foreign_ids_does_not_stop_the_control_frames(rig, vcan0
     """`cangen -g 0` (as fast as the bus takes it) with ids the protocol does not use: hold frames keep
     flowing to every joint at the watchdog rate and (natively) no PCB goes silent."""
     # Niced: on the one-CPU guest the flood and the loop share a core; on a real bus it is another node.
-    flood = subprocess.Popen(["nice", "-n", "10", "cangen", vcan0, "-g", "0", "-I", "555", "-L", "8", "-D", "i",
+    # In the guest a 0.05 ms gap (20 000 frames/s): a cangen that never sleeps would never let virtual
+    # time move, and the loop's timers would never fire (docs/hil.md).
+    gap_ms = "0.05" if IN_GUEST else "0"
+    flood = subprocess.Popen(["nice", "-n", "10", "cangen", vcan0, "-g", gap_ms, "-I", "555", "-L", "8", "-D", "i",
                               "-p", "10"], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     try:
         time.sleep(1.0)
@@ -74,9 +77,7 @@ def test_cangen_flood_of_foreign_ids_does_not_stop_the_control_frames(rig, vcan0
     assert len(foreign) > 500, f"the flood did not reach the bus ({len(foreign)} frames)"
     for leg, joint in (("left", "hip_flexion"), ("right", "knee_flexion")):
         frames = rig.observer.of(FrameKind.SETPOINT, {node_of(rig.cfg, leg, joint)}, since=t0, until=t0 + 3.0)
-        # The watchdog's 100 Hz holds; on the one-CPU guest the flood takes most of the CPU: >= 10/s.
-        expected = 3.0 * (10 if IN_GUEST else 50)
-        assert len(frames) > expected, f"{leg} {joint}: {len(frames)} control frames in 3 s of flood"
-    if not IN_GUEST:  # one CPU shared with a full-rate flood: the guest's PCBs may miss a heartbeat
-        assert not rig.faults("pcb_silent", since=t0)
+        # The watchdog's 100 Hz holds at least: >= 50/s.
+        assert len(frames) > 3.0 * 50, f"{leg} {joint}: {len(frames)} control frames in 3 s of flood"
+    assert not rig.faults("pcb_silent", since=t0)
     assert rig.assert_every_setpoint_frame_safe() > 0

@@ -49,7 +49,8 @@ def test_interface_down_and_up_holds_reports_and_recovers_without_restart(rig, v
         assert modes(rig.observer.of(FrameKind.SETPOINT, nodes, since=first, until=first + 0.005))[:1] in (
             ["hold"], ["track"])
     assert all(child.poll() is None for child in rig.children), "a process died with the interface"
-    assert (rig.bridge_health("reconnects") or 0) >= 1
+    # Counted in the bridge's health, which goes out every 1/health_hz: it may lag the recovery.
+    assert wait_for(lambda: (rig.bridge_health("reconnects") or 0) >= 1, 2), rig.bridge_health("reconnects")
     assert rig.assert_every_setpoint_frame_safe() > 0
 
 

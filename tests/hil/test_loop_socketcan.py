@@ -4,7 +4,9 @@ with `candump -L` from can-utils logging the bus as an independent witness; then
 from __future__ import annotations
 
 import json
+import math
 import signal
+import statistics
 import subprocess
 import time
 from collections import defaultdict
@@ -40,11 +42,9 @@ def walk(tmp_path_factory, vcan0):
     """One session for the module: walk, e-stop, hold, stop; the recording and the candump log."""
     from conftest import free_port, overrides_for_port
 
-    from hil.conftest import GUEST_SETTINGS, IN_GUEST
-
     tmp = tmp_path_factory.mktemp("loop")
     overrides = {**overrides_for_port(free_port()), "record.dir": str(tmp / "rec"),
-                 "pilot.state_file": str(tmp / "pilot.toml"), **(GUEST_SETTINGS if IN_GUEST else {})}
+                 "pilot.state_file": str(tmp / "pilot.toml")}
     cfg = load_config(overrides=overrides, environ={})
     rec, dump_log = tmp / "run.mcap", tmp / "candump.log"
     with dump_log.open("w") as out:
@@ -157,12 +157,18 @@ def test_estop_puts_the_stop_frame_on_vcan0_and_the_joints_hold(walk):
              is FrameKind.SETPOINT]
     assert not [f for f in after if f is not None and protocol.MODE_NAMES[f.signals["mode"]] == "track"], \
         "tracking setpoints on the bus after the stop frame"
-    # The PCBs hold: every joint's reported position stays put once the stop frame is in.
-    estop_ns = walk["estop_ns"]
+    # The PCBs hold: once the stop frame is in, every joint's reported position stays within its
+    # encoder's noise of where it stopped (the simulated encoder: white noise and quantisation).
+    estop_ns, sim = walk["estop_ns"], walk["cfg"].sim
+    within_rad = 8 * math.radians(sim.encoder_noise_deg) + math.radians(sim.encoder_resolution_deg)
     for leg, joint in keys.ALL_JOINTS:
         states = [m for m in walk["recorded"][keys.joint_state(leg, joint)] if m["stamp_ns"] > estop_ns + 300e6]
-        assert len(states) >= 5, (leg, joint)
+        assert len(states) >= 30, (leg, joint)
         positions = [m["position_rad"] for m in states]
-        assert max(positions) - min(positions) < 1e-3, f"{leg} {joint} moves after the e-stop"
+        third = len(positions) // 3
+        drift = statistics.fmean(positions[-third:]) - statistics.fmean(positions[:third])
+        assert abs(drift) < 1e-3, f"{leg} {joint} drifts {drift:.4f} rad after the e-stop"
+        held = statistics.median(positions)
+        assert max(abs(p - held) for p in positions) < within_rad, f"{leg} {joint} moves after the e-stop"
     faults = walk["recorded"][keys.FAULT]
     assert any(f["code"] == "estop" and f["active"] for f in faults)
