@@ -32,14 +32,17 @@ run: bytecode
 # Linux guest on virtual time, docs/hil.md). Both always run; the output ends with both summary lines
 # (or the HIL suite's SKIPPED line); the status fails if either failed. Where the guest's kernel is
 # not cached yet it is built beside the host suite under SCHED_IDLE (only the CPU the suite leaves).
-HIL_KERNEL_LOG := $(VENV)/hil-kernel.log
+TEST_LOGS := $(VENV)/test-logs
+SUMMARY_LINE := '^[0-9]+ [a-z]+.* in [0-9.]+s|^HIL suite SKIPPED'
 test: bytecode
 	$(VENV)/bin/ruff check .
-	@host=0; hil=0; \
-	chrt --idle 0 $(PY) tests/hil/kernel.py --if-needed > $(HIL_KERNEL_LOG) 2>&1 & kernel=$$!; \
-	$(PY) -m pytest -q -rs --durations=20 || host=$$?; \
-	wait $$kernel; grep -v "files compiled" $(HIL_KERNEL_LOG); \
-	$(PY) tests/hil/run.py || hil=$$?; \
+	@mkdir -p $(TEST_LOGS); host=0; hil=0; \
+	chrt --idle 0 $(PY) tests/hil/kernel.py --if-needed > $(TEST_LOGS)/hil-kernel.log 2>&1 & kernel=$$!; \
+	$(PY) -m pytest -q -rs --durations=20 2>&1 | tee $(TEST_LOGS)/host.log; host=$${PIPESTATUS[0]}; \
+	wait $$kernel; grep -v "files compiled" $(TEST_LOGS)/hil-kernel.log; \
+	$(PY) tests/hil/run.py 2>&1 | tee $(TEST_LOGS)/hil.log; hil=$${PIPESTATUS[0]}; \
+	echo "host suite: $$(grep -E $(SUMMARY_LINE) $(TEST_LOGS)/host.log | tail -n 1)"; \
+	grep -E $(SUMMARY_LINE) $(TEST_LOGS)/hil.log | tail -n 1 | sed -E 's/^([0-9])/HIL suite: \1/'; \
 	[ $$host -eq 0 ] && [ $$hil -eq 0 ]
 
 test-hil: bytecode

@@ -211,6 +211,7 @@ class RecordingWriter:
         self._opened_at = 0.0
         self._unflushed = 0
         self._unpersisted: list[tuple[int, str, bytes]] = []
+        self._in_file = self._notes = 0  # messages and notes (add_metadata) in the open file
         self._next_index = 0
 
     # -- files ---------------------------------------------------------------------------------
@@ -279,19 +280,29 @@ class RecordingWriter:
             self._writer.add_attachment(wall_ns, wall_ns, name, media_type, data)
         self._unflushed = 0
         self._unpersisted = []
+        self._in_file = self._notes = 0
 
     def close(self) -> None:
-        """Finish the open file (summary, footer), if any."""
+        """Finish the open file (summary, footer), if any. A rotated file that got no message and no
+        note (the series rotated on its last message) is removed: no file of a series is empty."""
         if self._writer is None:
             return
         writer, file = self._writer, self._file
         self._writer = self._file = self._channels = None
+        empty = self._in_file == 0 and self._notes == 0 and len(self.paths) > 1
         try:
             writer.finish()
             file.fsync()  # type: ignore[union-attr]
         finally:
             self.closed_bytes += file.tell()  # type: ignore[union-attr]
             file.close()  # type: ignore[union-attr]
+        if empty:
+            try:
+                self.paths[-1].unlink()
+            except OSError:
+                return  # kept: an empty file is clutter, not an error
+            self.paths.pop()
+            self._next_index -= 1
 
     def abandon(self) -> None:
         """Drop the open file after an I/O error: it stays readable up to its last chunk."""
@@ -310,6 +321,7 @@ class RecordingWriter:
     def add_metadata(self, name: str, data: dict[str, str]) -> None:
         assert self._writer is not None, "no open file"
         self._writer.add_metadata(name, data)
+        self._notes += 1
 
     def rotate_due(self) -> bool:
         if self._file is None:
@@ -358,6 +370,7 @@ class RecordingWriter:
             self._unpersisted = []  # a chunk with every message so far reached the OS
             self._writer.pack_chunk_indexes()
         self._unflushed += 1
+        self._in_file += 1
 
     def _check_sequence(self, key: str, source: str, seq: int, stamp_ns: int) -> None:
         last = self._last_seq.get((key, source))

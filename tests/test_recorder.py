@@ -280,6 +280,38 @@ def test_writer_rotates_on_time_and_compresses_with_lz4(cfg, tmp_path):
             assert meta["recording"]["file_index"] == str(i) and meta["recording"]["first_file"] == "t.mcap"
 
 
+def test_a_series_that_rotated_on_its_last_message_ends_without_an_empty_file(cfg, tmp_path):
+    """The recorder rotates right after the message that fills a file; stopped then, the new file
+    would hold only the series' metadata (seen once in a rehearsal). It is removed at close, unless
+    a note went into it (a loss record); an empty first file (a run that recorded nothing) stays."""
+    from recorder.writer import RecordingWriter
+    from shared.messages import GaitPeriod, encode
+
+    def period(i: int) -> bytes:
+        return encode(GaitPeriod(stamp_ns=i, source="period", seq=i, period_s=1.0, std_s=0.1, prior_s=1.0,
+                                 prior_std_s=0.1, speed_m_s=1.0))
+
+    record = msgspec.structs.replace(cfg.record, rotate_minutes=0.2 / 60)
+    for noted in (False, True):
+        out = tmp_path / f"noted{noted}" / "t.mcap"
+        writer = RecordingWriter(out, record, {"software": {"version": "x"}}, [])
+        writer.open_next()
+        writer.write(1_000, keys.GAIT_PERIOD, period(0))
+        time.sleep(0.25)
+        assert writer.rotate_due()
+        writer.rotate()  # as the recorder does after the message that made the file due
+        if noted:
+            writer.add_metadata("record_lost", {"exo/gait/period": "3"})
+        writer.close()
+        names = ["t.mcap", "t-001.mcap"] if noted else ["t.mcap"]
+        assert [p.name for p in writer.paths] == names
+        assert sorted(p.name for p in out.parent.iterdir()) == sorted(names)
+    nothing = RecordingWriter(tmp_path / "nothing" / "t.mcap", record, {}, [])
+    nothing.open_next()
+    nothing.close()
+    assert [p.name for p in nothing.paths] == ["t.mcap"] and nothing.paths[0].exists()
+
+
 def _write_chunks(writer, channels: int, chunks: int, pack) -> None:
     """`chunks` chunks of one message on each of `channels` channels (a chunk per flush)."""
     schema = writer.register_schema("s", "jsonschema", b"{}")

@@ -210,5 +210,6 @@ def main(argv: list[str] | None = None) -> int:
         return 0
     return run_uml(kernel, pytest_args, args.timeout, args.time_travel)
 
+
 if __name__ == "__main__":
     raise SystemExit(main())
