@@ -358,6 +358,9 @@ class Recorder:
                     self._retry = self.writer.take_unpersisted() + batch[i + 1:]
                     self.writer.abandon()
                     break
+                if not self.writer.is_open:  # the rotation after it failed: the rest waits for a new file
+                    self._retry = self._retry + batch[i + 1:]
+                    break
             now = time.monotonic()
             if now >= next_check:
                 next_check = now + 0.1
@@ -377,6 +380,9 @@ class Recorder:
                 if not self._write(*entry):
                     left = self.writer.take_unpersisted() + pending[i + 1:]
                     self.writer.abandon()
+                    break
+                if not self.writer.is_open:  # the rotation after it failed
+                    left, self._retry = self._retry + pending[i + 1:], []
                     break
             if len(left) >= len(pending):
                 break  # no chunk reached the disk: give up

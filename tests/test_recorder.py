@@ -461,3 +461,51 @@ def test_every_recorded_payload_is_the_published_bytes_while_the_writer_is_held_
     assert recorder.written >= 2 * count and node.counters["drops"] == 0
     # The backlog was the payloads themselves, accounted in bytes (all but that first batch).
     assert 0.8 * published["bytes"] <= backlog <= published["bytes"]
+
+
+def test_a_new_file_that_cannot_be_opened_at_rotation_loses_nothing(router, overrides, tmp_path):
+    """The disk fills exactly when the series rotates (the next file cannot be started): the rest of
+    the batch waits for the next file instead of meeting a closed writer, and every published
+    payload is recorded once."""
+    import errno
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    from recorder.recorder import Recorder
+    from shared.config import load_config
+    from shared.node import Node
+
+    cfg = load_config(overrides={**overrides, "record.rotate_size_mb": 0.1, "record.chunk_size_kb": 16}, environ={})
+    count, out, digests_path = 1500, tmp_path / "full.mcap", tmp_path / "digests.json"
+    node = Node("recorder", cfg)
+    recorder = Recorder(node, cfg, out)
+    open_next, calls = recorder.writer.open_next, []
+
+    def full_at_first_rotation():
+        calls.append(1)
+        if len(calls) == 2:
+            raise OSError(errno.ENOSPC, "No space left on device")
+        return open_next()
+
+    recorder.writer.open_next = full_at_first_rotation
+    recorder.start()
+    try:
+        publisher = Path(__file__).parent / "helpers" / "digest_publisher.py"
+        done = subprocess.run([sys.executable, str(publisher), cfg.zenoh.connect[0], "pubR", str(count),
+                               str(digests_path)], capture_output=True, text=True, timeout=120)
+        assert done.returncode == 0, done.stderr[-2000:]
+        time.sleep(0.5)
+        assert recorder._thread.is_alive(), "the writer thread died"
+    finally:
+        recorder.stop()
+        node.close()
+    assert len(calls) >= 3, "no rotation failed and recovered"
+    sent = json.loads(digests_path.read_text())["digests"]
+    recorded: dict[str, list[int]] = {key: [] for key in sent}
+    for channel, message in (item for path in series(out) for item in scan(path)):
+        if channel.topic in sent:
+            recorded[channel.topic].append(json.loads(message.data)["seq"])
+    for key in sent:
+        assert sorted(recorded[key]) == list(range(count)), f"{key}: {len(recorded[key])} of {count} recorded"
+    assert recorder.lost == 0 and node.counters["io_errors"] == 1
