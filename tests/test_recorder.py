@@ -407,16 +407,26 @@ def test_queue_overflow_is_counted_reported_and_accounted(router, overrides, tmp
     assert missing <= final["drops"] <= missing + own
 
 
+def _publish_digests(cfg, name: str, count: int, digests_path) -> dict:
+    """Run tests/helpers/digest_publisher.py (a real process) to its end; what it says it published."""
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    publisher = Path(__file__).parent / "helpers" / "digest_publisher.py"
+    done = subprocess.run([sys.executable, str(publisher), cfg.zenoh.connect[0], name, str(count), str(digests_path)],
+                          capture_output=True, text=True, timeout=120)
+    assert done.returncode == 0, done.stderr[-2000:]
+    return json.loads(digests_path.read_text())
+
+
 def test_every_recorded_payload_is_the_published_bytes_while_the_writer_is_held_back(router, cfg, tmp_path):
     """The recorder owns each payload before Zenoh's callback returns: with the writer stalled
     while a publisher streams (the backlog of a starved recorder), every recorded payload still
     equals, byte for byte, what was published under its seq, and the backlog's memory is the
     payloads' own size (no receive buffers pinned)."""
     import hashlib
-    import subprocess
-    import sys
     import threading
-    from pathlib import Path
 
     from recorder.recorder import BATCH, Recorder
     from shared.node import Node
@@ -434,10 +444,7 @@ def test_every_recorded_payload_is_the_published_bytes_while_the_writer_is_held_
     recorder.writer.write = held_write  # the writer thread stalls on its first message
     recorder.start()
     try:
-        publisher = Path(__file__).parent / "helpers" / "digest_publisher.py"
-        done = subprocess.run([sys.executable, str(publisher), cfg.zenoh.connect[0], "pubD", str(count),
-                               str(digests_path)], capture_output=True, text=True, timeout=120)
-        assert done.returncode == 0, done.stderr[-2000:]
+        published = _publish_digests(cfg, "pubD", count, digests_path)
         # Everything is queued but the writer's first batch (taken before it stalled).
         assert wait_for(lambda: len(recorder._queue) >= 2 * count - BATCH, timeout=20), len(recorder._queue)
         backlog = recorder._queue.bytes
@@ -446,7 +453,6 @@ def test_every_recorded_payload_is_the_published_bytes_while_the_writer_is_held_
         recorder.stop()
         node.close()
 
-    published = json.loads(digests_path.read_text())
     sent = published["digests"]
     recorded: dict[str, dict[str, str]] = {key: {} for key in sent}
     for channel, message in (item for path in series(out) for item in scan(path)):
@@ -468,9 +474,6 @@ def test_a_new_file_that_cannot_be_opened_at_rotation_loses_nothing(router, over
     the batch waits for the next file instead of meeting a closed writer, and every published
     payload is recorded once."""
     import errno
-    import subprocess
-    import sys
-    from pathlib import Path
 
     from recorder.recorder import Recorder
     from shared.config import load_config
@@ -491,17 +494,13 @@ def test_a_new_file_that_cannot_be_opened_at_rotation_loses_nothing(router, over
     recorder.writer.open_next = full_at_first_rotation
     recorder.start()
     try:
-        publisher = Path(__file__).parent / "helpers" / "digest_publisher.py"
-        done = subprocess.run([sys.executable, str(publisher), cfg.zenoh.connect[0], "pubR", str(count),
-                               str(digests_path)], capture_output=True, text=True, timeout=120)
-        assert done.returncode == 0, done.stderr[-2000:]
+        sent = _publish_digests(cfg, "pubR", count, digests_path)["digests"]
         time.sleep(0.5)
         assert recorder._thread.is_alive(), "the writer thread died"
     finally:
         recorder.stop()
         node.close()
     assert len(calls) >= 3, "no rotation failed and recovered"
-    sent = json.loads(digests_path.read_text())["digests"]
     recorded: dict[str, list[int]] = {key: [] for key in sent}
     for channel, message in (item for path in series(out) for item in scan(path)):
         if channel.topic in sent:

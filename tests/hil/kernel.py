@@ -156,8 +156,10 @@ def _compile(make: list[str], tree: Path, started: float, log) -> None:
 
 
 def main(argv: list[str] | None = None) -> int:
+    from run import have_vcan0  # the runner's own test (run imports this module at its top)
+
     args = sys.argv[1:] if argv is None else argv
-    if "--if-needed" in args and subprocess.run(["ip", "link", "show", "vcan0"], capture_output=True).returncode == 0:
+    if "--if-needed" in args and have_vcan0():
         print("HIL kernel: not needed (vcan0 is here: the suite runs natively)")
         return 0
     try:
