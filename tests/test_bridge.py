@@ -126,7 +126,14 @@ def test_setpoint_checks_and_timeout_hold(make_rig):
                <= max(step, lim.velocity_max * min(max(b.t - a.t + 0.002, stamp_gap_s), window)) + 2e-4
                for a, b in itertools.pairwise(every) if modes([a, b]) == ["track", "track"])
     assert all(abs(s.frame.signals["velocity"]) <= lim.velocity_max for s in track)
-    assert wait_for(lambda: rig.states[(leg, joint)].position_rad > lim.position_max - 0.2, 3)  # the PCB follows
+    # The PCB follows, while it is sent setpoints (a pause is a timeout: held where it then is).
+    def follows() -> bool:
+        rig.setpoint(leg, joint, 3.0, velocity=100.0)
+        return rig.states[(leg, joint)].position_rad > lim.position_max - 0.2
+
+    assert wait_for(follows, 5, step=0.01)
+    # Then held (the timeout), so no answer to a good setpoint is still on its way below.
+    assert wait_for(lambda: modes(rig.observer.of(FrameKind.SETPOINT, {node})[-1:]) == ["hold"], 2)
     # Stale (older than setpoint_max_age_ms) and non-finite: nothing is sent for them.
     t_bad = time.monotonic()
     old = now_ns() - int(cfg.bridge.setpoint_max_age_ms * 3e6)
@@ -137,13 +144,21 @@ def test_setpoint_checks_and_timeout_hold(make_rig):
     assert wait_for(lambda: rig.faults("setpoint_stale", leg=leg))
     assert wait_for(lambda: (rig.bridge_health(f"malformed:{keys.joint_setpoint(leg, joint)}") or 0) >= 3)
     assert set(modes(rig.observer.of(FrameKind.SETPOINT, {node}, since=t_bad))) <= {"hold"}
-    # Setpoint timeout: the joint is held within the watchdog period.
-    rig.setpoint(leg, joint, 1.5)
+    # Setpoint timeout: one tracking frame answers the last setpoint (on a loaded machine it can reach
+    # the bus well after the put), then the joint is held within the timeout and a watchdog period.
     t_last = time.monotonic()
-    assert wait_for(lambda: rig.observer.of(FrameKind.SETPOINT, {node}, since=t_last + 0.02), 2)
-    after = rig.observer.of(FrameKind.SETPOINT, {node}, since=t_last + 0.02)
-    assert set(modes(after)) == {"hold"}
-    assert after[0].t - t_last < HOLD_BOUND_S, f"hold after {after[0].t - t_last:.3f} s"
+    rig.setpoint(leg, joint, 1.5)
+    timeout_s = cfg.bridge.setpoint_timeout_ms / 1e3
+    assert wait_for(lambda: "hold" in modes(rig.observer.of(FrameKind.SETPOINT, {node}, since=t_last + timeout_s)), 2)
+    after = rig.observer.of(FrameKind.SETPOINT, {node}, since=t_last)
+    seen = modes(after)
+    assert seen.count("track") <= 1, seen
+    answer = after[seen.index("track")] if "track" in seen else None
+    holds = [s for s in after if answer is None or s.t > answer.t]
+    assert holds and set(modes(holds)) == {"hold"}, seen
+    start = t_last if answer is None else answer.t
+    assert holds[0].t - start < HOLD_BOUND_S or rig.stalled(start, holds[0].t), (
+        f"hold {holds[0].t - start:.3f} s after the last setpoint, no stall recorded")
     assert wait_for(lambda: rig.faults("setpoint_timeout", leg=leg))
     assert rig.assert_every_setpoint_frame_safe() > 50
 
@@ -230,6 +245,7 @@ FAULT_SCHEDULE = [
     ("drop:node=2,p=0.5", "counter_error"),
 ]
 FIRST_AT_S, WINDOW_S, EVERY_S = 3.0, 0.4, 1.1
+LATE_S = 3.0  # how late a stalled rig's fault still counts for its window (no window repeats its node and code sooner)
 
 
 def scheduled_faults() -> list[str]:
@@ -252,11 +268,15 @@ def test_every_injected_fault_holds_its_leg_and_raises_a_fault(make_rig):
         w1 = w0 + WINDOW_S + 0.5
         of_joint = [(t, f) for t, f in list(rig.faults_seen) if f.code == code and f.leg == leg and f.joint == joint]
         # Raised in the window, or still active from before it (a starved start had raised it already:
-        # the leg is held all the same, and a fault already up is not raised again).
+        # the leg is held all the same, and a fault already up is not raised again), or raised later
+        # where a process of the rig recorded that it could not run in between (the simulator injects
+        # on its own late ticks, the bridge decodes late).
         before = [f for t, f in of_joint if t < w0 - 0.3]
-        evidence = [(t, f) for t, f in of_joint if w0 - 0.3 <= t <= w1] or [(w0, f) for f in before[-1:] if f.active]
+        evidence = ([(t, f) for t, f in of_joint if w0 - 0.3 <= t <= w1]
+                    or [(w0, f) for f in before[-1:] if f.active]
+                    or [(t, f) for t, f in of_joint if w1 < t <= w1 + LATE_S and rig.stalled(w0, t)][:1])
         seen = [(round(t - w0, 3), f.code, f.active) for t, f in rig.faults_seen if f.joint == joint and f.leg == leg]
-        assert evidence, f"{spec}: no {code} fault for {leg} {joint} in its window: {seen}"
+        assert evidence, f"{spec}: no {code} fault for {leg} {joint} in its window (nor later after a stall): {seen}"
         assert all(f.severity == "hold" for _, f in evidence)
         held = [s for s in rig.observer.of(FrameKind.SETPOINT, leg_nodes(cfg, leg), since=w0 - 0.3, until=w1)
                 if modes([s]) == ["hold"]]

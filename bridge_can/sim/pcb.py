@@ -8,6 +8,7 @@ import random
 import threading
 import time
 from dataclasses import dataclass, field
+from typing import Any
 
 import can
 
@@ -116,6 +117,12 @@ class PcbSimulator:
         self._timer.stop()
         if self._notifier is not None:
             self._notifier.stop(timeout=1.0)
+
+    def health(self) -> dict[str, Any]:
+        """The Node.health_extra part: counters, and the ticks that ran late (`Health.stalls_ns`), which
+        tell a starved simulator's late frames from a bridge's fault."""
+        return {"counters": dict(self.counts, ticks=self._timer.ticks, overruns=self._timer.overruns),
+                "stalls_ns": self._timer.take_stalls()}
 
     @property
     def elapsed_s(self) -> float:

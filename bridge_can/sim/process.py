@@ -38,8 +38,7 @@ def run(cfg: Config, duration_s: float | None = None, mode: str | None = None, s
         profile = profile or cycle.profile
         bus = open_bus(cfg.can)
         sim = PcbSimulator(cfg, bus, mode, replay, specs, node)
-        node.health_extra.append(lambda: {"counters": dict(sim.counts, ticks=sim._timer.ticks,
-                                                           overruns=sim._timer.overruns)})
+        node.health_extra.append(sim.health)
         profile_pub = node.publisher(keys.PILOT_PROFILE)
         command_pub = node.publisher(keys.PILOT_COMMAND)
 

@@ -15,6 +15,7 @@ import threading
 import time
 import uuid
 from dataclasses import dataclass, field
+from typing import Any
 
 import can
 from conftest import wait_for
@@ -97,6 +98,7 @@ class Rig:
         self.faults_seen: list[tuple[float, object]] = []
         self.states: dict[tuple[str, str], object] = {}
         self.health: dict[str, object] = {}
+        self.stalls: list[tuple[float, float]] = []  # every (due, ran) a process reported, time.monotonic() axis
         self.sim = None
         self.bridge = None
 
@@ -110,7 +112,7 @@ class Rig:
         self.nodes.append(self.tester)
         self.tester.subscribe(keys.FAULT, lambda m, k: self.faults_seen.append((m.stamp_ns / 1e9, m)))
         self.tester.subscribe(keys.ALL_JOINT_STATES, lambda m, k: self.states.__setitem__((m.leg, m.joint), m))
-        self.tester.subscribe(keys.ALL_HEALTH, lambda m, k: self.health.__setitem__(m.service, m))
+        self.tester.subscribe(keys.ALL_HEALTH, self._on_health)
         self.raw_setpoint = self.tester.session.declare_publisher(keys.joint_setpoint("left", "knee_flexion"))
         if self.interface == "virtual":
             self._start_in_process()
@@ -139,6 +141,8 @@ class Rig:
         self.sim_bus = open_bus(self.cfg.can)
         specs = [FaultSpec.parse(f) for f in self.fault_specs]
         self.sim = PcbSimulator(self.cfg, self.sim_bus, self.mode, replay, specs, sim_node).start()
+        sim_node.health_extra.append(self.sim.health)
+        sim_node.start_health()
 
     def _start_children(self) -> None:
         from conftest import exo_cmd, set_args
@@ -173,6 +177,16 @@ class Rig:
         assert all(code == 0 for _args, code in exits), f"child processes exited: {exits}"
 
     # -- helpers ---------------------------------------------------------------------------------
+    def _on_health(self, m: Any, _key: str) -> None:
+        self.health[m.service] = m
+        self.stalls += [(a / 1e9, b / 1e9) for a, b in m.stalls_ns]
+
+    def stalled(self, t0: float, t1: float) -> bool:
+        """Whether a process of the rig (the bridge's watchdog, the simulated PCBs' timer) reported
+        that it could not run at some time in [t0, t1] (time.monotonic() axis): what a starved
+        machine delayed is excused by that record, not by a wider margin."""
+        return any(a < t1 and b > t0 for a, b in list(self.stalls))
+
     def bridge_health(self, counter: str) -> int | None:
         h = self.health.get("bridge")
         return None if h is None else h.counters.get(counter, 0)
