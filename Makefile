@@ -29,20 +29,25 @@ run: bytecode
 	$(VENV)/bin/exo up --sim
 
 # Ruff, the host suite, then the SocketCAN suite (tests/hil: natively on vcan0, else in a user-mode
-# Linux guest on virtual time, docs/hil.md). Both always run; the output ends with both summary lines
-# (or the HIL suite's SKIPPED line); the status fails if either failed. Where the guest's kernel is
-# not cached yet it is built beside the host suite under SCHED_IDLE (only the CPU the suite leaves).
+# Linux guest on virtual time, docs/hil.md). Both always run; the output ends with where the HIL suite
+# ran, both summary lines (or its SKIPPED line) and each failure's one line; the status fails if
+# either failed. Where the guest's kernel is not cached yet it is built beside the host suite under
+# SCHED_IDLE (only the CPU the suite leaves).
 TEST_LOGS := $(VENV)/test-logs
 SUMMARY_LINE := '^[0-9]+ [a-z]+.* in [0-9.]+s|^HIL suite SKIPPED'
+FAILED_LINE := '^(FAILED|ERROR) '
 test: bytecode
 	$(VENV)/bin/ruff check .
 	@mkdir -p $(TEST_LOGS); host=0; hil=0; \
 	chrt --idle 0 $(PY) tests/hil/kernel.py --if-needed > $(TEST_LOGS)/hil-kernel.log 2>&1 & kernel=$$!; \
-	$(PY) -m pytest -q -rs --durations=20 2>&1 | tee $(TEST_LOGS)/host.log; host=$${PIPESTATUS[0]}; \
+	$(PY) -m pytest -q -rfEs --durations=20 2>&1 | tee $(TEST_LOGS)/host.log; host=$${PIPESTATUS[0]}; \
 	wait $$kernel; grep -v "files compiled" $(TEST_LOGS)/hil-kernel.log; \
 	$(PY) tests/hil/run.py 2>&1 | tee $(TEST_LOGS)/hil.log; hil=$${PIPESTATUS[0]}; \
+	grep -m 1 '^HIL: ' $(TEST_LOGS)/hil.log; \
 	echo "host suite: $$(grep -E $(SUMMARY_LINE) $(TEST_LOGS)/host.log | tail -n 1)"; \
+	grep -E $(FAILED_LINE) $(TEST_LOGS)/host.log | cut -c 1-400; \
 	grep -E $(SUMMARY_LINE) $(TEST_LOGS)/hil.log | tail -n 1 | sed -E 's/^([0-9])/HIL suite: \1/'; \
+	grep -E $(FAILED_LINE) $(TEST_LOGS)/hil.log | cut -c 1-400; \
 	[ $$host -eq 0 ] && [ $$hil -eq 0 ]
 
 test-hil: bytecode

@@ -25,6 +25,12 @@ MOISSENET = DATA_DIR / "moissenet2019_knee_cycles.parquet"
 BOVI = DATA_DIR / "bovi2011_group_means.parquet"
 
 
+def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
+    # `make test` builds the HIL guest's kernel beside this suite: a test that waits for it runs last,
+    # so the wait overlaps the build instead of holding the rest of the suite back.
+    items.sort(key=lambda item: item.get_closest_marker("uml_kernel") is not None)
+
+
 def wait_for(predicate, timeout: float = 15.0, step: float = 0.02) -> bool:
     """Poll `predicate` until it holds or `timeout` passes; whether it held."""
     deadline = time.monotonic() + timeout

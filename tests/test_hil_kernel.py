@@ -3,6 +3,8 @@ The build itself runs in `make test` (tests/hil/run.py), once per machine."""
 
 from __future__ import annotations
 
+import errno
+import functools
 import importlib.util
 import stat
 from pathlib import Path
@@ -63,3 +65,27 @@ def test_a_cached_kernel_is_used_as_it_is_and_a_missing_source_is_a_reason(kerne
     said: list[str] = []
     assert kernel.ensure_kernel(log=said.append) == cached
     assert said == []  # nothing built, nothing to say
+
+
+@pytest.fixture
+def runner():
+    spec = importlib.util.spec_from_file_location("hil_run", HIL_DIR / "run.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+@pytest.mark.slow
+@pytest.mark.uml_kernel
+@pytest.mark.timeout(1800)  # a build beside the suite can take longer than the suite's 300 s
+def test_a_host_that_refuses_the_fpu_buffer_is_found_and_worked_around(runner, tmp_path):
+    # The real kernel (built or waited for: `make test` builds it beside this suite). An AMX host
+    # answers UML's PTRACE_SETREGSET with EFAULT; a seccomp filter makes this host answer the same.
+    try:
+        linux = runner.ensure_kernel(log=lambda line: None)
+    except runner.KernelUnavailableError as e:
+        pytest.skip(f"no user-mode Linux kernel here: {e}")
+    amx_like = functools.partial(runner.refuse_xstate_regset, (runner.PTRACE_SETREGSET,), errno.EFAULT)
+    assert runner.xstate_refused(linux, tmp_path, preexec_fn=amx_like)
+    # The workaround (both requests refused: UML falls back to FPREGS) boots past that point.
+    assert not runner.xstate_refused(linux, tmp_path, preexec_fn=runner.refuse_xstate_regset)

@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import errno
 import json
 import os
 import shutil
@@ -25,6 +26,7 @@ import subprocess
 import sys
 import tempfile
 import time
+from collections.abc import Callable
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -65,33 +67,48 @@ def run_native(pytest_args: list[str], made: bool) -> int:
 
 
 # -- user-mode Linux ---------------------------------------------------------------------------------
-def _large_xstate() -> bool:
-    """UML saves a guest's FPU state with PTRACE_SETREGSET in an 832-byte buffer; hosts whose
-    XSAVE area is larger (AVX-512, AMX) refuse it (EFAULT) and the guest's init dies at once."""
+def xstate_refused(kernel: Path, uml_dir: Path, preexec_fn: Callable[[], None] | None = None) -> bool:
+    """Whether this host refuses the kernel's FPU-state buffer. UML writes a guest process's FPU
+    state with PTRACE_SETREGSET(NT_X86_XSTATE), whose size must equal the host's XSAVE area: 6.12's
+    buffer (2696 bytes) fits AVX-512, not AMX, and a CPU's XSAVE layout is not in /proc/cpuinfo.
+    So it is tried: a 0.1 s boot whose init is /bin/true, refused if the first switch to user
+    space fails (the guest's init would die at once)."""
+    probe = [str(kernel), "mem=64M", "rootfstype=hostfs", "rootflags=/", "rw", "quiet",
+             f"umid=exo-hil-probe-{os.getpid()}", f"uml_dir={uml_dir}", "con=null", "ssl=null",
+             "con0=fd:0,fd:1", "init=/bin/true"]
     try:
-        flags = next(line for line in Path("/proc/cpuinfo").read_text().splitlines() if line.startswith("flags"))
-    except (OSError, StopIteration):
-        return False
-    return bool({"avx512f", "amx_tile"} & set(flags.split()))
+        out = subprocess.run(probe, stdin=subprocess.DEVNULL, capture_output=True, timeout=60,
+                             start_new_session=True, preexec_fn=preexec_fn)
+    except subprocess.TimeoutExpired:
+        return False  # it booted and did not panic at once: the real boot will tell
+    return b"set fp regs failed" in out.stdout + out.stderr
 
 
-def _no_xstate_regset() -> None:
-    """In the child before exec: a seccomp filter makes ptrace(PTRACE_{GET,SET}REGSET, NT_X86_XSTATE)
-    fail, so UML falls back to PTRACE_{GET,SET}FPREGS (x87/SSE), which every host accepts. Guest
-    processes' own system calls are intercepted by ptrace before seccomp sees them: unaffected."""
+PTRACE_GETREGSET, PTRACE_SETREGSET, NT_X86_XSTATE = 0x4204, 0x4205, 0x202
+
+
+def refuse_xstate_regset(requests: tuple[int, ...] = (PTRACE_GETREGSET, PTRACE_SETREGSET),
+                         error: int = errno.EIO) -> None:
+    """In the child before exec, where the host refuses the buffer (xstate_refused): a seccomp
+    filter makes ptrace(`requests`, NT_X86_XSTATE) fail, so UML falls back to
+    PTRACE_{GET,SET}FPREGS (x87/SSE), which every host accepts. Guest processes' own system calls are
+    intercepted by ptrace before seccomp sees them: unaffected. (Refusing only SETREGSET with EFAULT
+    is how an AMX host answers: tests/test_hil_kernel.py.)"""
     import ctypes
 
     def insn(code: int, k: int, jt: int = 0, jf: int = 0) -> bytes:
         return struct.pack("HBBI", code, jt, jf, k)
 
     ld, jeq, ret = 0x20, 0x15, 0x06  # BPF_LD|BPF_W|BPF_ABS, BPF_JMP|BPF_JEQ|BPF_K, BPF_RET|BPF_K
-    allow, eio = 0x7FFF0000, 0x00050000 | 5
+    n = len(requests)
+    allow, refuse = 0x7FFF0000, 0x00050000 | error  # SECCOMP_RET_ALLOW, SECCOMP_RET_ERRNO
     prog = b"".join((
-        insn(ld, 4), insn(jeq, 0xC000003E, 0, 7),  # arch x86_64, else allow
-        insn(ld, 0), insn(jeq, 101, 0, 5),  # ptrace, else allow
-        insn(ld, 16), insn(jeq, 0x4204, 1, 0), insn(jeq, 0x4205, 0, 2),  # PTRACE_GETREGSET / SETREGSET
-        insn(ld, 32), insn(jeq, 0x202, 1, 0),  # NT_X86_XSTATE
-        insn(ret, allow), insn(ret, eio),
+        insn(ld, 4), insn(jeq, 0xC000003E, 0, 5 + n),  # arch x86_64, else allow
+        insn(ld, 0), insn(jeq, 101, 0, 3 + n),  # ptrace, else allow
+        insn(ld, 16),  # its request
+        *(insn(jeq, r, n - 1 - k, 2 if k == n - 1 else 0) for k, r in enumerate(requests)),
+        insn(ld, 32), insn(jeq, NT_X86_XSTATE, 1, 0),  # its regset
+        insn(ret, allow), insn(ret, refuse),
     ))
 
     class SockFprog(ctypes.Structure):
@@ -130,7 +147,7 @@ def run_uml(kernel: Path, pytest_args: list[str], timeout_s: float, time_travel:
     shm = Path("/dev/shm")
     mem_dir = shm if shm.is_dir() and os.access(shm, os.W_OK) else uml_dir  # guest memory on tmpfs: faster
     guest_py = Path(sys.executable).absolute()  # the venv's interpreter, seen through hostfs
-    large = _large_xstate()
+    large = xstate_refused(kernel, uml_dir)
     cmdline = [str(kernel), f"mem={GUEST_MEM}", "rootfstype=hostfs", "rootflags=/", "rw", "quiet",
                TIME_TRAVEL[time_travel], f"umid=exo-hil-{os.getpid()}", f"uml_dir={uml_dir}",
                "con=null", "ssl=null", "con0=fd:0,fd:1",
@@ -144,7 +161,7 @@ def run_uml(kernel: Path, pytest_args: list[str], timeout_s: float, time_travel:
     env = dict(os.environ, TMPDIR=str(mem_dir))
     proc = subprocess.Popen(cmdline, cwd=ROOT, stdin=subprocess.PIPE, stdout=subprocess.PIPE,
                             stderr=subprocess.STDOUT, start_new_session=True, env=env,
-                            preexec_fn=_no_xstate_regset if large else None)
+                            preexec_fn=refuse_xstate_regset if large else None)
     deadline = time.monotonic() + timeout_s
     old_term = signal.signal(signal.SIGTERM, lambda *_: (_kill_tree(proc), sys.exit(143)))
     try:
@@ -192,7 +209,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--time-travel", choices=sorted(TIME_TRAVEL), default="inf-cpu",
                         help="the guest's clock (default inf-cpu)")
     args, pytest_args = parser.parse_known_args(argv)
-    pytest_args = pytest_args or ["-q", "-rs"]
+    pytest_args = pytest_args or ["-q", "-rfEs"]
     if not any(Path(a.split("::")[0]).exists() for a in pytest_args if not a.startswith("-")):
         pytest_args.append(str(HIL_DIR.relative_to(ROOT)))  # options only: the whole HIL suite, never tests/
     if args.where != "uml":

@@ -22,7 +22,8 @@ def test_bench_bridge_on_socketcan_reports_throughput_loss_and_cpu(vcan0, capsys
     assert result["setpoints_published"] > 0
     if GUEST_TIME_TRAVEL == "inf-cpu":
         # CPU work costs no virtual time: no share to measure, and nothing can fall behind.
-        assert result["cpu_share"] == 0.0 and result["lost"] == 0 and result["stale"] == 0, result
+        nonzero = {k: result[k] for k in ("cpu_share", "lost", "stale") if result[k] != 0}
+        assert not nonzero, f"must be 0 on virtual time: {nonzero} (whole result above)"
     else:
         assert 0.0 < result["cpu_share"] <= 1.5
         assert result["lost"] >= 0
