@@ -53,7 +53,17 @@ from shared import keys, processes
 from shared.config import Config
 from shared.errors import ExoError
 from shared.keys import matches
-from shared.messages import GaitPhase, Health, JointState, Message, PayloadError, decode, encode, message_type
+from shared.messages import (
+    GaitPeriod,
+    GaitPhase,
+    Health,
+    JointState,
+    Message,
+    PayloadError,
+    decode,
+    encode,
+    message_type,
+)
 from shared.pilot_state import PilotStateError, validate_profile
 from shared.service import Output, ServiceCore
 
@@ -100,6 +110,9 @@ class KeyComparison:
     metric: str | None = None  # what `difference` measures
     difference: float | None = None  # over the `scored` pairs only: both sides valid (phase) / tracking (setpoints)
     scored: int = 0
+    # Pairs valid on both sides but not scored: within a gait cycle after a stall its live service
+    # recorded (`excused_windows`).
+    excused: int = 0
     valid_recorded: float | None = None  # share of the recorded samples that were valid / tracking
     valid_rerun: float | None = None  # the same share in the re-run
     agreement: float | None = None  # share of re-run samples whose validity / mode matches the recorded one
@@ -126,10 +139,12 @@ class OfflineResult:
                  f"{self.outputs} outputs in {self.wall_s:.2f} s -> {self.out_path}",
                  f"pilot at start: {self.pilot}; config: {self.config_source}",
                  "valid: share of samples valid (phase) or tracking (setpoints), recorded / re-run; agree: share "
-                 "of re-run samples with the recorded one's flag; difference over the samples valid on both sides",
+                 "of re-run samples with the recorded one's flag; difference over the samples valid on both sides, "
+                 "less those excused (a gait cycle after a stall the live service recorded)",
                  f"{'key':40s} {'recorded':>8s} {'re-run':>8s} {'valid':>11s} {'agree':>6s}  difference"]
         for k in self.keys:
-            diff = "" if k.difference is None else f"{k.metric} {k.difference:.4g} (n {k.scored})"
+            excused = f", {k.excused} excused" if k.excused else ""
+            diff = "" if k.difference is None else f"{k.metric} {k.difference:.4g} (n {k.scored}{excused})"
             valid = "" if k.valid_recorded is None else f"{k.valid_recorded:.2f}/{k.valid_rerun:.2f}"
             agree = "" if k.agreement is None else f"{k.agreement:.3f}"
             lines.append(f"{k.key:40s} {k.recorded:8d} {k.rerun:8d} {valid:>11s} {agree:>6s}  {diff}")
@@ -325,12 +340,24 @@ def _valid(samples: list[tuple[int, Message]], how: processes.Comparison) -> np.
     return np.array([getattr(m, name) == value for _, m in samples])
 
 
+def excused_windows(stalls: dict[str, list[tuple[int, int]]], cycle_s: float) -> dict[str, list[tuple[int, int]]]:
+    """Per live service, where its outputs are not scored: from each stall it recorded to a gait cycle
+    after it. Which of its inputs a stalled service handled first when it ran again (each input key
+    has its own reader, the tick its own thread) is not recorded, and the re-run takes them in time
+    order: a joint state that was stale live but not offline makes the live cycle restart from
+    where the joint is, and the two differ until both anchor the next cycle where the joints are."""
+    cycle_ns = int(cycle_s * 1e9)
+    return {name: [(a, b + cycle_ns) for a, b in windows] for name, windows in stalls.items()}
+
+
 def compare(recorded: dict[str, list[tuple[int, Message]]], rerun: dict[str, list[tuple[int, Message]]],
-            ) -> list[KeyComparison]:
+            excused: dict[str, list[tuple[int, int]]] | None = None) -> list[KeyComparison]:
     """Per output key of the re-run cores: counts, valid shares, and how far the re-run is from what
     was recorded, as its row of the process table declares (`Output.compared`), scored only where
-    both sides are valid (phase) or tracking (setpoints)."""
+    both sides are valid (phase) or tracking (setpoints), and not inside a window of `excused` (per
+    producing service: `excused_windows`), which are counted apart."""
     out = []
+    windows = {name: _Windows(w) for name, w in (excused or {}).items()}
     for key in sorted(rerun):
         rec, new = recorded.get(key, []), rerun[key]
         item = KeyComparison(key, len(rec), len(new))
@@ -345,7 +372,10 @@ def compare(recorded: dict[str, list[tuple[int, Message]]], rerun: dict[str, lis
         ok_rec, ok_new = _valid(rec, how), _valid(new, how)
         item.valid_recorded, item.valid_rerun = float(ok_rec.mean()), float(ok_new.mean())
         item.agreement = float(np.mean(ok_new == ok_rec[match]))
-        both = ok_new & ok_rec[match]
+        stalled = windows.get(rec[0][1].source)
+        in_window = np.array([stalled is not None and stalled.end_of(t) is not None for t, _ in new], bool)
+        item.excused = int((ok_new & ok_rec[match] & in_window).sum())
+        both = ok_new & ok_rec[match] & ~in_window
         item.scored = int(both.sum())
         if not both.any():
             continue
@@ -501,7 +531,9 @@ def rerun(cfg: Config, files: Sequence[str | Path], model_dir: Path, out_path: P
         (bridge_outputs if core == OfflineBridge.name else new_outputs)[key].append((t_ns, msg))
         n_out += 1
     writer.close()
-    comparisons = compare(recorded_outputs, new_outputs)
+    periods = [r.msg.period_s for r in recorded if isinstance(r.msg, GaitPeriod) and r.msg.source in names]
+    cycle_s = max(periods, default=run_cfg.phase.default_period_s)
+    comparisons = compare(recorded_outputs, new_outputs, excused_windows(stalls, cycle_s))
     if bridge is not None:
         comparisons += compare_bridge(recorded, bridge_outputs)
     return OfflineResult(

@@ -26,9 +26,11 @@ pytestmark = pytest.mark.slow
 
 PHASE_GAP_PP = 1.0  # online vs offline phase error, percentage points: issue 7's bound
 # `exo replay --offline` of the shipped models on their own recording (issue 25), scored where both
-# sides are valid (phase) / tracking (setpoints). Measured here on a 20 s run: phase 1e-4 cycles,
-# setpoints 0.001-0.021 rad (the residue: which of two keys' messages a live service read first
-# around a command), validity and mode agreeing on 100 % of the samples.
+# sides are valid (phase) / tracking (setpoints), outside the cycle after a recorded stall (excused:
+# which input the stalled live service took first is not recorded). Measured on a 20 s run: phase
+# 1e-4 cycles, setpoints 0.001-0.021 rad (the residue: which of two keys' messages a live service read
+# first around a command); one CI-like run's 0.053 rad (a cycle restarted after a start-up stall) was
+# 0.005 rad excused. Validity and mode agree on 100 % of the samples.
 OFFLINE_PHASE_MAE_CYCLES = 0.01
 OFFLINE_SETPOINT_RMS_RAD = 0.05
 OFFLINE_AGREEMENT = 0.95

@@ -344,6 +344,40 @@ def test_offline_rerun_holds_a_core_still_where_its_live_service_stalled(cfg, tm
     assert not [t for t in handled if 1.0e9 < t - mono0 < 1.3e9]
 
 
+def test_a_cycle_after_a_recorded_stall_is_excused_not_scored():
+    """A CI run found it: the live trajectory service stalled at start; when it ran again it judged a
+    joint state stale before its reader had handled the newer ones (each key its own reader), and
+    restarted the cycle where the joint was. The re-run, taking inputs in time order, did not: 0.6 rad
+    apart for 0.4 s, 0.053 rad RMS over 20 s. Which input a stalled service took first is not
+    recorded: the pairs from its stall to a gait cycle after it are counted as excused, not scored."""
+    from exo.offline import compare, excused_windows
+    from shared.messages import JointSetpoint
+
+    def setpoints(source: str, diverge: tuple[float, float]) -> list:
+        out = []
+        for i in range(300):  # 3 s at 100 Hz
+            t = i / 100
+            pos = 0.5 if diverge[0] <= t < diverge[1] else 0.1 * t
+            out.append((int(t * 1e9), JointSetpoint(stamp_ns=int(t * 1e9), source=source, seq=i, leg="left",
+                                                   joint="knee_flexion", position_rad=pos, velocity_rad_s=0.0)))
+        return out
+
+    key = keys.joint_setpoint("left", "knee_flexion")
+    live = {key: setpoints("trajectory", (1.0, 1.4))}
+    rerun = {key: setpoints("trajectory", (0.0, 0.0))}
+    (plain,) = compare(live, rerun)
+    assert plain.excused == 0 and plain.scored == 300 and plain.difference > 0.1
+    # The stall 0.95-1.0 s and a 0.5 s cycle: the samples after 0.95 s and before 1.5 s excused, the
+    # divergence among them.
+    windows = excused_windows({"trajectory": [(int(0.95e9), int(1.0e9))]}, cycle_s=0.5)
+    (excused,) = compare(live, rerun, windows)
+    assert excused.excused == 54 and excused.scored == 246 and excused.difference == pytest.approx(0.0, abs=1e-9)
+    # Another service's stall excuses nothing here; a stall elsewhere leaves the divergence scored.
+    assert compare(live, rerun, excused_windows({"phase": [(int(0.95e9), int(1e9))]}, 0.5))[0].excused == 0
+    (elsewhere,) = compare(live, rerun, excused_windows({"trajectory": [(int(2.0e9), int(2.05e9))]}, 0.5))
+    assert elsewhere.excused == 54 and elsewhere.difference > 0.1
+
+
 def test_offline_loop_with_one_core_matches_drive_offline(cfg, tmp_path):
     from exo.offline import load_inputs, run_cores
     from shared.service import drive_offline
