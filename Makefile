@@ -30,12 +30,16 @@ run: bytecode
 
 # Ruff, the host suite, then the SocketCAN suite (tests/hil: natively on vcan0, else in a user-mode
 # Linux guest on virtual time, docs/hil.md). Both always run; the output ends with where the HIL suite
-# ran, both summary lines (or its SKIPPED line) and each failure's one line; the status fails if
-# either failed. Where the guest's kernel is not cached yet it is built beside the host suite under
+# ran, both summary lines (or its SKIPPED line) and each failure with its first error line; the
+# status fails if either failed. Where the guest's kernel is not cached yet it is built beside the host suite under
 # SCHED_IDLE (only the CPU the suite leaves).
 TEST_LOGS := $(VENV)/test-logs
 SUMMARY_LINE := '^[0-9]+ [a-z]+.* in [0-9.]+s|^HIL suite SKIPPED'
 FAILED_LINE := '^(FAILED|ERROR) '
+# Each failure's first `E` line, after its section's name: pytest's own short summary is cut to the
+# terminal's width ("- Asser..."), which hid what failed in CI's tail.
+FIRST_ERROR := awk '/^_+ .+ _+$$/ {sub(/^_+ /, ""); sub(/ _+$$/, ""); name = $$0; next} \
+	name != "" && /^E / {sub(/^E +/, ""); print "  " name ": " substr($$0, 1, 300); name = ""}'
 test: bytecode
 	$(VENV)/bin/ruff check .
 	@mkdir -p $(TEST_LOGS); host=0; hil=0; \
@@ -45,9 +49,9 @@ test: bytecode
 	$(PY) tests/hil/run.py 2>&1 | tee $(TEST_LOGS)/hil.log; hil=$${PIPESTATUS[0]}; \
 	grep -m 1 '^HIL: ' $(TEST_LOGS)/hil.log; \
 	echo "host suite: $$(grep -E $(SUMMARY_LINE) $(TEST_LOGS)/host.log | tail -n 1)"; \
-	grep -E $(FAILED_LINE) $(TEST_LOGS)/host.log | cut -c 1-400; \
+	grep -E $(FAILED_LINE) $(TEST_LOGS)/host.log | cut -c 1-400; $(FIRST_ERROR) $(TEST_LOGS)/host.log; \
 	grep -E $(SUMMARY_LINE) $(TEST_LOGS)/hil.log | tail -n 1 | sed -E 's/^([0-9])/HIL suite: \1/'; \
-	grep -E $(FAILED_LINE) $(TEST_LOGS)/hil.log | cut -c 1-400; \
+	grep -E $(FAILED_LINE) $(TEST_LOGS)/hil.log | cut -c 1-400; $(FIRST_ERROR) $(TEST_LOGS)/hil.log; \
 	[ $$host -eq 0 ] && [ $$hil -eq 0 ]
 
 test-hil: bytecode
