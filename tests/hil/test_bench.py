@@ -21,9 +21,12 @@ def test_bench_bridge_on_socketcan_reports_throughput_loss_and_cpu(vcan0, capsys
     assert result["bridge_frames_in"] > 0 and result["frames_per_s"] > 0
     assert result["setpoints_published"] > 0
     if GUEST_TIME_TRAVEL == "inf-cpu":
-        # CPU work costs no virtual time: no share to measure, and nothing can fall behind.
-        nonzero = {k: result[k] for k in ("cpu_share", "lost", "stale") if result[k] != 0}
+        # CPU work costs no virtual time: nothing can fall behind. Its CPU share is no figure of the
+        # bridge there: the guest charges CPU time by ticks that the host's scheduling places (0.0 on
+        # an idle machine, 0.936 beside two busy processes, all else identical), so it is not asserted.
+        nonzero = {k: result[k] for k in ("lost", "stale") if result[k] != 0}
         assert not nonzero, f"must be 0 on virtual time: {nonzero} (whole result above)"
+        assert result["setpoints_sent"] == result["setpoints_published"], result
     else:
         assert 0.0 < result["cpu_share"] <= 1.5
         assert result["lost"] >= 0
