@@ -14,11 +14,17 @@ import pytest
 HIL_DIR = Path(__file__).parent / "hil"
 
 
-@pytest.fixture
-def kernel(monkeypatch, tmp_path):
-    spec = importlib.util.spec_from_file_location("hil_kernel", HIL_DIR / "kernel.py")
+def _load(name: str, file: str):
+    """A module of tests/hil (a folder of scripts, not a package)."""
+    spec = importlib.util.spec_from_file_location(name, HIL_DIR / file)
     module = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(module)
+    return module
+
+
+@pytest.fixture
+def kernel(monkeypatch, tmp_path):
+    module = _load("hil_kernel", "kernel.py")
     monkeypatch.setenv("EXO_UML_CACHE", str(tmp_path / "cache"))
     monkeypatch.setattr(module, "source_version", lambda: "6.12.122-1~deb12u1")
     return module
@@ -69,10 +75,7 @@ def test_a_cached_kernel_is_used_as_it_is_and_a_missing_source_is_a_reason(kerne
 
 @pytest.fixture
 def runner():
-    spec = importlib.util.spec_from_file_location("hil_run", HIL_DIR / "run.py")
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
+    return _load("hil_run", "run.py")
 
 
 @pytest.mark.slow

@@ -67,15 +67,21 @@ def run_native(pytest_args: list[str], made: bool) -> int:
 
 
 # -- user-mode Linux ---------------------------------------------------------------------------------
+def _boot_args(kernel: Path, uml_dir: Path, umid: str, mem: str) -> list[str]:
+    """The kernel and its command line up to init: the host's own files as root (hostfs), the console
+    on the runner's stdin/stdout, no other channel."""
+    return [str(kernel), f"mem={mem}", "rootfstype=hostfs", "rootflags=/", "rw", "quiet", f"umid={umid}",
+            f"uml_dir={uml_dir}", "con=null", "ssl=null", "con0=fd:0,fd:1"]
+
+
 def xstate_refused(kernel: Path, uml_dir: Path, preexec_fn: Callable[[], None] | None = None) -> bool:
     """Whether this host refuses the kernel's FPU-state buffer. UML writes a guest process's FPU
-    state with PTRACE_SETREGSET(NT_X86_XSTATE), whose size must equal the host's XSAVE area: 6.12's
-    buffer (2696 bytes) fits AVX-512, not AMX, and a CPU's XSAVE layout is not in /proc/cpuinfo.
+    state with PTRACE_SETREGSET(NT_X86_XSTATE), which the host accepts only if the buffer holds its
+    whole XSAVE area: 6.12's (2696 bytes) holds AVX-512's, not AMX's, and a CPU's XSAVE size is not
+    in /proc/cpuinfo.
     So it is tried: a 0.1 s boot whose init is /bin/true, refused if the first switch to user
     space fails (the guest's init would die at once)."""
-    probe = [str(kernel), "mem=64M", "rootfstype=hostfs", "rootflags=/", "rw", "quiet",
-             f"umid=exo-hil-probe-{os.getpid()}", f"uml_dir={uml_dir}", "con=null", "ssl=null",
-             "con0=fd:0,fd:1", "init=/bin/true"]
+    probe = [*_boot_args(kernel, uml_dir, f"exo-hil-probe-{os.getpid()}", "64M"), "init=/bin/true"]
     try:
         out = subprocess.run(probe, stdin=subprocess.DEVNULL, capture_output=True, timeout=60,
                              start_new_session=True, preexec_fn=preexec_fn)
@@ -148,9 +154,7 @@ def run_uml(kernel: Path, pytest_args: list[str], timeout_s: float, time_travel:
     mem_dir = shm if shm.is_dir() and os.access(shm, os.W_OK) else uml_dir  # guest memory on tmpfs: faster
     guest_py = Path(sys.executable).absolute()  # the venv's interpreter, seen through hostfs
     large = xstate_refused(kernel, uml_dir)
-    cmdline = [str(kernel), f"mem={GUEST_MEM}", "rootfstype=hostfs", "rootflags=/", "rw", "quiet",
-               TIME_TRAVEL[time_travel], f"umid=exo-hil-{os.getpid()}", f"uml_dir={uml_dir}",
-               "con=null", "ssl=null", "con0=fd:0,fd:1",
+    cmdline = [*_boot_args(kernel, uml_dir, f"exo-hil-{os.getpid()}", GUEST_MEM), TIME_TRAVEL[time_travel],
                *(f"{k}={v}" for k, v in (SSE_ONLY_ENV.items() if large else ())),
                f"init={guest_py}", "--", str(HIL_DIR / "guest_init.py"), str(result_dir)]
     # UML appends its own words to init's arguments: the run's settings travel in a file.
